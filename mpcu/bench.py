@@ -1,0 +1,203 @@
+"""``mpcu bench``: the figures the core promises, measured and printed side by side.
+
+Sections (each prints a table and the target it is held to):
+
+* ``planners``: every planner on held-out layouts with the shipped model, per scene.
+* ``budget``: ``gradient`` vs ``sampling`` interaction rate over model-evaluation budgets.
+* ``trap``: is MPCu's choice driven by interaction or by sheer force?
+* ``generate``: scenarios/s of ``generate`` vs the engine's limit, and peak memory.
+* ``train``: wall time and held-out loss plateau of training on 50,000 scenarios.
+"""
+
+from __future__ import annotations
+
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpcu.data import GenerateConfig, generate, sample_forces
+from mpcu.envs import make_env
+from mpcu.evaluate import EvalConfig, evaluate, held_out_cases, measure
+from mpcu.models import to_model_state
+from mpcu.planners import PLANNERS
+from mpcu.sim import Simulator, default_threads, engine_scenario_rate
+from mpcu.storage import default_run_dir, load_dataset, load_run
+from mpcu.train import TrainConfig, train
+
+Printer = Callable[[str], None]
+DEFAULT_SECTIONS = ("planners", "budget", "trap")
+
+
+def _check(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
+
+
+def _table(out: Printer, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    cells = [[str(h) for h in header]] + [[f"{v:.3f}" if isinstance(v, float) else str(v) for v in r] for r in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(header))]
+    for j, row in enumerate(cells):
+        out("  ".join(c.rjust(w) for c, w in zip(row, widths, strict=True)))
+        if j == 0:
+            out("  ".join("-" * w for w in widths))
+
+
+def bench_planners(env_name: str, episodes: int, out: Printer) -> dict[str, dict[str, Any]]:
+    """Every planner at budget 256 on the same held-out cases."""
+    models = load_run(default_run_dir(env_name))
+    results = {}
+    for name in PLANNERS:
+        results[name] = evaluate(EvalConfig(env=env_name, planner=name, episodes=episodes, seed=1), models).summary
+    out(f"\n## planners on {episodes} held-out {env_name} layouts (shipped model, budget 256)")
+    keys = ["interaction_rate", "multi_interaction_rate", "topple_rate", "pre_interaction_rate",
+            "model_evaluations", "decision_ms_median", "force_fraction_mean"]
+    _table(out, ["planner", *keys], [[n, *(r[k] for k in keys)] for n, r in results.items()])
+    g, r = results["gradient"], results["random"]
+    out(f"gradient interaction >= 0.9: {g['interaction_rate']:.3f} {_check(g['interaction_rate'] >= 0.9)}")
+    triple = 3 * r["interaction_rate"]
+    out(f"gradient >= 3x random ({triple:.3f}): {_check(g['interaction_rate'] >= triple)}")
+    out(f"gradient >= pre-MPCu + 0.5 ({g['pre_interaction_rate'] + 0.5:.3f}): "
+        f"{_check(g['interaction_rate'] >= g['pre_interaction_rate'] + 0.5)}")
+    out(f"gradient multi-interaction >= 0.6: {g['multi_interaction_rate']:.3f} "
+        f"{_check(g['multi_interaction_rate'] >= 0.6)}")
+    out(f"gradient decision < 50 ms median: {g['decision_ms_median']:.1f} ms {_check(g['decision_ms_median'] < 50)}")
+    out(f"gradient >= sampling at 256: {g['interaction_rate']:.3f} vs {results['sampling']['interaction_rate']:.3f} "
+        f"{_check(g['interaction_rate'] >= results['sampling']['interaction_rate'])}")
+    return results
+
+
+def bench_budget(env_name: str, episodes: int, out: Printer) -> None:
+    """The interaction-rate curve over budgets, gradient vs sampling."""
+    models = load_run(default_run_dir(env_name))
+    budgets = (16, 32, 64, 128, 256, 512)
+    rows = []
+    for b in budgets:
+        row: list[Any] = [b]
+        for name in ("gradient", "sampling", "cem"):
+            s = evaluate(EvalConfig(env=env_name, planner=name, episodes=episodes, seed=1, budget=b), models).summary
+            row += [s["interaction_rate"]]
+        rows.append(row)
+    out(f"\n## interaction rate over budget on {episodes} held-out {env_name} layouts")
+    _table(out, ["budget", "gradient", "sampling", "cem"], rows)
+
+
+def bench_trap(env_name: str, episodes: int, out: Printer) -> None:
+    """Separates 'curious about interaction' from 'curious about speed'.
+
+    If curiosity rewarded sheer force, MPCu would do no better than a full-force push in a
+    random direction, and the curiosity model would score full-force misses as high as hits.
+    """
+    env = make_env(env_name)
+    models = load_run(default_run_dir(env_name))
+    cases = held_out_cases(env, episodes, seed=1)
+    qpos, qvel = env.initial_qpos_qvel(cases.layout)
+    rng = np.random.default_rng(7)
+    full = sample_forces(episodes, env, generator=rng)
+    full *= env.max_force / np.linalg.norm(full, axis=-1, keepdims=True)
+    weak = full * 0.5
+    with Simulator(env) as sim:
+        out_full = measure(env, sim, qpos, qvel, full)
+        out_weak = measure(env, sim, qpos, qvel, weak)
+    states = to_model_state(torch.from_numpy(env.object_states(qpos, qvel)).float())
+    with torch.no_grad():
+        score_full = models.curiosity.log_loss(states, torch.from_numpy(full).float()).numpy()
+        score_weak = models.curiosity.log_loss(states, torch.from_numpy(weak).float()).numpy()
+    hit, miss = out_full.moved.any(-1), ~out_full.moved.any(-1)
+    grad = evaluate(EvalConfig(env=env_name, planner="gradient", episodes=episodes, seed=1), models).summary
+    out(f"\n## the force trap on {episodes} held-out {env_name} layouts")
+    _table(out, ["forces", "interaction_rate", "mean curiosity (log err)"], [
+        ["random direction, |f| = max", float(hit.mean()), float(score_full.mean())],
+        ["  of which hit the tower", 1.0, float(score_full[hit].mean()) if hit.any() else float("nan")],
+        ["  of which missed", 0.0, float(score_full[miss].mean()) if miss.any() else float("nan")],
+        ["random direction, |f| = max/2", float(out_weak.moved.any(-1).mean()), float(score_weak.mean())],
+        ["gradient (MPCu)", grad["interaction_rate"], float("nan")],
+    ])
+    # Among misses, does the score grow with force? Compare full- vs half-force misses.
+    both_miss = miss & ~out_weak.moved.any(-1)
+    gap = float(score_full[hit].mean() - score_full[miss].mean()) if hit.any() and miss.any() else float("nan")
+    speed = float((score_full[both_miss] - score_weak[both_miss]).mean()) if both_miss.any() else float("nan")
+    out(f"curiosity gap hit - miss at full force: {gap:+.3f} log units; "
+        f"full - half force on misses: {speed:+.3f} log units")
+    out(f"MPCu mean |f|/max_force: {grad['force_fraction_mean']:.3f}; interaction {grad['interaction_rate']:.3f} vs "
+        f"full-force random {float(hit.mean()):.3f}: {_check(grad['interaction_rate'] > 2 * float(hit.mean()))} "
+        f"(choice driven by interaction: gap {_check(gap > 4 * abs(speed))} 4x the force effect)")
+
+
+def bench_generate(env_name: str, n: int, out: Printer) -> dict[str, float]:
+    """``generate`` throughput vs ``cores x`` single-thread engine rate on the same scenarios."""
+    env = make_env(env_name)
+    rng = np.random.default_rng(0)
+    layout = env.sample_layouts(512, generator=rng)
+    qpos, qvel = env.initial_qpos_qvel(layout)
+    single = engine_scenario_rate(env, qpos, qvel, sample_forces(512, env, generator=rng))
+    cores = default_threads()
+    with tempfile.TemporaryDirectory() as tmp:
+        start = time.perf_counter()
+        subprocess.run(
+            [sys.executable, "-m", "mpcu", "generate", "--env", env_name, "--n", str(n), "--seed", "0",
+             "--out", str(Path(tmp) / "bench.npz")],
+            check=True, stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        )
+        elapsed = time.perf_counter() - start
+    peak_mb = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+    rate = n / elapsed
+    limit = cores * single
+    out(f"\n## generate {n} {env_name} scenarios on {cores} cores")
+    _table(out, ["single-thread engine scen/s", "engine limit (x cores)", "generate scen/s", "ratio",
+                 "wall s (incl. start-up)", "peak RSS MB"],
+           [[single, limit, rate, rate / limit, elapsed, peak_mb]])
+    out(f"ratio >= 0.85: {_check(rate / limit >= 0.85)}; peak memory < 2048 MB: {_check(peak_mb < 2048)}")
+    return {"single": single, "limit": limit, "rate": rate, "peak_mb": peak_mb}
+
+
+def bench_train(env_name: str, data: str | None, out: Printer) -> None:
+    """Train the default preset on 50,000 scenarios; report wall time and held-out plateau."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = data and str(Path(data) / f"{env_name}-50k.npz")
+        if not path or not Path(path).exists():
+            path = str(Path(tmp) / "train.npz")
+            generate(GenerateConfig(env=env_name, n=50_000, seed=0), path)
+        dataset = load_dataset(path)
+    torch.set_num_threads(default_threads())
+    result = train(dataset, TrainConfig())
+    hist = [r for r in result.history if "heldout_dynamics_loss" in r]
+    cur = [r for r in result.history if "heldout_curiosity_loss" in r]
+    out(f"\n## train the default preset on {len(dataset)} {env_name} scenarios")
+    _table(out, ["step", "elapsed s", "held-out dynamics loss", "held-out pose error"],
+           [[int(r["step"]), r["elapsed_s"], r["heldout_dynamics_loss"], r["heldout_dynamics_pose_error"]]
+            for r in hist[:: max(1, len(hist) // 8)] + hist[-1:]])
+    _table(out, ["step", "elapsed s", "held-out curiosity loss"],
+           [[int(r["step"]), r["elapsed_s"], r["heldout_curiosity_loss"]]
+            for r in cur[:: max(1, len(cur) // 4)] + cur[-1:]])
+    tail = [r["heldout_dynamics_loss"] for r in hist[-max(2, len(hist) // 5):]]
+    change = (tail[0] - tail[-1]) / tail[0]
+    secs = result.summary["train_seconds"]
+    out(f"wall {secs:.0f} s < 300 s: {_check(secs < 300)}; held-out dynamics loss over the last 20% of steps "
+        f"changed {100 * change:.1f}% (flat: < 5%) {_check(abs(change) < 0.05)}")
+
+
+def run(*, sections: Sequence[str] | None, episodes: int, envs: Sequence[str], data: str | None, out: Printer) -> None:
+    """Run the chosen sections for every scene in ``envs``."""
+    chosen = list(sections or DEFAULT_SECTIONS)
+    torch.set_num_threads(default_threads())
+    for env_name in envs:
+        if "planners" in chosen:
+            bench_planners(env_name, episodes, out)
+        if "budget" in chosen:
+            bench_budget(env_name, min(episodes, 300), out)
+        if "trap" in chosen:
+            bench_trap(env_name, episodes, out)
+        if "generate" in chosen:
+            bench_generate(env_name, 50_000, out)
+        if "train" in chosen:
+            bench_train(env_name, data, out)
+
+
+__all__ = ["run"]

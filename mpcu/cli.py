@@ -1,0 +1,259 @@
+"""The ``mpcu`` command line: env, generate, train, evaluate, bench, demo.
+
+Every failure the user can cause ends as one line on stderr (``mpcu: error: ...``) and exit
+status 2; files are written atomically, so a failed command leaves no partial output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, NoReturn
+
+from tqdm import tqdm
+
+from mpcu.envs import ENV_NAMES, make_env
+from mpcu.planners import PLANNERS
+from mpcu.progress import Progress
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user-facing failure: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"mpcu: error: {message} (see `{self.prog} --help`)\n")
+        sys.exit(EXIT_USAGE)
+
+
+@contextmanager
+def progress_bar(desc: str, *, unit: str = "it") -> Iterator[Any]:
+    """A tqdm bar on stderr, fed by the core's ``on_progress`` callback."""
+    bar = tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False)
+
+    def on_progress(p: Progress) -> None:
+        bar.total = p.total
+        bar.set_description(f"{desc} {p.phase}".strip())
+        if p.metrics:
+            bar.set_postfix({k: f"{v:.4g}" for k, v in p.metrics.items() if "heldout" in k or k == "lr"},
+                            refresh=False)
+        bar.update(p.step - bar.n)
+
+    try:
+        yield on_progress
+    finally:
+        bar.close()
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def _env_cmd(args: argparse.Namespace) -> None:
+    if args.env_command == "list":
+        for name in ENV_NAMES:
+            env = make_env(name)
+            print(f"{name}\tobjects={env.n_objects}\taction_dim={env.action_dim}\tmax_force={env.max_force:g} N")
+        return
+    env = make_env(args.env)
+    doc = env.export()
+    if args.json:
+        print(json.dumps(doc))
+    else:
+        for key, value in doc.items():
+            if key != "mjcf":
+                print(f"{key}: {value}")
+        print(f"mjcf: {len(doc['mjcf'])} characters (use --json)")
+
+
+def _generate_cmd(args: argparse.Namespace) -> None:
+    from mpcu.data import GenerateConfig, generate
+
+    config = GenerateConfig(env=args.env, n=args.n, seed=args.seed, chunk=args.chunk)
+    make_env(config.env)
+    with progress_bar("generate", unit="scenario") as on_progress:
+        meta = generate(config, args.out, on_progress=on_progress)
+    print(f"wrote {meta['n']} {meta['env']} scenarios to {args.out}")
+
+
+def _train_cmd(args: argparse.Namespace) -> None:
+    import dataclasses
+
+    from mpcu.data import GenerateConfig, generate
+    from mpcu.storage import default_run_dir, load_dataset, save_run
+    from mpcu.train import TrainConfig, train
+
+    if args.preset == "default":
+        if args.env is None:
+            raise CliError("--preset default needs --env (the scene whose shipped model to make)")
+        make_env(args.env)
+        out = Path(args.out) if args.out else default_run_dir(args.env)
+        with tempfile.TemporaryDirectory() as tmp:
+            data_path = args.data or str(Path(tmp) / "default.npz")
+            if args.data is None:
+                with progress_bar("generate", unit="scenario") as on_progress:
+                    generate(GenerateConfig(env=args.env, n=50_000, seed=0), data_path, on_progress=on_progress)
+            data = load_dataset(data_path)
+        config = TrainConfig()
+    else:
+        if args.data is None or args.out is None:
+            raise CliError("train needs --data FILE and --out RUN_DIR (or --preset default --env ENV)")
+        data, out = load_dataset(args.data), Path(args.out)
+        overrides = {k: getattr(args, k) for k in ("steps", "curiosity_steps", "batch_size", "seed", "hidden")
+                     if getattr(args, k) is not None}
+        config = dataclasses.replace(TrainConfig(), **overrides)
+    if args.env is not None and data.meta["env"] != args.env:
+        raise CliError(f"dataset is for {data.meta['env']}, not --env {args.env}")
+    with progress_bar("train", unit="step") as on_progress:
+        result = train(data, config, on_progress=on_progress)
+    save_run(out, result.models, history=result.history, summary=result.summary)
+    s = result.summary
+    print(f"trained {data.meta['env']} on {int(s['train_scenarios'])} scenarios in {s['train_seconds']:.0f} s")
+    first = result.history[0]
+    print(f"  dynamics loss   train {first['dynamics_loss']:.4f} -> "
+          f"{_last(result.history, 'dynamics_loss'):.4f}   held-out {s['heldout_dynamics_loss']:.4f}")
+    print(f"  dynamics pose error (held-out, box edges + rad) {s['heldout_dynamics_pose_error']:.4f}")
+    print(f"  curiosity loss  train {_last(result.history, 'curiosity_loss'):.4f}   "
+          f"held-out {s['heldout_curiosity_loss']:.4f}")
+    print(f"wrote {out}/model.pt and {out}/config.json")
+
+
+def _last(history: list[dict[str, float]], key: str) -> float:
+    return next(row[key] for row in reversed(history) if key in row)
+
+
+def _evaluate_cmd(args: argparse.Namespace) -> None:
+    from mpcu.evaluate import EvalConfig, evaluate, export_records, load_cases
+    from mpcu.planners import make_planner
+    from mpcu.storage import default_run_dir, load_run, write_json
+
+    env = make_env(args.env)
+    make_planner(args.planner)
+    if args.cases is not None and (args.episodes is not None):
+        raise CliError("give either --cases FILE or --episodes N, not both")
+    config = EvalConfig(env=args.env, planner=args.planner, budget=args.budget,
+                        episodes=args.episodes or 200, seed=args.seed)
+    cases = load_cases(args.cases, env) if args.cases is not None else None
+    models = load_run(args.run or default_run_dir(args.env))
+    with progress_bar(f"evaluate {args.planner}", unit="case") as on_progress:
+        result = evaluate(config, models, cases, on_progress=on_progress)
+    if args.export:
+        write_json(args.export, export_records(result, env))
+    if args.json:
+        print(json.dumps(result.summary, indent=2))
+    else:
+        s = result.summary
+        print(f"{s['planner']} on {s['cases']} {s['env']} cases: interaction {s['interaction_rate']:.3f} "
+              f"(pre-MPCu {s['pre_interaction_rate']:.3f}), multi {s['multi_interaction_rate']:.3f}, "
+              f"topple {s['topple_rate']:.3f}, {s['model_evaluations']:.0f} evals, "
+              f"{s['decision_ms_median']:.1f} ms/decision")
+
+
+def _bench_cmd(args: argparse.Namespace) -> None:
+    from mpcu import bench
+
+    bench.run(sections=args.section, episodes=args.episodes, envs=args.env or list(ENV_NAMES),
+              data=args.data, out=print)
+
+
+def _demo_cmd(args: argparse.Namespace) -> None:
+    from mpcu import demo
+
+    demo.run(env=args.env, scenarios=args.n, steps=args.steps, episodes=args.episodes, out=print)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="mpcu", description="Model Predictive Curiosity lab (MuJoCo + torch).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    e = sub.add_parser("env", help="list scenes or export one for plain-MuJoCo replay")
+    esub = e.add_subparsers(dest="env_command", required=True, parser_class=_Parser)
+    esub.add_parser("list", help="registered scenes")
+    ex = esub.add_parser("export", help="the scene's MJCF and action semantics")
+    ex.add_argument("env", choices=ENV_NAMES)
+    ex.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=_env_cmd)
+
+    g = sub.add_parser("generate", help="simulate random layouts x random forces")
+    g.add_argument("--env", required=True, choices=ENV_NAMES)
+    g.add_argument("--n", type=_positive, required=True, help="scenarios")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True, help="output .npz file")
+    g.add_argument("--chunk", type=_positive, default=2048, help="scenarios per simulated chunk")
+    g.set_defaults(func=_generate_cmd)
+
+    t = sub.add_parser("train", help="train the dynamics and curiosity models")
+    t.add_argument("--data", help="dataset from `mpcu generate`")
+    t.add_argument("--out", help="run directory to write")
+    t.add_argument("--preset", choices=["default"], help="make the shipped default model")
+    t.add_argument("--env", choices=ENV_NAMES, help="scene (with --preset default)")
+    t.add_argument("--steps", type=_positive, help="dynamics optimiser steps")
+    t.add_argument("--curiosity-steps", type=_positive, help="curiosity optimiser steps")
+    t.add_argument("--batch-size", type=_positive)
+    t.add_argument("--hidden", type=_positive, help="dynamics hidden width")
+    t.add_argument("--seed", type=int)
+    t.set_defaults(func=_train_cmd)
+
+    v = sub.add_parser("evaluate", help="plan forces and measure interaction in MuJoCo")
+    v.add_argument("--env", required=True, choices=ENV_NAMES)
+    v.add_argument("--planner", required=True, choices=sorted(PLANNERS))
+    v.add_argument("--run", help="run directory (default: the shipped model)")
+    v.add_argument("--cases", help='JSON file {"env": ..., "cases": [{"ball", "tower", "force"}, ...]}')
+    v.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--budget", type=_positive, default=256, help="model evaluations per decision")
+    v.add_argument("--json", action="store_true", help="print the summary as JSON")
+    v.add_argument("--export", help="write per-case qpos, qvel, force, displacements to this JSON file")
+    v.set_defaults(func=_evaluate_cmd)
+
+    b = sub.add_parser("bench", help="the issue's figures, compared side by side")
+    b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "generate", "train"],
+                   help="repeatable; default: planners, budget, trap")
+    b.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: every scene")
+    b.add_argument("--episodes", type=_positive, default=500)
+    b.add_argument("--data", help="dataset directory for the train section (default: generate)")
+    b.set_defaults(func=_bench_cmd)
+
+    d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate")
+    d.add_argument("--env", choices=ENV_NAMES, default="tower2d")
+    d.add_argument("--n", type=_positive, default=6000, help="scenarios to generate")
+    d.add_argument("--steps", type=_positive, default=3000, help="dynamics optimiser steps")
+    d.add_argument("--episodes", type=_positive, default=200)
+    d.set_defaults(func=_demo_cmd)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mpcu`` console script."""
+    from mpcu.evaluate import CasesError
+    from mpcu.storage import CheckpointError, DatasetError
+
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except (CliError, CasesError, CheckpointError, DatasetError, ValueError, OSError) as exc:
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        sys.stderr.write(f"mpcu: error: {message}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        sys.stderr.write("mpcu: interrupted\n")
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,315 @@
+"""The paper's test scene: a ball on the floor beside a tower of three equal stacked boxes.
+
+``tower2d`` is the replica of the paper's Box2D scene (every body moves in the vertical x-z
+plane, the action is ``(fx, fz)``); ``tower3d`` is the same objects in 3-D with a 3-D force.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from mpcu.envs.base import ACTION_SEMANTICS, Layout
+from mpcu.state import (
+    ANGVEL,
+    CATEGORY,
+    LINVEL,
+    N_FEATURES,
+    POS,
+    RPY,
+    Category,
+    FloatArray,
+    quat_to_matrix,
+    quat_to_rpy,
+)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TowerConfig:
+    """Physical and layout parameters of a tower scene."""
+
+    dims: int = 2
+    """2: planar x-z scene with a 2-D force; 3: full 3-D scene with a 3-D force."""
+    n_boxes: int = 3
+    """Boxes in the tower, stacked."""
+    box_edge: float = 0.1
+    """Edge of each cubic box, metres."""
+    box_mass: float = 0.2
+    """Mass of each box, kg."""
+    ball_radius: float = 0.08
+    """Ball radius, metres: its centre, where the force acts, is level with the lower boxes."""
+    ball_mass: float = 1.0
+    """Ball mass, kg."""
+    friction: float = 0.6
+    """Sliding friction of every geom."""
+    rolling_friction: float = 0.01
+    """Rolling friction of the ball, metres (a ball on a mat): a weak push stops short."""
+    timestep: float = 0.002
+    """Physics step, seconds."""
+    control_dt: float = 0.05
+    """Seconds between recorded states (the dynamics model's single timestep)."""
+    push_duration: float = 0.1
+    """Seconds the force acts from t=0."""
+    horizon: float = 1.0
+    """Seconds simulated per scenario."""
+    max_force: float = 30.0
+    """Largest force norm, newtons: a full push into the tower knocks it over."""
+    tower_range: float = 1.0
+    """The tower's axis is uniform in ``[-range, range]`` along each horizontal axis."""
+    min_gap: float = 0.002
+    """Smallest ball-to-tower surface gap, metres (just not touching)."""
+    max_gap: float = 0.8
+    """Largest ball-to-tower surface gap, metres (eight box edges)."""
+
+
+class TowerEnv:
+    """A ball beside a tower of boxes; see :data:`mpcu.envs.base.ACTION_SEMANTICS`."""
+
+    def __init__(self, name: str, config: TowerConfig) -> None:
+        if config.dims not in (2, 3):
+            raise ValueError(f"dims must be 2 or 3, got {config.dims}")
+        self.name = name
+        self.config = config
+        self.dims = config.dims
+        self.action_dim = 2 if config.dims == 2 else 3
+        self.n_objects = 1 + config.n_boxes
+        self.categories = (int(Category.BALL),) + (int(Category.BOX),) * config.n_boxes
+        self.max_force = config.max_force
+        self.push_duration = config.push_duration
+        self.horizon = config.horizon
+        self.control_dt = config.control_dt
+        self.box_edge = config.box_edge
+        self.timestep = config.timestep
+        self.mjcf = _build_mjcf(name, config)
+        self.model = mujoco.MjModel.from_xml_string(self.mjcf)
+        self.ball_body = "ball"
+        self.box_bodies = tuple(f"box{i}" for i in range(config.n_boxes))
+        # Per-body coordinate counts: planar bodies have (x, z, theta); free bodies pos+quat.
+        self._nq_body = 3 if self.dims == 2 else 7
+        self._nv_body = 3 if self.dims == 2 else 6
+        self._rest_qpos = self._settle()
+
+    # -- timing --------------------------------------------------------------------------
+    @property
+    def steps_per_control(self) -> int:
+        return round(self.control_dt / self.timestep)
+
+    @property
+    def n_control_steps(self) -> int:
+        return round(self.horizon / self.control_dt)
+
+    @property
+    def push_control_steps(self) -> int:
+        return round(self.push_duration / self.control_dt)
+
+    # -- layouts -------------------------------------------------------------------------
+    def sample_layouts(self, n: int, *, generator: np.random.Generator) -> Layout:
+        """Random tower positions, ball sides or bearings and gaps; see :class:`TowerConfig`."""
+        c = self.config
+        d = 1 if self.dims == 2 else 2
+        tower = generator.uniform(-c.tower_range, c.tower_range, size=(n, d))
+        gap = generator.uniform(c.min_gap, c.max_gap, size=n)
+        if self.dims == 2:
+            side = np.where(generator.random(n) < 0.5, -1.0, 1.0)
+            offset = (side * (c.box_edge / 2 + c.ball_radius + gap))[:, None]
+        else:
+            bearing = generator.uniform(-np.pi, np.pi, size=n)
+            direction = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)
+            offset = direction * _distance_for_gap(direction, c.box_edge / 2, c.ball_radius + gap)[:, None]
+        return Layout(ball=tower + offset, tower=tower)
+
+    def validate_layout(self, layout: Layout) -> None:
+        d = 1 if self.dims == 2 else 2
+        for field in ("ball", "tower"):
+            value = getattr(layout, field)
+            if value.ndim != 2 or value.shape[1] != d:
+                raise ValueError(f"{field} must have {d} horizontal coordinate(s), got shape {value.shape[1:]}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"{field} has non-finite coordinates")
+            if np.any(np.abs(value) > 100.0):
+                raise ValueError(f"{field} is more than 100 m from the origin")
+        delta = np.abs(layout.ball - layout.tower) - self.config.box_edge / 2
+        clearance = np.linalg.norm(np.maximum(delta, 0.0), axis=-1)
+        bad = np.nonzero(clearance < self.config.ball_radius - 1e-9)[0]
+        if bad.size:
+            raise ValueError(f"case {int(bad[0])}: the ball overlaps the tower")
+
+    def initial_qpos_qvel(self, layout: Layout) -> tuple[FloatArray, FloatArray]:
+        b = len(layout)
+        qpos = np.tile(self._rest_qpos, (b, 1))
+        nqb = self._nq_body
+        if self.dims == 2:
+            qpos[:, 0] += layout.ball[:, 0]
+            for i in range(self.config.n_boxes):
+                qpos[:, nqb * (i + 1)] += layout.tower[:, 0]
+        else:
+            qpos[:, 0:2] += layout.ball
+            for i in range(self.config.n_boxes):
+                start = nqb * (i + 1)
+                qpos[:, start : start + 2] += layout.tower
+        return qpos, np.zeros((b, self.model.nv))
+
+    # -- state ---------------------------------------------------------------------------
+    def object_states(self, qpos: FloatArray, qvel: FloatArray) -> FloatArray:
+        b, n = qpos.shape[0], self.n_objects
+        out = np.zeros((b, n, N_FEATURES))
+        q = qpos.reshape(b, n, self._nq_body)
+        v = qvel.reshape(b, n, self._nv_body)
+        if self.dims == 2:
+            out[..., 0], out[..., 2] = q[..., 0], q[..., 1]
+            out[..., 3], out[..., 5] = v[..., 0], v[..., 1]
+            out[..., 7] = np.mod(q[..., 2] + np.pi, 2 * np.pi) - np.pi
+            out[..., 10] = v[..., 2]
+        else:
+            out[..., POS] = q[..., 0:3]
+            out[..., LINVEL] = v[..., 0:3]
+            out[..., RPY] = quat_to_rpy(q[..., 3:7])
+            # Free-joint angular velocity is in the body frame; the state is world-frame.
+            rot = quat_to_matrix(q[..., 3:7])
+            out[..., ANGVEL] = np.einsum("bnij,bnj->bni", rot, v[..., 3:6])
+        out[..., CATEGORY] = np.asarray(self.categories, dtype=float)
+        return out
+
+    def box_positions(self, qpos: FloatArray) -> FloatArray:
+        q = qpos.reshape(qpos.shape[0], self.n_objects, self._nq_body)[:, 1:]
+        if self.dims == 2:
+            return np.stack([q[..., 0], np.zeros_like(q[..., 0]), q[..., 1]], axis=-1)
+        return np.asarray(q[..., 0:3])
+
+    def world_force(self, action: FloatArray) -> FloatArray:
+        action = np.asarray(action, dtype=float)
+        if self.dims == 2:
+            return np.stack([action[:, 0], np.zeros(len(action)), action[:, 1]], axis=-1)
+        return action.copy()
+
+    def action_to_ctrl(self, action: FloatArray) -> FloatArray:
+        return np.asarray(action, dtype=float).copy()
+
+    def export(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "mjcf": self.mjcf,
+            "ball_body": self.ball_body,
+            "box_bodies": list(self.box_bodies),
+            "box_edge": self.box_edge,
+            "ball_radius": self.config.ball_radius,
+            "push_duration": self.push_duration,
+            "horizon": self.horizon,
+            "max_force": self.max_force,
+            "timestep": self.timestep,
+            "control_dt": self.control_dt,
+            "action_dim": self.action_dim,
+            "actuators": [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(self.model.nu)],
+            "action_semantics": ACTION_SEMANTICS,
+            "replay": (
+                "Load `mjcf`, set qpos/qvel from a case, set data.ctrl to the case's action "
+                "(the force's components along the actuators) for round(push_duration/timestep) "
+                "steps, zero ctrl for the rest, round(horizon/timestep) mj_step calls in all."
+            ),
+        }
+
+    # -- internals -----------------------------------------------------------------------
+    def _settle(self) -> FloatArray:
+        """Let the canonical layout (tower at 0, ball far away) come to rest; layouts translate it."""
+        c = self.config
+        data = mujoco.MjData(self.model)
+        h = c.box_edge / 2
+        q = np.zeros(self.model.nq)
+        if self.dims == 2:
+            q[0:3] = [-5.0, c.ball_radius, 0.0]
+            for i in range(c.n_boxes):
+                q[3 * (i + 1) : 3 * (i + 2)] = [0.0, h + 2 * h * i, 0.0]
+        else:
+            q[0:7] = [-5.0, 0.0, c.ball_radius, 1, 0, 0, 0]
+            for i in range(c.n_boxes):
+                q[7 * (i + 1) : 7 * (i + 2)] = [0.0, 0.0, h + 2 * h * i, 1, 0, 0, 0]
+        data.qpos[:] = q
+        mujoco.mj_forward(self.model, data)
+        for _ in range(int(1.0 / c.timestep)):
+            mujoco.mj_step(self.model, data)
+        rest = data.qpos.copy()
+        rest[0] += 5.0  # the ball's horizontal offset is added per layout
+        if self.dims == 2:
+            for i in range(c.n_boxes):
+                rest[3 * (i + 1)] -= rest[3]  # keep the tower's horizontal offset exactly 0
+                rest[3 * (i + 1) + 2] = 0.0
+            rest[2] = 0.0
+        else:
+            for i in range(c.n_boxes):
+                rest[7 * (i + 1) : 7 * (i + 1) + 2] -= rest[7:9].copy()
+        return np.asarray(rest, dtype=float)
+
+
+def _distance_for_gap(direction: FloatArray, half: float, clearance: FloatArray) -> FloatArray:
+    """Distance along unit ``direction [B, 2]`` from a square's centre to where a point is
+    ``clearance [B]`` from the square ``[-half, half]^2`` (bisection, exact to 1e-9 m)."""
+    lo = np.zeros(len(direction))
+    hi = np.full(len(direction), half * np.sqrt(2) + clearance + 1.0)
+    for _ in range(60):
+        mid = (lo + hi) / 2
+        point = np.abs(direction * mid[:, None]) - half
+        dist = np.linalg.norm(np.maximum(point, 0.0), axis=-1)
+        inside = dist < clearance
+        lo = np.where(inside, mid, lo)
+        hi = np.where(inside, hi, mid)
+    return np.asarray(hi, dtype=float)
+
+
+def _build_mjcf(name: str, c: TowerConfig) -> str:
+    h = c.box_edge / 2
+    box_density = c.box_mass / c.box_edge**3
+
+    def joints(body: str) -> str:
+        if c.dims == 3:
+            return f'<freejoint name="{body}_free"/>'
+        return (
+            f'<joint name="{body}_x" type="slide" axis="1 0 0"/>'
+            f'<joint name="{body}_z" type="slide" axis="0 0 1"/>'
+            f'<joint name="{body}_pitch" type="hinge" axis="0 1 0"/>'
+        )
+
+    boxes = "\n".join(
+        f'    <body name="box{i}">{joints(f"box{i}")}'
+        f'<geom name="box{i}" type="box" size="{h} {h} {h}" density="{box_density:.6g}" rgba="0.85 0.45 0.2 1"/></body>'
+        for i in range(c.n_boxes)
+    )
+    if c.dims == 2:
+        actuators = (
+            '<motor name="force_x" joint="ball_x" gear="1"/>\n    <motor name="force_z" joint="ball_z" gear="1"/>'
+        )
+    else:
+        actuators = "\n    ".join(
+            f'<motor name="force_{axis}" joint="ball_free" gear="{gear}"/>'
+            for axis, gear in (("x", "1 0 0 0 0 0"), ("y", "0 1 0 0 0 0"), ("z", "0 0 1 0 0 0"))
+        )
+    return f"""<mujoco model="{name}">
+  <compiler angle="radian"/>
+  <option timestep="{c.timestep}" integrator="implicitfast"/>
+  <default><geom friction="{c.friction} 0.005 0.0001" condim="3"/></default>
+  <visual><global offwidth="640" offheight="480"/></visual>
+  <worldbody>
+    <light pos="0 -2 3" dir="0 1 -1.2"/>
+    <geom name="floor" type="plane" size="0 0 0.05" rgba="0.8 0.8 0.8 1"/>
+    <body name="ball">{joints("ball")}<geom name="ball" type="sphere" size="{c.ball_radius}" mass="{c.ball_mass}"
+      condim="6" friction="{c.friction} 0.005 {c.rolling_friction}" rgba="0.2 0.4 0.9 1"/></body>
+{boxes}
+  </worldbody>
+  <actuator>
+    {actuators}
+  </actuator>
+</mujoco>
+"""
+
+
+@functools.cache
+def make_tower_env(name: str) -> TowerEnv:
+    """The registered tower scenes (cached: building one settles the tower)."""
+    if name == "tower2d":
+        return TowerEnv(name, TowerConfig(dims=2))
+    if name == "tower3d":
+        return TowerEnv(name, TowerConfig(dims=3))
+    raise KeyError(name)

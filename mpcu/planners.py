@@ -1,0 +1,205 @@
+"""Action selection: planners that search actions to maximise a differentiable objective.
+
+One contract for all: ``plan(objective, initial, budget=..., generator=...) -> Plan``.
+An objective maps actions ``[B, H, A]`` to scores ``[B]`` (higher is better; goal-reaching MPC
+passes the negated distance). Actions live in the ball ``|a| <= max_norm`` per step.
+
+* ``gradient``: MPCu, gradient ascent by backpropagation into the action, with restarts and
+  projection (the paper's method).
+* ``random``: one uniform action (the exploration baseline; uses no model).
+* ``sampling``: best of N uniform actions (Haber et al. 2018, "Learning to Play with
+  Intrinsically-Motivated Self-Aware Agents").
+* ``cem``: the cross-entropy method.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Protocol
+
+import torch
+
+Objective = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Plan:
+    """A planner's answer."""
+
+    action: torch.Tensor
+    """``[H, A]`` the chosen action."""
+    score: float
+    """Objective value of ``action``."""
+    iterates: torch.Tensor
+    """``[K, H, A]`` the search path that produced ``action`` (for a viewer to animate)."""
+    iterate_scores: torch.Tensor
+    """``[K]`` objective value at each iterate."""
+    evaluations: int
+    """Objective evaluations spent (one per action scored)."""
+
+
+class Planner(Protocol):
+    @property
+    def name(self) -> str: ...
+
+    def plan(
+        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        generator: torch.Generator,
+    ) -> Plan:
+        """Search ``[H, A]`` actions from ``initial [H, A]`` within ``budget`` evaluations."""
+        ...
+
+
+def project(action: torch.Tensor, max_norm: float) -> torch.Tensor:
+    """Project every per-step action (last axis) onto ``|a| <= max_norm``."""
+    norm = action.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    projected: torch.Tensor = action * (max_norm / norm).clamp(max=1.0)
+    return projected
+
+
+def sample_ball(n: int, shape: tuple[int, ...], max_norm: float, *, generator: torch.Generator) -> torch.Tensor:
+    """``n`` actions ``[n, *shape]``, each step uniform in the ball ``|a| <= max_norm``."""
+    d = shape[-1]
+    direction = torch.randn((n, *shape), generator=generator)
+    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    radius = torch.rand((n, *shape[:-1], 1), generator=generator) ** (1.0 / d)
+    sample: torch.Tensor = direction * radius * max_norm
+    return sample
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GradientPlanner:
+    """MPCu: projected gradient ascent (Adam steps) on the objective, from several starts.
+
+    Restart 0 starts at ``initial`` (the pre-MPCu action); the others start uniformly in the
+    ball. The budget is split as ``restarts x iterations``; the best iterate seen wins.
+    """
+
+    name: str = "gradient"
+    step_size: float = 0.08
+    """Adam step, as a fraction of ``max_norm``."""
+    max_restarts: int = 8
+    """Most restarts; fewer when the budget is small (each restart gets >= 16 iterations)."""
+
+    def plan(
+        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        generator: torch.Generator,
+    ) -> Plan:
+        restarts = max(1, min(self.max_restarts, budget // 16))
+        iterations = max(1, budget // restarts)
+        starts = torch.cat([initial[None], sample_ball(restarts - 1, tuple(initial.shape), max_norm,
+                                                       generator=generator)])
+        # Optimise in units of max_norm so one step size fits every scene.
+        u = (project(starts, max_norm) / max_norm).clone().requires_grad_(True)
+        opt = torch.optim.Adam([u], lr=self.step_size)
+        path, scores = [], []
+        with torch.enable_grad():
+            for k in range(iterations):
+                score = objective(u * max_norm)
+                path.append(u.detach() * max_norm)
+                scores.append(score.detach())
+                if k + 1 == iterations:
+                    break
+                opt.zero_grad(set_to_none=True)
+                (-score.sum()).backward()  # type: ignore[no-untyped-call]
+                opt.step()
+                with torch.no_grad():
+                    u.copy_(project(u, 1.0))
+        all_scores = torch.stack(scores)  # [K, R]
+        flat = int(torch.argmax(all_scores))
+        k_best, r_best = divmod(flat, restarts)
+        iterates = torch.stack(path)[:, r_best]
+        return Plan(
+            action=iterates[k_best].clone(), score=float(all_scores[k_best, r_best]),
+            iterates=iterates[: k_best + 1], iterate_scores=all_scores[: k_best + 1, r_best],
+            evaluations=restarts * iterations,
+        )
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RandomPlanner:
+    """One action uniform in the ball; scores nothing (0 model evaluations)."""
+
+    name: str = "random"
+
+    def plan(
+        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        generator: torch.Generator,
+    ) -> Plan:
+        action = sample_ball(1, tuple(initial.shape), max_norm, generator=generator)
+        return Plan(action=action[0], score=math.nan, iterates=action, iterate_scores=torch.full((1,), math.nan),
+                    evaluations=0)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SamplingPlanner:
+    """Best of ``budget`` uniform actions (the initial action among them)."""
+
+    name: str = "sampling"
+
+    def plan(
+        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        generator: torch.Generator,
+    ) -> Plan:
+        cands = torch.cat([initial[None], sample_ball(budget - 1, tuple(initial.shape), max_norm,
+                                                      generator=generator)])
+        with torch.no_grad():
+            scores = objective(project(cands, max_norm))
+        best = int(torch.argmax(scores))
+        return Plan(action=cands[best].clone(), score=float(scores[best]), iterates=cands[best][None],
+                    iterate_scores=scores[best][None], evaluations=budget)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class CEMPlanner:
+    """Cross-entropy method: refit a Gaussian to the elite fraction, a few rounds."""
+
+    name: str = "cem"
+    rounds: int = 4
+    """Refits of the sampling distribution."""
+    elite_fraction: float = 0.1
+    """Share of each population that refits the distribution."""
+
+    def plan(
+        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        generator: torch.Generator,
+    ) -> Plan:
+        rounds = max(1, min(self.rounds, budget // 8))
+        pop = max(2, budget // rounds)
+        n_elite = max(1, round(pop * self.elite_fraction))
+        mean = project(initial, max_norm).clone()
+        std = torch.full_like(initial, max_norm / 2)
+        best_a, best_s = mean.clone(), -math.inf
+        path, path_scores = [], []
+        with torch.no_grad():
+            for _ in range(rounds):
+                noise = torch.randn((pop, *initial.shape), generator=generator)
+                cands = project(mean + std * noise, max_norm)
+                scores = objective(cands)
+                elite = cands[torch.topk(scores, n_elite).indices]
+                mean, std = elite.mean(0), elite.std(0, unbiased=False) + 1e-3 * max_norm
+                top = int(torch.argmax(scores))
+                if float(scores[top]) > best_s:
+                    best_a, best_s = cands[top].clone(), float(scores[top])
+                path.append(best_a.clone())
+                path_scores.append(best_s)
+        return Plan(action=best_a, score=best_s, iterates=torch.stack(path), iterate_scores=torch.tensor(path_scores),
+                    evaluations=rounds * pop)
+
+
+PLANNERS: dict[str, Planner] = {
+    p.name: p for p in (GradientPlanner(), RandomPlanner(), SamplingPlanner(), CEMPlanner())
+}
+
+
+def make_planner(name: str) -> Planner:
+    """The registered planner ``name``.
+
+    Raises:
+        ValueError: unknown name; the message lists the registered ones.
+    """
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; choose one of {', '.join(PLANNERS)}")
+    return PLANNERS[name]

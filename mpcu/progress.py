@@ -1,0 +1,29 @@
+"""The seam between science and UI: progress reports out, stop requests in."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Progress:
+    """One progress report from a long-running core function."""
+
+    step: int
+    """Units done so far (scenarios, optimiser steps, cases)."""
+    total: int
+    """Units in all."""
+    metrics: Mapping[str, float]
+    """Latest figures, e.g. ``{"dynamics_loss": 0.12}``; empty when there are none."""
+    phase: str = ""
+    """Which part of the job this is (``"dynamics"``, ``"curiosity"``, ...)."""
+
+
+ProgressFn = Callable[[Progress], None]
+StopFn = Callable[[], bool]
+
+
+def never_stop() -> bool:
+    """The default ``should_stop``: run to completion."""
+    return False

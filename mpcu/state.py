@@ -1,0 +1,75 @@
+"""Object-centric state layout shared by every scene, dataset and model.
+
+Each object's state is one row of ``F = 13`` features, object-major ``[..., N, F]``:
+
+    pos(3)  linvel(3)  rpy(3)  angvel(3)  category(1)
+
+``pos`` and ``linvel`` are world-frame, ``rpy`` is (roll, pitch, yaw) as in the paper
+(extrinsic x-y-z, i.e. ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``), ``angvel`` is the world-frame
+angular velocity and ``category`` is a :class:`Category` id stored as a float.
+"""
+
+from __future__ import annotations
+
+import enum
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+FloatArray = npt.NDArray[np.floating]
+
+POS = slice(0, 3)
+LINVEL = slice(3, 6)
+RPY = slice(6, 9)
+ANGVEL = slice(9, 12)
+CATEGORY = 12
+N_FEATURES = 13
+FEATURE_NAMES = (
+    "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "wx", "wy", "wz", "category",
+)
+
+
+class Category(enum.IntEnum):
+    """Object categories; the id carries shape information (the models use no shape parameters)."""
+
+    BALL = 0
+    BOX = 1
+
+
+def quat_to_rpy(quat: FloatArray) -> FloatArray:
+    """Convert MuJoCo quaternions ``(w, x, y, z)`` ``[..., 4]`` to ``(roll, pitch, yaw)`` ``[..., 3]``."""
+    w, x, y, z = (quat[..., i] for i in range(4))
+    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def quat_to_matrix(quat: FloatArray) -> FloatArray:
+    """Rotation matrices ``[..., 3, 3]`` from MuJoCo quaternions ``(w, x, y, z)`` ``[..., 4]``."""
+    q = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+    w, x, y, z = (q[..., i] for i in range(4))
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def rpy_to_rot6d(rpy: torch.Tensor) -> torch.Tensor:
+    """Continuous 6-D rotation features (first two columns of ``R``) from rpy ``[..., 3]``.
+
+    Roll-pitch-yaw wraps and has a singularity; the models work on these smooth features
+    instead (Zhou et al. 2019, "On the Continuity of Rotation Representations").
+
+    Returns:
+        ``[..., 6]``: ``R[:, 0]`` then ``R[:, 1]``.
+    """
+    cr, sr = torch.cos(rpy[..., 0]), torch.sin(rpy[..., 0])
+    cp, sp = torch.cos(rpy[..., 1]), torch.sin(rpy[..., 1])
+    cy, sy = torch.cos(rpy[..., 2]), torch.sin(rpy[..., 2])
+    col0 = torch.stack([cy * cp, sy * cp, -sp], dim=-1)
+    col1 = torch.stack([cy * sp * sr - sy * cr, sy * sp * sr + cy * cr, cp * sr], dim=-1)
+    return torch.cat([col0, col1], dim=-1)

@@ -1,0 +1,239 @@
+"""Every file the core writes: datasets and checkpoints, each written atomically.
+
+A write goes to a temporary file beside its target and is renamed over it only when complete,
+so an interrupted or failed run never leaves a half-written file under the target's name.
+
+Dataset format (``.npz``, uncompressed, readable with plain ``numpy.load``):
+
+============  ====================  ==========================================================
+key           shape, dtype          meaning
+============  ====================  ==========================================================
+``states``    [S, T+1, N, F] f4     object states at the control rate (:mod:`mpcu.state`)
+``action``    [S, A] f4             the force of each scenario (env action dims)
+``ball``      [S, D] f8             ball centre, horizontal coordinates (layout)
+``tower``     [S, D] f8             tower axis, horizontal coordinates (layout)
+``meta``      [] str                JSON: env, seed, n, control_dt, push_steps, format version
+============  ====================  ==========================================================
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import os
+import shutil
+import tempfile
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpcu.models import CuriosityModel, DynamicsModel, ModelConfig, TrainedModels
+from mpcu.state import FloatArray
+
+DATASET_FORMAT = 1
+_ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: the same seed gives the same bytes
+
+
+class DatasetError(ValueError):
+    """A dataset file is missing, unreadable or not in the documented format."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, unreadable or does not match its config."""
+
+
+@contextlib.contextmanager
+def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
+    """Yield a temporary path beside ``target``; rename it over ``target`` on success only."""
+    target = Path(target)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.chmod(tmp_path, 0o644)
+        with open(tmp_path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp_path, target)
+    finally:
+        tmp_path.unlink(missing_ok=True)
+
+
+def write_json(path: str | os.PathLike[str], obj: Any) -> None:
+    """Write ``obj`` as indented JSON, atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+class DatasetWriter:
+    """Streams a dataset to disk chunk by chunk, so memory stays bounded by one chunk.
+
+    Each array's chunks go to a raw scratch file; :meth:`finish` streams them into the
+    ``.npz`` (one stored zip member per array) and renames it into place.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._scratch = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.", dir=self.path.parent))
+        self._meta: dict[str, tuple[tuple[int, ...], np.dtype[Any]]] = {}
+
+    def append(self, name: str, chunk: np.ndarray[Any, Any]) -> None:
+        """Append ``chunk`` along axis 0 of array ``name``."""
+        chunk = np.ascontiguousarray(chunk)
+        if name in self._meta:
+            shape, dtype = self._meta[name]
+            if chunk.shape[1:] != shape[1:] or chunk.dtype != dtype:
+                raise ValueError(f"chunk of {name} has shape {chunk.shape}, {chunk.dtype}; expected {shape}, {dtype}")
+            self._meta[name] = ((shape[0] + chunk.shape[0], *shape[1:]), dtype)
+        else:
+            self._meta[name] = (chunk.shape, chunk.dtype)
+        with open(self._scratch / name, "ab") as f:
+            f.write(chunk.tobytes())
+
+    def finish(self, meta: dict[str, Any]) -> None:
+        """Write the ``.npz`` with every array plus ``meta`` (JSON) and rename it into place."""
+        try:
+            with atomic_path(self.path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+                for name, (shape, dtype) in self._meta.items():
+                    info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_EPOCH)
+                    with zf.open(info, "w", force_zip64=True) as member, open(self._scratch / name, "rb") as raw:
+                        header = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": shape}
+                        np.lib.format.write_array_header_2_0(member, header)
+                        shutil.copyfileobj(raw, member, length=16 << 20)
+                buf = io.BytesIO()
+                np.save(buf, np.array(json.dumps(meta, sort_keys=True)))
+                zf.writestr(zipfile.ZipInfo("meta.npy", date_time=_ZIP_EPOCH), buf.getvalue())
+        finally:
+            self.abort()
+
+    def abort(self) -> None:
+        """Drop the scratch files (the target is untouched)."""
+        shutil.rmtree(self._scratch, ignore_errors=True)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Dataset:
+    """A generated dataset in memory; see the module docstring for the fields."""
+
+    states: FloatArray
+    action: FloatArray
+    ball: FloatArray
+    tower: FloatArray
+    meta: dict[str, Any]
+
+    def __len__(self) -> int:
+        return int(self.states.shape[0])
+
+
+def load_dataset(path: str | os.PathLike[str]) -> Dataset:
+    """Read a dataset written by ``mpcu generate``.
+
+    Raises:
+        DatasetError: the file is missing, corrupt or lacks a documented key.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"dataset {path} does not exist")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = {"states", "action", "ball", "tower", "meta"} - set(npz.files)
+            if missing:
+                raise DatasetError(f"dataset {path} lacks {', '.join(sorted(missing))}")
+            meta = json.loads(str(npz["meta"]))
+            data = Dataset(
+                states=npz["states"], action=npz["action"], ball=npz["ball"], tower=npz["tower"], meta=meta
+            )
+    except DatasetError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError, EOFError) as exc:
+        raise DatasetError(f"dataset {path} is unreadable: {exc}") from exc
+    if meta.get("format") != DATASET_FORMAT:
+        raise DatasetError(f"dataset {path} has format {meta.get('format')!r}; this version reads {DATASET_FORMAT}")
+    n = len(data)
+    if not (data.action.shape[0] == data.ball.shape[0] == data.tower.shape[0] == n) or data.states.ndim != 4:
+        raise DatasetError(f"dataset {path} has inconsistent array shapes")
+    return data
+
+
+CHECKPOINT_FORMAT = 1
+PRESET_DIR = Path(__file__).parent / "presets"
+
+
+def default_run_dir(env: str) -> Path:
+    """Where the shipped default model of scene ``env`` lives."""
+    return PRESET_DIR / env
+
+
+def save_run(
+    run_dir: str | os.PathLike[str],
+    models: TrainedModels,
+    *,
+    history: list[dict[str, float]] | None = None,
+    summary: dict[str, float] | None = None,
+) -> None:
+    """Write ``model.pt`` (weights) and ``config.json`` (configs, provenance) into ``run_dir``.
+
+    ``config.json`` is written last, so a run directory with one is complete.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    blob = {
+        "format": CHECKPOINT_FORMAT,
+        "env": models.env,
+        "model_config": dataclasses.asdict(models.config),
+        "dynamics": models.dynamics.state_dict(),
+        "curiosity": models.curiosity.state_dict(),
+    }
+    with atomic_path(run_dir / "model.pt") as tmp:
+        torch.save(blob, tmp)
+    if history is not None:
+        write_json(run_dir / "metrics.json", {"history": history, "summary": summary or {}})
+    write_json(run_dir / "config.json", {
+        "format": CHECKPOINT_FORMAT,
+        "env": models.env,
+        "model_config": dataclasses.asdict(models.config),
+        "meta": models.meta,
+        "summary": summary or {},
+    })
+
+
+def load_run(run_dir: str | os.PathLike[str]) -> TrainedModels:
+    """Load a run directory written by :func:`save_run`.
+
+    Raises:
+        CheckpointError: missing files, a corrupt file, or weights that do not match the config.
+    """
+    run_dir = Path(run_dir)
+    config_path, weights_path = run_dir / "config.json", run_dir / "model.pt"
+    for p in (config_path, weights_path):
+        if not p.is_file():
+            raise CheckpointError(f"checkpoint {run_dir}: {p.name} is missing")
+    try:
+        config = json.loads(config_path.read_text())
+        blob = torch.load(weights_path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a damaged file
+        raise CheckpointError(f"checkpoint {run_dir} is unreadable: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(config, dict) or not isinstance(blob, dict):
+        raise CheckpointError(f"checkpoint {run_dir} is not a run directory")
+    if config.get("format") != CHECKPOINT_FORMAT or blob.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {run_dir} has an unknown format")
+    if blob.get("model_config") != config.get("model_config") or blob.get("env") != config.get("env"):
+        raise CheckpointError(f"checkpoint {run_dir}: model.pt does not match config.json")
+    try:
+        model_cfg = ModelConfig(**config["model_config"])
+        dyn, cur = DynamicsModel(model_cfg), CuriosityModel(model_cfg)
+        dyn.load_state_dict(blob["dynamics"])
+        cur.load_state_dict(blob["curiosity"])
+    except (TypeError, KeyError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {run_dir}: weights do not fit the config: {exc}") from exc
+    dyn.eval()
+    cur.eval()
+    return TrainedModels(dynamics=dyn, curiosity=cur, env=str(config["env"]), meta=dict(config.get("meta", {})))
