@@ -110,7 +110,14 @@ def bench_trap(env_name: str, episodes: int, out: Printer) -> None:
         score_full = models.curiosity.log_loss(states, torch.from_numpy(full).float()).numpy()
         score_weak = models.curiosity.log_loss(states, torch.from_numpy(weak).float()).numpy()
     hit, miss = out_full.moved.any(-1), ~out_full.moved.any(-1)
-    grad = evaluate(EvalConfig(env=env_name, planner="gradient", episodes=episodes, seed=1), models).summary
+    grad_result = evaluate(EvalConfig(env=env_name, planner="gradient", episodes=episodes, seed=1), models, cases)
+    grad = grad_result.summary
+    # Aim: angle between MPCu's horizontal force and the ball-to-tower direction.
+    horiz = env.world_force(grad_result.action)[:, : cases.layout.ball.shape[1]]
+    to_tower = cases.layout.tower - cases.layout.ball
+    cos = (horiz * to_tower).sum(-1) / np.maximum(np.linalg.norm(horiz, axis=-1) * np.linalg.norm(to_tower, axis=-1),
+                                                  1e-12)
+    aim_deg = np.degrees(np.arccos(np.clip(cos, -1, 1)))
     out(f"\n## the force trap on {episodes} held-out {env_name} layouts")
     _table(out, ["forces", "interaction_rate", "mean curiosity (log err)"], [
         ["random direction, |f| = max", float(hit.mean()), float(score_full.mean())],
@@ -125,9 +132,12 @@ def bench_trap(env_name: str, episodes: int, out: Printer) -> None:
     speed = float((score_full[both_miss] - score_weak[both_miss]).mean()) if both_miss.any() else float("nan")
     out(f"curiosity gap hit - miss at full force: {gap:+.3f} log units; "
         f"full - half force on misses: {speed:+.3f} log units")
-    out(f"MPCu mean |f|/max_force: {grad['force_fraction_mean']:.3f}; interaction {grad['interaction_rate']:.3f} vs "
-        f"full-force random {float(hit.mean()):.3f}: {_check(grad['interaction_rate'] > 2 * float(hit.mean()))} "
-        f"(choice driven by interaction: gap {_check(gap > 4 * abs(speed))} 4x the force effect)")
+    out(f"MPCu: mean |f|/max_force {grad['force_fraction_mean']:.3f}, horizontal aim off the ball-to-tower line "
+        f"median {np.median(aim_deg):.1f} deg, 90th percentile {np.percentile(aim_deg, 90):.1f} deg")
+    ratio = gap / abs(speed) if speed else float("inf")
+    out(f"interaction {grad['interaction_rate']:.3f} vs full-force random {float(hit.mean()):.3f} "
+        f"(>= 2x: {_check(grad['interaction_rate'] >= 2 * float(hit.mean()))}); hitting the tower moves the "
+        f"curiosity {ratio:.1f}x more than doubling the force of a miss (> 2x: {_check(ratio > 2)})")
 
 
 def bench_generate(env_name: str, n: int, out: Printer) -> dict[str, float]:

@@ -37,9 +37,12 @@ class _Parser(argparse.ArgumentParser):
 @contextmanager
 def progress_bar(desc: str, *, unit: str = "it") -> Iterator[Any]:
     """A tqdm bar on stderr, fed by the core's ``on_progress`` callback."""
-    bar = tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False)
+    bars: list[tqdm[Any]] = []  # created on the first report, so an early error prints one line only
 
     def on_progress(p: Progress) -> None:
+        if not bars:
+            bars.append(tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False, total=p.total))
+        bar = bars[0]
         bar.total = p.total
         bar.set_description(f"{desc} {p.phase}".strip())
         if p.metrics:
@@ -50,7 +53,8 @@ def progress_bar(desc: str, *, unit: str = "it") -> Iterator[Any]:
     try:
         yield on_progress
     finally:
-        bar.close()
+        for bar in bars:
+            bar.close()
 
 
 def _positive(text: str) -> int:

@@ -22,7 +22,8 @@ from mpcu.data import sample_forces
 from mpcu.envs import Layout, make_env
 from mpcu.envs.base import Env
 from mpcu.models import TrainedModels, to_model_state
-from mpcu.planners import Objective, make_planner
+from mpcu.objectives import curiosity_objective
+from mpcu.planners import make_planner
 from mpcu.progress import Progress, ProgressFn
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray
@@ -126,16 +127,6 @@ def load_cases(path: str | os.PathLike[str], env: Env) -> Cases:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CasesError(f"cases file {path} is not valid JSON: {exc}") from exc
     return parse_cases(obj, env)
-
-
-def curiosity_objective(models: TrainedModels, model_state: torch.Tensor) -> Objective:
-    """MPCu's objective for one state ``[N, 15]``: predicted log dynamics error of actions ``[B, 1, A]``."""
-
-    def objective(action: torch.Tensor) -> torch.Tensor:
-        state = model_state.expand(action.shape[0], *model_state.shape)
-        return models.curiosity.log_loss(state, action[:, 0])
-
-    return objective
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

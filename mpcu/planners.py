@@ -38,6 +38,8 @@ class Plan:
     """``[K]`` objective value at each iterate."""
     evaluations: int
     """Objective evaluations spent (one per action scored)."""
+    all_iterates: torch.Tensor | None = None
+    """``[K, R, H, A]`` every iterate of every restart (``gradient`` only)."""
 
 
 class Planner(Protocol):
@@ -71,30 +73,40 @@ def sample_ball(n: int, shape: tuple[int, ...], max_norm: float, *, generator: t
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class GradientPlanner:
-    """MPCu: projected gradient ascent (Adam steps) on the objective, from several starts.
+    """MPCu: projected gradient ascent on the objective, from several starts.
 
+    Each step moves every start along its normalised gradient by a step that decays
+    geometrically, then projects back onto the ball. Normalising makes the step independent
+    of the curiosity model's scale; the decay lets the last iterates settle on an optimum,
+    including one on the boundary ``|a| = max_norm`` (where Adam plus projection oscillates).
     Restart 0 starts at ``initial`` (the pre-MPCu action); the others start uniformly in the
     ball. The budget is split as ``restarts x iterations``; the best iterate seen wins.
     """
 
     name: str = "gradient"
-    step_size: float = 0.08
-    """Adam step, as a fraction of ``max_norm``."""
-    max_restarts: int = 8
-    """Most restarts; fewer when the budget is small (each restart gets >= 16 iterations)."""
+    step_size: float = 0.2
+    """First step, as a fraction of ``max_norm``."""
+    decay: float = 0.8
+    """Each step is this fraction of the one before."""
+    max_restarts: int = 32
+    """Most restarts; fewer when the budget is small. Many short ascents beat few long ones:
+    in tower3d the tower subtends a narrow cone of directions, and a start outside it sees a
+    flat, uninformative landscape (8 x 32 reached 0.86 interaction, 32 x 8 reached 0.995)."""
+    min_iterations: int = 8
+    """Fewest ascent iterations per restart: the budget buys restarts only past this."""
 
     def plan(
         self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
         generator: torch.Generator,
     ) -> Plan:
-        restarts = max(1, min(self.max_restarts, budget // 16))
+        restarts = max(1, min(self.max_restarts, budget // self.min_iterations))
         iterations = max(1, budget // restarts)
         starts = torch.cat([initial[None], sample_ball(restarts - 1, tuple(initial.shape), max_norm,
                                                        generator=generator)])
-        # Optimise in units of max_norm so one step size fits every scene.
+        # Ascend in units of max_norm so one step size fits every scene.
         u = (project(starts, max_norm) / max_norm).clone().requires_grad_(True)
-        opt = torch.optim.Adam([u], lr=self.step_size)
         path, scores = [], []
+        step = self.step_size
         with torch.enable_grad():
             for k in range(iterations):
                 score = objective(u * max_norm)
@@ -102,19 +114,20 @@ class GradientPlanner:
                 scores.append(score.detach())
                 if k + 1 == iterations:
                     break
-                opt.zero_grad(set_to_none=True)
-                (-score.sum()).backward()  # type: ignore[no-untyped-call]
-                opt.step()
+                (grad,) = torch.autograd.grad(score.sum(), u)
                 with torch.no_grad():
+                    norm = grad.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, *([1] * (grad.dim() - 1)))
+                    u.add_(step * grad / norm)
                     u.copy_(project(u, 1.0))
+                step *= self.decay
         all_scores = torch.stack(scores)  # [K, R]
         flat = int(torch.argmax(all_scores))
         k_best, r_best = divmod(flat, restarts)
-        iterates = torch.stack(path)[:, r_best]
+        every = torch.stack(path)  # [K, R, H, A]
         return Plan(
-            action=iterates[k_best].clone(), score=float(all_scores[k_best, r_best]),
-            iterates=iterates[: k_best + 1], iterate_scores=all_scores[: k_best + 1, r_best],
-            evaluations=restarts * iterations,
+            action=every[k_best, r_best].clone(), score=float(all_scores[k_best, r_best]),
+            iterates=every[:, r_best], iterate_scores=all_scores[:, r_best],
+            evaluations=restarts * iterations, all_iterates=every,
         )
 
 
@@ -143,10 +156,10 @@ class SamplingPlanner:
         self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
         generator: torch.Generator,
     ) -> Plan:
-        cands = torch.cat([initial[None], sample_ball(budget - 1, tuple(initial.shape), max_norm,
-                                                      generator=generator)])
+        cands = project(torch.cat([initial[None], sample_ball(budget - 1, tuple(initial.shape), max_norm,
+                                                              generator=generator)]), max_norm)
         with torch.no_grad():
-            scores = objective(project(cands, max_norm))
+            scores = objective(cands)
         best = int(torch.argmax(scores))
         return Plan(action=cands[best].clone(), score=float(scores[best]), iterates=cands[best][None],
                     iterate_scores=scores[best][None], evaluations=budget)
@@ -167,7 +180,7 @@ class CEMPlanner:
         generator: torch.Generator,
     ) -> Plan:
         rounds = max(1, min(self.rounds, budget // 8))
-        pop = max(2, budget // rounds)
+        pop = max(1, budget // rounds)
         n_elite = max(1, round(pop * self.elite_fraction))
         mean = project(initial, max_norm).clone()
         std = torch.full_like(initial, max_norm / 2)

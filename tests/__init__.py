@@ -1,0 +1,1 @@
+"""Test suite of MPCu Lab's science core (a package so modules can share tests.support)."""

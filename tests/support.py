@@ -1,0 +1,117 @@
+"""Helpers shared by the tests: tiny cached datasets and runs, plain-MuJoCo replay, CLI calls."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from mpcu.data import GenerateConfig, generate
+from mpcu.storage import Dataset, load_dataset, save_run
+from mpcu.train import TrainConfig, TrainResult, train
+
+Array = npt.NDArray[np.floating[Any]]
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+TINY_SCENARIOS = 600
+"""Scenarios of the shared tiny dataset: enough that 1000 steps measurably learn in both scenes."""
+TINY_TRAIN = TrainConfig(steps=1000, curiosity_steps=200, eval_every=10, hidden=64, seed=0)
+"""The shared tiny run: ~4 s per scene on one core; eval_every=10 records the loss before learning."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TinyRun:
+    """A tiny generated dataset and the run trained on it, on disk and in memory."""
+
+    env: str
+    dataset_path: Path
+    dataset: Dataset
+    result: TrainResult
+    run_dir: Path
+
+
+class TinyRuns:
+    """Builds each scene's tiny dataset and run once per session, on first use."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self._datasets: dict[str, Path] = {}
+        self._runs: dict[str, TinyRun] = {}
+
+    def dataset_path(self, env: str) -> Path:
+        if env not in self._datasets:
+            path = self.root / f"{env}.npz"
+            generate(GenerateConfig(env=env, n=TINY_SCENARIOS, seed=0), path)
+            self._datasets[env] = path
+        return self._datasets[env]
+
+    def run(self, env: str) -> TinyRun:
+        if env not in self._runs:
+            path = self.dataset_path(env)
+            data = load_dataset(path)
+            result = train(data, TINY_TRAIN)
+            run_dir = self.root / f"run-{env}"
+            save_run(run_dir, result.models, history=result.history, summary=result.summary)
+            self._runs[env] = TinyRun(env=env, dataset_path=path, dataset=data, result=result, run_dir=run_dir)
+        return self._runs[env]
+
+
+def plain_replay(export: dict[str, Any], qpos: Array, qvel: Array, ctrl: Array) -> Array:
+    """Re-simulate one scenario from ``mpcu env export`` JSON with nothing but MuJoCo.
+
+    Follows the export's documented recipe: ``ctrl`` for round(push_duration / timestep) steps,
+    then zero, round(horizon / timestep) ``mj_step`` calls in all.
+
+    Returns:
+        ``[T + 1, nq]`` qpos at t = 0 and after every ``control_dt`` (the last row is the horizon).
+    """
+    model = mujoco.MjModel.from_xml_string(export["mjcf"])
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    data.qvel[:] = qvel
+    n_push = round(export["push_duration"] / export["timestep"])
+    n_total = round(export["horizon"] / export["timestep"])
+    every = round(export["control_dt"] / export["timestep"])
+    out = [data.qpos.copy()]
+    for k in range(n_total):
+        data.ctrl[:] = ctrl if k < n_push else 0.0
+        mujoco.mj_step(model, data)
+        if (k + 1) % every == 0:
+            out.append(data.qpos.copy())
+    return np.asarray(out)
+
+
+def body_positions(export: dict[str, Any], qpos: Array, bodies: list[str]) -> Array:
+    """World positions ``[len(bodies), 3]`` of named bodies at ``qpos``, by MuJoCo's kinematics."""
+    model = mujoco.MjModel.from_xml_string(export["mjcf"])
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    return np.asarray([data.body(name).xpos.copy() for name in bodies])
+
+
+def cli_env() -> dict[str, str]:
+    """Environment for CLI subprocesses: one torch thread (see conftest: oversubscription stalls)."""
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
+
+
+def run_cli(*args: str | Path, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
+    """Run ``python -m mpcu ARGS`` and capture its output."""
+    return subprocess.run(
+        [sys.executable, "-m", "mpcu", *map(str, args)],
+        capture_output=True, text=True, cwd=cwd or REPO_ROOT, env=cli_env(), timeout=300, check=False,
+    )
+
+
+def state_dicts_equal(a: torch.nn.Module, b: torch.nn.Module) -> bool:
+    """Whether two modules hold bitwise-identical parameters and buffers."""
+    sa, sb = a.state_dict(), b.state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)

@@ -1,0 +1,204 @@
+"""Planners (mpcu.planners) on closed-form objectives, for every registered planner."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from mpcu.envs import ENV_NAMES, make_env
+from mpcu.planners import PLANNERS, Objective, Plan, make_planner, project, sample_ball
+
+SEARCHING = sorted(name for name in PLANNERS if name != "random")
+ACTION_DIMS = sorted({make_env(name).action_dim for name in ENV_NAMES})
+MAX_NORM = 30.0
+BUDGET = 1024
+TARGETS = 6
+
+# Largest distance to the optimum, as a fraction of MAX_NORM, at BUDGET evaluations from the centre.
+# Measured over 30 random targets per case (planners as of this suite): gradient <= 0.009 / 0.019
+# inside the ball (2-D / 3-D) and <= 0.005 / 0.063 on the sphere; cem <= 0.01 inside, 0.02 on the
+# sphere; sampling (best of N uniform, spacing ~N^(-1/A)) <= 0.06 / 0.14 in 2-D, 0.15 / 0.28 in 3-D.
+# On the TARGETS fixed targets here gradient stays <= 0.02 everywhere. Its 3-D outliers on the sphere
+# come from projected Adam (per-coordinate steps, then projection), not from the budget: normalised
+# projected gradient steps of decaying size reach ~1e-4 on the same targets.
+TOLERANCE = {"gradient": {2: 0.03, 3: 0.03}, "cem": {2: 0.05, 3: 0.05}, "sampling": {2: 0.2, 3: 0.4}}
+
+
+class CountingObjective:
+    """``score = -|a - target|^2`` summed over the horizon; counts the actions it scores."""
+
+    def __init__(self, target: torch.Tensor) -> None:
+        self.target = target
+        self.evaluations = 0
+
+    def __call__(self, action: torch.Tensor) -> torch.Tensor:
+        self.evaluations += action.shape[0]
+        score = -(action - self.target).square().sum(dim=(-2, -1))
+        return score
+
+
+def _targets(action_dim: int, radius: float) -> torch.Tensor:
+    """``TARGETS`` fixed targets ``[TARGETS, 1, A]`` at ``radius`` from the origin."""
+    direction = torch.randn(TARGETS, 1, action_dim, generator=torch.Generator().manual_seed(123))
+    targets: torch.Tensor = direction / direction.norm(dim=-1, keepdim=True) * radius
+    return targets
+
+
+def _plan(name: str, objective: Objective, initial: torch.Tensor, *, budget: int = BUDGET, seed: int = 0) -> Plan:
+    return make_planner(name).plan(objective, initial, max_norm=MAX_NORM, budget=budget,
+                                   generator=torch.Generator().manual_seed(seed))
+
+
+def test_registry_and_unknown_planner() -> None:
+    assert {"gradient", "random", "sampling", "cem"} <= set(PLANNERS)
+    for name, planner in PLANNERS.items():
+        assert planner.name == name
+    with pytest.raises(ValueError, match="gradient"):
+        make_planner("no-such-planner")
+
+
+@pytest.mark.parametrize("action_dim", ACTION_DIMS)
+@pytest.mark.parametrize("name", SEARCHING)
+def test_finds_interior_optimum(name: str, action_dim: int) -> None:
+    errors = []
+    for i, target in enumerate(_targets(action_dim, 0.6 * MAX_NORM)):
+        initial = torch.zeros_like(target)  # 0.6 x MAX_NORM away: a planner that stays put fails
+        plan = _plan(name, CountingObjective(target), initial, seed=i)
+        errors.append(float((plan.action - target).norm()) / MAX_NORM)
+    assert max(errors) < TOLERANCE[name][action_dim], errors
+
+
+@pytest.mark.parametrize("action_dim", ACTION_DIMS)
+@pytest.mark.parametrize("name", SEARCHING)
+def test_finds_projection_of_exterior_optimum(name: str, action_dim: int) -> None:
+    errors = []
+    for i, target in enumerate(_targets(action_dim, 1.6 * MAX_NORM)):
+        optimum = target / target.norm() * MAX_NORM  # the constrained optimum: projection onto the sphere
+        initial = torch.zeros_like(target)
+        plan = _plan(name, CountingObjective(target), initial, seed=i)
+        errors.append(float((plan.action - optimum).norm()) / MAX_NORM)
+    assert max(errors) < TOLERANCE[name][action_dim], errors
+
+
+@pytest.mark.parametrize("horizon", [1, 3])
+@pytest.mark.parametrize("initial_scale", [0.0, 0.5, 2.0])
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_plans_stay_in_the_ball(name: str, initial_scale: float, horizon: int) -> None:
+    # The objective rewards sheer norm (the trap of a raw loss predictor), so every planner presses
+    # against the constraint; an initial action outside the ball must not leak through either.
+    push = torch.tensor([1.0, -2.0, 0.5]).repeat(horizon, 1)
+
+    def objective(action: torch.Tensor) -> torch.Tensor:
+        return (action * push).sum(dim=(-2, -1)) + 0.01 * (action**2).sum(dim=(-2, -1))
+
+    initial = push / push.norm(dim=-1, keepdim=True) * MAX_NORM * initial_scale
+    plan = _plan(name, objective, initial, budget=128)
+    limit = MAX_NORM * (1 + 1e-5)
+    assert plan.action.shape == (horizon, 3)
+    assert (plan.action.norm(dim=-1) <= limit).all(), plan.action.norm(dim=-1)
+    assert (plan.iterates.norm(dim=-1) <= limit).all()
+    if name != "random":
+        assert plan.score == pytest.approx(float(objective(plan.action[None])[0]), rel=1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_same_generator_seed_same_plan(name: str) -> None:
+    target = torch.tensor([[3.0, -7.0, 12.0]])
+    initial = torch.tensor([[-5.0, 5.0, 0.0]])
+    a = _plan(name, CountingObjective(target), initial, budget=200, seed=7)
+    b = _plan(name, CountingObjective(target), initial, budget=200, seed=7)
+    c = _plan(name, CountingObjective(target), initial, budget=200, seed=8)
+    assert torch.equal(a.action, b.action)
+    assert torch.equal(a.iterates, b.iterates)
+    assert a.evaluations == b.evaluations
+    if name == "random":
+        assert math.isnan(a.score) and math.isnan(b.score)
+    else:
+        assert a.score == b.score
+    assert not torch.equal(a.iterates, c.iterates)
+
+
+@pytest.mark.parametrize("budget", [1, 7, 20, 100, 256, 1000])
+@pytest.mark.parametrize("name", sorted(PLANNERS))
+def test_evaluations_are_the_actions_scored_within_budget(name: str, budget: int) -> None:
+    objective = CountingObjective(torch.tensor([[10.0, 0.0]]))
+    plan = _plan(name, objective, torch.zeros(1, 2), budget=budget)
+    assert plan.evaluations == objective.evaluations
+    assert plan.evaluations <= budget
+    if name != "random":
+        assert plan.evaluations >= budget // 2  # spends most of what it is given
+
+
+@pytest.mark.parametrize("budget", [3, 6])
+def test_gradient_iterates_start_at_initial_and_ascend(budget: int) -> None:
+    target = torch.tensor([[12.0, -9.0]])
+    initial = torch.tensor([[-4.0, 2.0]])
+    objective = CountingObjective(target)
+    plan = _plan("gradient", objective, initial, budget=budget)  # a tiny budget buys a single restart
+    assert plan.evaluations == objective.evaluations == budget
+    assert torch.equal(plan.iterates[0], initial)
+    torch.testing.assert_close(plan.iterate_scores, objective(plan.iterates))
+    best = int(torch.argmax(plan.iterate_scores))
+    assert torch.equal(plan.action, plan.iterates[best])
+    assert plan.score == pytest.approx(float(plan.iterate_scores[best]))
+    # The path is an ascent in steps, not a jump across the ball.
+    assert plan.iterate_scores[-1] > plan.iterate_scores[0]
+    steps = (plan.iterates[1:] - plan.iterates[:-1]).norm(dim=-1)
+    assert (steps > 0).all() and steps.max() < 0.5 * MAX_NORM
+
+
+@pytest.mark.parametrize("budget", [64, 256, 1000])
+def test_gradient_restarts_account_for_the_budget(budget: int) -> None:
+    target = torch.tensor([[12.0, -9.0]])
+    initial = torch.tensor([[-4.0, 2.0]])
+    objective = CountingObjective(target)
+    plan = _plan("gradient", objective, initial, budget=budget)
+    assert plan.all_iterates is not None
+    k, r = plan.all_iterates.shape[:2]
+    assert plan.all_iterates.shape[2:] == (1, 2)
+    assert plan.evaluations == objective.evaluations == k * r <= budget
+    assert r > 1  # a real budget buys restarts
+    assert torch.equal(plan.all_iterates[0, 0], initial)  # restart 0 starts at the pre-MPCu action
+    assert (plan.all_iterates.norm(dim=-1) <= MAX_NORM * (1 + 1e-5)).all()
+    # The reported path is one restart's, and the action is its best point.
+    matches = [j for j in range(r) if torch.equal(plan.all_iterates[:, j], plan.iterates)]
+    assert len(matches) == 1
+    torch.testing.assert_close(plan.iterate_scores, objective(plan.iterates))
+    assert plan.score == pytest.approx(float(objective(plan.all_iterates.reshape(-1, 1, 2)).max()))
+    assert plan.score == pytest.approx(float(objective(plan.action[None])[0]))
+
+
+def test_random_planner_uses_no_evaluations_and_stays_in_ball() -> None:
+    def objective(action: torch.Tensor) -> torch.Tensor:
+        raise AssertionError("random must not score anything")
+
+    actions = torch.stack([
+        _plan("random", objective, torch.zeros(1, 3), seed=seed).action[0] for seed in range(400)
+    ])
+    plan = _plan("random", objective, torch.zeros(1, 3))
+    assert plan.evaluations == 0 and math.isnan(plan.score)
+    norms = actions.norm(dim=-1)
+    assert norms.max() <= MAX_NORM * (1 + 1e-6)
+    # Uniform in the ball: P(|a| <= max/2) = 1/8 in 3-D, every octant visited.
+    assert 0.05 < float((norms <= MAX_NORM / 2).float().mean()) < 0.2
+    assert len({tuple((a > 0).tolist()) for a in actions}) == 8
+
+
+def test_project_and_sample_ball() -> None:
+    a = torch.tensor([[[30.0, 40.0]], [[0.3, 0.4]]])
+    torch.testing.assert_close(project(a, 5.0), torch.tensor([[[3.0, 4.0]], [[0.3, 0.4]]]))
+    samples = sample_ball(1000, (2, 3), 2.0, generator=torch.Generator().manual_seed(0))
+    assert samples.shape == (1000, 2, 3)
+    assert samples.norm(dim=-1).max() <= 2.0 * (1 + 1e-6)
+    again = sample_ball(1000, (2, 3), 2.0, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(samples, again)
+
+
+def test_gradient_path_has_no_no_grad() -> None:
+    # Under an outer no_grad the gradient planner must still differentiate the objective.
+    objective = CountingObjective(torch.tensor([[12.0, -9.0]]))
+    with torch.no_grad():
+        plan = _plan("gradient", objective, torch.zeros(1, 2), budget=64)
+    assert float((plan.action - torch.tensor([[12.0, -9.0]])).norm()) < 0.1 * MAX_NORM
