@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcu.envs import make_env
+from mpcu.envs import ENV_NAMES, make_env
 from mpcu.envs.base import Env
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.sim import Simulator, default_threads
@@ -30,6 +30,8 @@ class GenerateConfig:
     """Scenarios simulated and written per chunk (bounds memory)."""
 
     def __post_init__(self) -> None:
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"unknown scene {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
         if self.n <= 0:
             raise ValueError(f"n must be positive, got {self.n}")
         if self.chunk <= 0:

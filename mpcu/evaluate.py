@@ -19,11 +19,11 @@ import numpy as np
 import torch
 
 from mpcu.data import sample_forces
-from mpcu.envs import Layout, make_env
+from mpcu.envs import ENV_NAMES, Layout, make_env
 from mpcu.envs.base import Env
 from mpcu.models import TrainedModels, to_model_state
 from mpcu.objectives import curiosity_objective
-from mpcu.planners import make_planner
+from mpcu.planners import PLANNERS, make_planner
 from mpcu.progress import Progress, ProgressFn
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray
@@ -61,10 +61,22 @@ class EvalConfig:
     """Seed of the held-out cases and of the planner."""
 
     def __post_init__(self) -> None:
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"unknown scene {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        if self.planner not in PLANNERS:
+            raise ValueError(f"unknown planner {self.planner!r}; choose one of {', '.join(PLANNERS)}")
         if self.budget <= 0:
             raise ValueError(f"budget must be positive, got {self.budget}")
         if self.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class EvalJobConfig(EvalConfig):
+    """An evaluation request as the lab takes it: :class:`EvalConfig` plus which model."""
+
+    run: str | None = None
+    """Model id (the lab's ``/api/models``) or run directory; ``None``: the shipped model."""
 
 
 def held_out_cases(env: Env, n: int, *, seed: int) -> Cases:

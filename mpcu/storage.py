@@ -28,12 +28,15 @@ import tempfile
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from mpcu.models import CuriosityModel, DynamicsModel, ModelConfig, TrainedModels
+
+if TYPE_CHECKING:
+    from mpcu.train import TrainState
 from mpcu.state import FloatArray
 
 DATASET_FORMAT = 1
@@ -237,3 +240,26 @@ def load_run(run_dir: str | os.PathLike[str]) -> TrainedModels:
     dyn.eval()
     cur.eval()
     return TrainedModels(dynamics=dyn, curiosity=cur, env=str(config["env"]), meta=dict(config.get("meta", {})))
+
+
+def save_train_state(path: str | os.PathLike[str], state: TrainState) -> None:
+    """Write a resumable training state, atomically."""
+    with atomic_path(path) as tmp:
+        torch.save(dataclasses.asdict(state), tmp)
+
+
+def load_train_state(path: str | os.PathLike[str]) -> TrainState:
+    """Read a state written by :func:`save_train_state`.
+
+    Raises:
+        CheckpointError: missing or unreadable.
+    """
+    from mpcu.train import TrainState  # train imports this module
+
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+        return TrainState(**blob)
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"training state {path} does not exist") from exc
+    except Exception as exc:
+        raise CheckpointError(f"training state {path} is unreadable: {type(exc).__name__}: {exc}") from exc

@@ -11,12 +11,13 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 
-from mpcu.envs import make_env
+from mpcu.envs import ENV_NAMES, make_env
 from mpcu.models import (
     CuriosityModel,
     DynamicsModel,
@@ -64,12 +65,58 @@ class TrainConfig:
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainJobConfig(TrainConfig):
+    """A training request as the lab takes it: where the data comes from, plus :class:`TrainConfig`."""
+
+    env: str = "tower2d"
+    """Registered scene name."""
+    n: int = 5000
+    """Scenarios to generate first (seed ``seed``) when ``data`` is not given."""
+    data: str | None = None
+    """A dataset to train on instead (in the lab: the id of a succeeded generate job)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.env not in ENV_NAMES:
+            raise ValueError(f"unknown scene {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        if self.n <= 0:
+            raise ValueError(f"n must be positive, got {self.n}")
+
+    def train_config(self) -> TrainConfig:
+        """The :class:`TrainConfig` part."""
+        return TrainConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)})
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainResult:
     """Trained models plus the loss histories (one row per evaluation)."""
 
     models: TrainedModels
     history: list[dict[str, float]]
     summary: dict[str, float]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainState:
+    """Everything needed to continue a dynamics-phase training run where it stopped.
+
+    Emitted at every held-out evaluation through ``on_checkpoint``; passed back as ``resume``.
+    The curiosity phase is short (seconds) and reruns from its start on resume.
+    """
+
+    step: int
+    """Dynamics optimiser steps done."""
+    dynamics: dict[str, Any]
+    """``DynamicsModel.state_dict()``."""
+    optimizer: dict[str, Any]
+    """The dynamics optimiser's ``state_dict()``."""
+    rng: torch.Tensor
+    """The batch generator's state."""
+    history: list[dict[str, float]]
+    """Rows reported so far."""
+
+
+CheckpointFn = Callable[[TrainState], None]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,8 +164,13 @@ def train(
     *,
     on_progress: ProgressFn | None = None,
     should_stop: StopFn = never_stop,
+    on_checkpoint: CheckpointFn | None = None,
+    resume: TrainState | None = None,
 ) -> TrainResult:
     """Train both models on a generated dataset.
+
+    ``on_checkpoint`` receives a :class:`TrainState` at every dynamics evaluation; passing the
+    last one back as ``resume`` (same data and config) continues from that step.
 
     Returns:
         :class:`TrainResult`; metrics also leave through ``on_progress`` as they are measured.
@@ -170,7 +222,16 @@ def train(
     eval_n = min(len(ho.state), 50_000)
     ho_eval = _Transitions(ho.state[:eval_n], ho.action[:eval_n], ho.next_state[:eval_n])
     opt = torch.optim.Adam(dyn.parameters(), lr=config.lr)
-    for step in range(config.steps):
+    first = 0
+    if resume is not None:
+        if not (0 <= resume.step <= config.steps):
+            raise ValueError(f"resume step {resume.step} is outside this run's {config.steps} steps")
+        dyn.load_state_dict(resume.dynamics)
+        opt.load_state_dict(resume.optimizer)
+        gen.set_state(resume.rng)
+        history.extend(resume.history)
+        first = resume.step
+    for step in range(first, config.steps):
         if should_stop():
             raise InterruptedError("training stopped")
         idx = torch.randint(len(tr.state), (config.batch_size,), generator=gen)
@@ -191,6 +252,9 @@ def train(
                 **metrics,
                 "lr": opt.param_groups[0]["lr"],
             })
+            if on_checkpoint is not None:
+                on_checkpoint(TrainState(step=step + 1, dynamics=dyn.state_dict(), optimizer=opt.state_dict(),
+                                         rng=gen.get_state(), history=list(history)))
 
     # Curiosity: regress log(mean one-step pose error) of the trained dynamics model.
     dyn.eval()

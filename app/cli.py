@@ -1,0 +1,46 @@
+"""The ``mpcu`` console script: the core's commands plus ``mpcu serve`` (the lab server).
+
+The core's CLI (``python -m mpcu``) never imports the web layer; this wrapper adds ``serve``.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+
+from mpcu import cli as core_cli
+
+
+def serve(argv: Sequence[str]) -> int:
+    """``mpcu serve [--host H] [--port P]``: run the lab with uvicorn (settings from ``MPCU_*``)."""
+    import os
+
+    import uvicorn
+
+    from app.main import is_loopback
+    from app.settings import get_settings
+
+    settings = get_settings()
+    parser = core_cli._Parser(prog="mpcu serve", description="Start the lab server (FastAPI + uvicorn).")
+    parser.add_argument("--host", default=settings.host, help="bind address (default MPCU_HOST or 127.0.0.1)")
+    parser.add_argument("--port", type=int, default=settings.port, help="port (default MPCU_PORT or 8000)")
+    args = parser.parse_args(list(argv))
+    if not is_loopback(args.host) and not settings.token:
+        sys.stderr.write("mpcu: error: binding beyond loopback needs MPCU_TOKEN (mutating requests require it)\n")
+        return core_cli.EXIT_USAGE
+    os.environ["MPCU_HOST"], os.environ["MPCU_PORT"] = args.host, str(args.port)
+    get_settings.cache_clear()
+    uvicorn.run("app.main:app", host=args.host, port=args.port, log_level="info")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``mpcu`` console script."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["serve"]:
+        return serve(args[1:])
+    return core_cli.main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

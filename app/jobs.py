@@ -1,0 +1,338 @@
+"""Job kinds, their config schemas (the core's own dataclasses) and the worker processes.
+
+A job runs in a worker process (``spawn``), never in the web process, so training never slows
+the API. The worker reports through the :class:`~app.db.JobStore`; the :class:`Supervisor`
+thread in the web process starts queued jobs under the concurrency limit and enforces cancel.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import multiprocessing
+import multiprocessing.process
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pydantic import ConfigDict, TypeAdapter
+
+from app.db import JobStore, Status, TransitionError
+from mpcu.data import GenerateConfig
+from mpcu.evaluate import EvalJobConfig
+from mpcu.train import TrainJobConfig
+
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=256, strict=True)
+
+
+# The core's dataclasses, unchanged, with pydantic's strictness attached: one schema, no copy.
+class GenerateSchema(GenerateConfig):
+    __pydantic_config__ = _STRICT
+
+
+class TrainSchema(TrainJobConfig):
+    __pydantic_config__ = _STRICT
+
+
+class EvaluateSchema(EvalJobConfig):
+    __pydantic_config__ = _STRICT
+
+
+KINDS: dict[str, TypeAdapter[Any]] = {
+    "generate": TypeAdapter(GenerateSchema),
+    "train": TypeAdapter(TrainSchema),
+    "evaluate": TypeAdapter(EvaluateSchema),
+}
+RESUMABLE = {"train"}
+
+
+def shipped_models() -> list[dict[str, Any]]:
+    """The models shipped with the core."""
+    from mpcu.envs import ENV_NAMES
+    from mpcu.storage import default_run_dir
+
+    return [{"id": f"default-{env}", "env": env, "source": "shipped", "job_id": None,
+             "path": str(default_run_dir(env))} for env in ENV_NAMES]
+
+
+def resolve_model(run: str | None, env: str, store: JobStore, jobs_dir: Path) -> Path:
+    """A model id (``default-ENV`` or a succeeded train job's id) to its run directory."""
+    from mpcu.storage import default_run_dir
+
+    if run is None or run == f"default-{env}":
+        return default_run_dir(env)
+    job = store.get(run)
+    if job is None or job["kind"] != "train" or job["status"] != Status.SUCCEEDED:
+        raise ValueError(f"run {run!r} is not a shipped model or a succeeded train job")
+    if job["config"].get("env") != env:
+        raise ValueError(f"run {run!r} was trained on {job['config'].get('env')}, not {env}")
+    return jobs_dir / run
+
+
+# ---------------------------------------------------------------------------------------
+# The worker process
+# ---------------------------------------------------------------------------------------
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class WorkerSpec:
+    """What a worker process needs (picklable)."""
+
+    db_path: Path
+    jobs_dir: Path
+    job_id: str
+    attempt: int
+    rerun_url: str | None
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to SIGKILL this worker when the server dies (even by SIGKILL)."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+
+
+def run_worker(spec: WorkerSpec) -> None:
+    """Entry point of a worker process: run one job attempt, record its end state."""
+    _die_with_parent()
+    parent = os.getppid()
+    job_dir = spec.jobs_dir / spec.job_id
+    job_dir.mkdir(parents=True, exist_ok=True)
+    log = open(job_dir / "log.txt", "a", buffering=1)  # noqa: SIM115 - lives as long as the process
+    sys.stdout = sys.stderr = log
+    store = JobStore(spec.db_path)
+    job = store.get(spec.job_id)
+    assert job is not None
+    import torch
+
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0))))
+    print(f"{time.strftime('%H:%M:%S')} attempt {spec.attempt}: {job['kind']} {job['config']}")
+    reporter = _Reporter(store, spec, parent)
+    try:
+        result = _run_kind(job["kind"], job["config"], job_dir, reporter, store, spec)
+    except InterruptedError:
+        print("stopped: cancel requested")
+        _finish(store, spec, Status.CANCELLED)
+    except Exception as exc:
+        traceback.print_exc()
+        _finish(store, spec, Status.FAILED, error=f"{type(exc).__name__}: {exc}")
+    else:
+        print("succeeded")
+        _finish(store, spec, Status.SUCCEEDED, result=result)
+    finally:
+        log.flush()
+
+
+def _finish(store: JobStore, spec: WorkerSpec, to: Status, **kw: Any) -> None:
+    with contextlib.suppress(TransitionError, KeyError):
+        store.transition(spec.job_id, to, attempt=spec.attempt, **kw)
+
+
+class _Reporter:
+    """The job's ``on_progress`` and ``should_stop``, backed by the store (throttled)."""
+
+    def __init__(self, store: JobStore, spec: WorkerSpec, parent: int) -> None:
+        self.store, self.spec, self.parent = store, spec, parent
+        self.started = time.time()
+        self._last_check = 0.0
+        self._stop = False
+        self.on_metrics: Callable[[int, dict[str, float]], None] | None = None
+
+    def progress(self, *, step: int, total: int, phase: str, metrics: dict[str, float]) -> None:
+        elapsed = time.time() - self.started
+        eta = elapsed * (total - step) / step if step > 0 else None
+        ok = self.store.set_progress(self.spec.job_id, self.spec.attempt, {
+            "step": step, "total": total, "phase": phase, "metrics": metrics, "eta_s": eta,
+        })
+        if not ok:  # the job moved on without us (cancelled, interrupted): stop
+            self._stop = True
+        if metrics and self.on_metrics is not None:
+            self.on_metrics(step, metrics)
+
+    def should_stop(self) -> bool:
+        if os.getppid() != self.parent:
+            os._exit(1)  # the server is gone; its successor marks this job interrupted
+        now = time.monotonic()
+        if now - self._last_check > 0.25:
+            self._last_check = now
+            job = self.store.get(self.spec.job_id)
+            self._stop = self._stop or job is None or job["cancel_requested"]
+        return self._stop
+
+
+def _run_kind(
+    kind: str, config: dict[str, Any], job_dir: Path, rep: _Reporter, store: JobStore, spec: WorkerSpec
+) -> dict[str, Any]:
+    from mpcu.progress import Progress
+
+    def on_progress(p: Progress) -> None:
+        rep.progress(step=p.step, total=p.total, phase=p.phase or kind, metrics=dict(p.metrics))
+
+    if kind == "generate":
+        from mpcu.data import generate
+
+        meta = generate(GenerateConfig(**config), job_dir / "dataset.npz", on_progress=on_progress,
+                        should_stop=rep.should_stop)
+        return {"scenarios": meta["n"], "env": meta["env"]}
+    if kind == "train":
+        return _run_train(TrainJobConfig(**config), job_dir, rep, store, spec, on_progress)
+    if kind == "evaluate":
+        from mpcu.evaluate import EvalConfig, evaluate, export_records
+        from mpcu.storage import load_run, write_json
+
+        cfg = EvalJobConfig(**config)
+        models = load_run(resolve_model(cfg.run, cfg.env, store, spec.jobs_dir))
+        base = EvalConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(EvalConfig)})
+        result = evaluate(base, models, on_progress=on_progress)
+        from mpcu.envs import make_env
+
+        write_json(job_dir / "export.json", export_records(result, make_env(cfg.env)))
+        write_json(job_dir / "summary.json", result.summary)
+        return dict(result.summary)
+    raise ValueError(f"unknown job kind {kind!r}")
+
+
+def _run_train(
+    cfg: TrainJobConfig, job_dir: Path, rep: _Reporter, store: JobStore, spec: WorkerSpec,
+    on_progress: Callable[[Any], None],
+) -> dict[str, Any]:
+    from app.recording import TrainRecorder
+    from mpcu.data import generate
+    from mpcu.envs import make_env
+    from mpcu.evaluate import EvalConfig, evaluate
+    from mpcu.storage import (
+        load_dataset,
+        load_train_state,
+        save_run,
+        save_train_state,
+        write_json,
+    )
+    from mpcu.train import train
+
+    env = make_env(cfg.env)
+    if cfg.data is not None:
+        source = store.get(cfg.data)
+        if source is None or source["kind"] != "generate" or source["status"] != Status.SUCCEEDED:
+            raise ValueError(f"data {cfg.data!r} is not a succeeded generate job")
+        data_path = spec.jobs_dir / cfg.data / "dataset.npz"
+    else:
+        data_path = job_dir / "dataset.npz"
+        if not data_path.exists():
+            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path,
+                     on_progress=on_progress, should_stop=rep.should_stop)
+    data = load_dataset(data_path)
+    if data.meta["env"] != cfg.env:
+        raise ValueError(f"dataset is for {data.meta['env']}, not {cfg.env}")
+    state_path = job_dir / "train_state.pt"
+    resume = load_train_state(state_path) if state_path.exists() else None
+    if resume is not None:
+        print(f"resuming from step {resume.step}")
+    recorder = TrainRecorder(job_dir / "recording.rrd", recording_id=f"{spec.job_id}-{spec.attempt}",
+                             live_url=spec.rerun_url)
+    with recorder:
+        rep.on_metrics = recorder.log_metrics
+        if resume is not None:
+            for row in resume.history:
+                recorder.log_metrics(int(row["step"]), {k: v for k, v in row.items() if k not in ("step",)})
+        recorder.log_trajectories(data.states[:3], box_edge=env.box_edge, ball_radius=env.config.ball_radius,
+                                  control_dt=env.control_dt, categories=env.categories)
+        result = train(data, cfg.train_config(), on_progress=on_progress, should_stop=rep.should_stop,
+                       on_checkpoint=lambda s: save_train_state(state_path, s), resume=resume)
+        save_run(job_dir, result.models, history=result.history, summary=result.summary)
+        rep.on_metrics = None
+        summary = evaluate(EvalConfig(env=cfg.env, planner="gradient", episodes=50, seed=1), result.models).summary
+        recorder.log_evaluation(summary)
+        write_json(job_dir / "evaluation.json", summary)
+    return {**result.summary, "interaction_rate": summary["interaction_rate"],
+            "pre_interaction_rate": summary["pre_interaction_rate"]}
+
+
+# ---------------------------------------------------------------------------------------
+# The supervisor (in the web process)
+# ---------------------------------------------------------------------------------------
+
+CANCEL_GRACE_S = 1.2
+"""A worker gets this long to stop by itself after a cancel before it is terminated."""
+
+
+class Supervisor:
+    """Starts queued jobs under the concurrency limit, reaps workers, enforces cancel."""
+
+    def __init__(self, store: JobStore, jobs_dir: Path, *, max_concurrent: int, rerun_url: str | None) -> None:
+        self.store, self.jobs_dir = store, jobs_dir
+        self.max_concurrent = max_concurrent
+        self.rerun_url = rerun_url
+        self._procs: dict[str, tuple[multiprocessing.process.BaseProcess, int]] = {}
+        self._cancel_seen: dict[str, float] = {}
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="mpcu-supervisor", daemon=True)
+        self._ctx = multiprocessing.get_context("spawn")
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def wake(self) -> None:
+        self._wake.set()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        self._wake.set()
+        self._thread.join(timeout=5)
+        for job_id, (proc, attempt) in list(self._procs.items()):
+            proc.terminate()
+            proc.join(timeout=3)
+            if proc.is_alive():
+                proc.kill()
+            with contextlib.suppress(TransitionError, KeyError):
+                self.store.transition(job_id, Status.INTERRUPTED, attempt=attempt,
+                                      error="the server stopped while this job ran")
+
+    def _loop(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                self._tick()
+            except Exception:  # keep supervising; the next tick retries
+                traceback.print_exc()
+            self._wake.wait(0.2)
+            self._wake.clear()
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        for job_id, (proc, attempt) in list(self._procs.items()):
+            job = self.store.get(job_id)
+            if not proc.is_alive():
+                proc.join()
+                del self._procs[job_id]
+                self._cancel_seen.pop(job_id, None)
+                if job is not None and job["status"] == Status.RUNNING and job["attempt"] == attempt:
+                    to = Status.CANCELLED if job["cancel_requested"] else Status.FAILED
+                    with contextlib.suppress(TransitionError):
+                        self.store.transition(job_id, to, attempt=attempt,
+                                              error=None if to is Status.CANCELLED
+                                              else f"worker exited with code {proc.exitcode}")
+                continue
+            if job is not None and job["cancel_requested"]:
+                first = self._cancel_seen.setdefault(job_id, now)
+                if now - first > CANCEL_GRACE_S:
+                    proc.terminate()
+        running = len(self._procs)
+        for job in self.store.with_status(Status.QUEUED):
+            if running >= self.max_concurrent:
+                break
+            try:
+                started = self.store.transition(job["id"], Status.RUNNING)
+            except TransitionError:
+                continue
+            spec = WorkerSpec(db_path=self.store.path, jobs_dir=self.jobs_dir, job_id=job["id"],
+                              attempt=started["attempt"], rerun_url=self.rerun_url)
+            proc = self._ctx.Process(target=run_worker, args=(spec,), name=f"mpcu-job-{job['id']}", daemon=False)
+            proc.start()
+            self._procs[job["id"]] = (proc, started["attempt"])
+            running += 1
