@@ -264,8 +264,11 @@ CANCEL_GRACE_S = 1.2
 class Supervisor:
     """Starts queued jobs under the concurrency limit, reaps workers, enforces cancel."""
 
-    def __init__(self, store: JobStore, jobs_dir: Path, *, max_concurrent: int, rerun_url: str | None) -> None:
+    def __init__(
+        self, store: JobStore, jobs_dir: Path, *, max_concurrent: int, rerun_url: str | None, paused: bool = False
+    ) -> None:
         self.store, self.jobs_dir = store, jobs_dir
+        self.paused = paused
         self.max_concurrent = max_concurrent
         self.rerun_url = rerun_url
         self._procs: dict[str, tuple[multiprocessing.process.BaseProcess, int]] = {}
@@ -323,7 +326,7 @@ class Supervisor:
                 if now - first > CANCEL_GRACE_S:
                     proc.terminate()
         running = len(self._procs)
-        for job in self.store.with_status(Status.QUEUED):
+        for job in [] if self.paused else self.store.with_status(Status.QUEUED):
             if running >= self.max_concurrent:
                 break
             try:

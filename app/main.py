@@ -70,7 +70,7 @@ class Lab:
                 self.viewer = None
         self.interrupted = self.store.interrupt_running()
         self.supervisor = Supervisor(self.store, settings.jobs_dir, max_concurrent=settings.max_concurrent_jobs,
-                                     rerun_url=rerun_grpc)
+                                     rerun_url=rerun_grpc, paused=settings.paused)
         self.supervisor.start()
 
     def close(self) -> None:

@@ -30,6 +30,8 @@ class Settings(BaseSettings):
     """Serve the live rerun viewer (recordings are written to .rrd either way)."""
     token: str | None = None
     """Bearer token required on mutating requests (required when not bound to loopback)."""
+    paused: bool = False
+    """Accept and queue jobs but start none (maintenance; API fuzzing)."""
     max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 1
     """Jobs running at once; the rest queue."""
     max_scenarios: Annotated[int, Field(ge=1)] = 200_000

@@ -1,0 +1,231 @@
+"""The lab's HTTP API through the real ASGI app (real SQLite, real worker processes)."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.db import JobStore, Status, TransitionError
+from app.main import create_app
+from app.settings import Settings
+from mpcu.storage import load_dataset, load_run
+
+TINY_TRAIN = {"env": "tower2d", "n": 120, "steps": 40, "curiosity_steps": 20, "eval_every": 20, "hidden": 32,
+              "batch_size": 64}
+
+
+def make_settings(tmp: Path, **kw: Any) -> Settings:
+    return Settings(data_dir=tmp, rerun_enabled=False, max_scenarios=5000, max_steps=5000, **kw)
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    with TestClient(create_app(make_settings(tmp_path))) as c:
+        yield c
+
+
+def wait_for(client: TestClient, job_id: str, statuses: set[str], timeout: float = 90) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job: dict[str, Any] = client.get(f"/api/jobs/{job_id}").json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
+
+
+def test_health_info_and_openapi(client: TestClient) -> None:
+    assert client.get("/healthz").json() == {"status": "ok"}
+    info = client.get("/api/info").json()
+    assert info["envs"] == ["tower2d", "tower3d"] and "gradient" in info["planners"]
+    spec = client.get("/openapi.json").json()
+    assert "/api/jobs" in spec["paths"] and client.get("/docs").status_code == 200
+
+
+def test_generate_job_runs_to_success_with_artifacts(client: TestClient, tmp_path: Path) -> None:
+    job = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 64, "seed": 3}})
+    assert job.status_code == 201, job.text
+    body = job.json()
+    assert body["status"] == "queued" and body["config"]["n"] == 64 and body["created_at"] > 0
+    done = wait_for(client, body["id"], {"succeeded", "failed"})
+    assert done["status"] == "succeeded", done["error"]
+    assert done["started_at"] >= done["created_at"] and done["finished_at"] >= done["started_at"]
+    assert done["progress"]["step"] == done["progress"]["total"] == 64
+    names = {a["name"] for a in client.get(f"/api/jobs/{body['id']}/artifacts").json()["artifacts"]}
+    assert {"dataset.npz", "log.txt"} <= names
+    raw = client.get(f"/api/jobs/{body['id']}/artifacts/dataset.npz")
+    assert raw.status_code == 200
+    (tmp_path / "copy.npz").write_bytes(raw.content)
+    assert len(load_dataset(tmp_path / "copy.npz")) == 64
+
+
+def test_train_job_streams_events_and_becomes_a_model(client: TestClient) -> None:
+    job = client.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
+    events = []
+    with client.stream("GET", f"/api/jobs/{job['id']}/events") as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        name = ""
+        for line in stream.iter_lines():
+            if line.startswith("event: "):
+                name = line[7:]
+            elif line.startswith("data: ") and name == "progress":
+                events.append(json.loads(line[6:]))
+            elif name == "end":
+                break
+    assert events[-1]["status"] == "succeeded", events[-1]["error"]
+    steps = [e["progress"]["step"] for e in events if e["status"] == "running"]
+    assert (steps and steps == sorted(steps)) or len({e["progress"]["phase"] for e in events}) > 1
+    assert any("heldout_dynamics_loss" in e["progress"]["metrics"] for e in events)
+    models = client.get("/api/models").json()["models"]
+    assert {"default-tower2d", "default-tower3d", job["id"]} <= {m["id"] for m in models}
+    names = {a["name"] for a in client.get(f"/api/jobs/{job['id']}/artifacts").json()["artifacts"]}
+    assert {"model.pt", "config.json", "recording.rrd", "dataset.npz", "log.txt"} <= names
+    # The trained run is first-class: evaluate with it.
+    ev = client.post("/api/jobs", json={"kind": "evaluate", "config": {
+        "env": "tower2d", "planner": "gradient", "episodes": 5, "budget": 32, "run": job["id"]}})
+    assert ev.status_code == 201, ev.text
+    done = wait_for(client, ev.json()["id"], {"succeeded", "failed"})
+    assert done["status"] == "succeeded", done["error"]
+    assert 0.0 <= done["result"]["interaction_rate"] <= 1.0
+
+
+def test_cancel_takes_effect_within_two_seconds(client: TestClient) -> None:
+    job = client.post("/api/jobs", json={"kind": "train", "config": {**TINY_TRAIN, "steps": 5000}}).json()
+    running = wait_for(client, job["id"], {"running"})
+    while client.get(f"/api/jobs/{job['id']}").json()["progress"].get("phase") in ("", None):
+        time.sleep(0.1)  # let the worker get going
+    start = time.monotonic()
+    assert client.post(f"/api/jobs/{running['id']}/cancel").status_code == 200
+    done = wait_for(client, job["id"], {"cancelled", "failed", "succeeded"}, timeout=5)
+    assert done["status"] == "cancelled"
+    assert time.monotonic() - start < 2.0
+    assert client.post(f"/api/jobs/{job['id']}/cancel").status_code == 409  # no way out of a finished state
+    assert client.post(f"/api/jobs/{job['id']}/resume").status_code == 409
+
+
+@pytest.mark.parametrize(("config", "field"), [
+    ({"env": "nowhere", "n": 10}, "unknown scene"),
+    ({"env": "tower2d", "n": 0}, "n must be positive"),
+    ({"env": "tower2d", "n": -5}, "n must be positive"),
+    ({"env": "tower2d", "n": 10**9}, "n"),
+    ({"env": "tower2d", "n": "10"}, "n"),
+    ({"env": "tower2d", "n": 10.5}, "n"),
+    ({"env": "tower2d", "n": True}, "n"),
+    ({"env": "x" * 100_00, "n": 10}, "env"),
+    ({"env": "tower2d", "n": 10, "colour": "red"}, "colour"),
+    ({"env": ["tower2d"], "n": 10}, "env"),
+])
+def test_bad_generate_configs_get_422_naming_the_field(client: TestClient, config: dict[str, Any], field: str) -> None:
+    before = client.get("/api/jobs").json()
+    r = client.post("/api/jobs", json={"kind": "generate", "config": config})
+    assert r.status_code == 422, r.text
+    assert field in json.dumps(r.json()["detail"])
+    assert client.get("/api/jobs").json() == before  # no bad request changes stored data
+
+
+@pytest.mark.parametrize("text", ['{"kind": "train", "config": {"lr": NaN}}',
+                                  '{"kind": "train", "config": {"lr": Infinity}}',
+                                  '{"kind": "train", "config": {"holdout": -Infinity}}'])
+def test_non_finite_numbers_get_422(client: TestClient, text: str) -> None:
+    r = client.post("/api/jobs", content=text, headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert client.get("/api/jobs").json()["jobs"] == []
+
+
+@pytest.mark.parametrize("body", [{"kind": "dance", "config": {}}, {"config": {}}, {"kind": "train", "extra": 1},
+                                  {"kind": "train", "config": []}, [1, 2]])
+def test_malformed_bodies_get_422(client: TestClient, body: Any) -> None:
+    assert client.post("/api/jobs", json=body).status_code == 422
+
+
+def test_references_must_name_succeeded_jobs(client: TestClient) -> None:
+    r = client.post("/api/jobs", json={"kind": "train", "config": {**TINY_TRAIN, "data": "20990101-000000-abcdef"}})
+    assert r.status_code == 422 and "data" in r.text
+    r = client.post("/api/jobs", json={"kind": "evaluate", "config": {"env": "tower2d", "run": "../../etc"}})
+    assert r.status_code == 422 and "run" in r.text
+
+
+def test_unknown_jobs_and_bad_artifact_names_are_404(client: TestClient) -> None:
+    assert client.get("/api/jobs/nope").status_code == 404
+    assert client.get("/api/jobs/20990101-000000-abcdef/events").status_code == 404
+    assert client.post("/api/jobs/nope/cancel").status_code == 404
+    job = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 8}}).json()
+    wait_for(client, job["id"], {"succeeded"})
+    # (A literal ".." segment is resolved by the client before it is sent; encoded, it reaches the server.)
+    for name in ["...", "%2e%2e", "%2E%2E%2Fconfig.json", "..%2Flab.sqlite3", "%2Fetc%2Fpasswd", ".hidden", "no-such-file"]:
+        r = client.get(f"/api/jobs/{job['id']}/artifacts/{name}")
+        assert r.status_code == 404, name
+    assert client.get(f"/api/jobs/{job['id']}/artifacts/../../lab.sqlite3").status_code == 404
+
+
+def test_request_bodies_are_capped(client: TestClient) -> None:
+    r = client.post("/api/jobs", content=b"{" + b" " * 100_000 + b"}", headers={"content-type": "application/json"})
+    assert r.status_code == 413
+
+
+def test_token_guards_mutations(tmp_path: Path) -> None:
+    with TestClient(create_app(make_settings(tmp_path, token="s3cret", paused=True))) as c:
+        body = {"kind": "generate", "config": {"env": "tower2d", "n": 8}}
+        assert c.post("/api/jobs", json=body).status_code == 401
+        assert c.post("/api/jobs", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401
+        assert c.post("/api/jobs", json=body, headers={"Authorization": "Bearer s3cret"}).status_code == 201
+        assert c.get("/api/jobs").status_code == 200  # reads stay open
+
+
+def test_refuses_to_start_beyond_loopback_without_token(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="MPCU_TOKEN"), TestClient(create_app(make_settings(tmp_path, host="0.0.0.0"))):
+        pass
+
+
+def test_cors_closed_by_default(client: TestClient) -> None:
+    r = client.options("/api/jobs", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "POST"})
+    assert "access-control-allow-origin" not in r.headers
+
+
+def test_queue_honours_the_concurrency_limit(tmp_path: Path) -> None:
+    with TestClient(create_app(make_settings(tmp_path, max_concurrent_jobs=1))) as c:
+        ids = [c.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 300, "seed": i}}).json()["id"]
+               for i in range(3)]
+        seen_running = 0
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            statuses = [c.get(f"/api/jobs/{i}").json()["status"] for i in ids]
+            seen_running = max(seen_running, statuses.count("running"))
+            if all(s == "succeeded" for s in statuses):
+                break
+            time.sleep(0.05)
+        assert statuses == ["succeeded"] * 3 and seen_running == 1
+
+
+def test_store_lifecycle_has_no_way_out_of_finished_states(tmp_path: Path) -> None:
+    store = JobStore(tmp_path / "db.sqlite3")
+    job = store.create("generate", {"n": 1})
+    running = store.transition(job["id"], Status.RUNNING)
+    assert running["started_at"] is not None and running["attempt"] == 1
+    done = store.transition(job["id"], Status.SUCCEEDED, attempt=1, result={"ok": 1})
+    assert done["finished_at"] is not None and done["result"] == {"ok": 1}
+    for to in Status:
+        with pytest.raises(TransitionError):
+            store.transition(job["id"], to)
+    other = store.create("train", {})
+    store.transition(other["id"], Status.RUNNING)
+    assert store.interrupt_running() == [other["id"]]
+    assert store.get(other["id"])["status"] == Status.INTERRUPTED  # type: ignore[index]
+    assert not store.set_progress(other["id"], 1, {"step": 5})  # an orphaned worker can't write
+    store.transition(other["id"], Status.QUEUED)
+    with pytest.raises(TransitionError):
+        store.transition(other["id"], Status.SUCCEEDED, attempt=1)
+
+
+def test_finished_run_loads(client: TestClient, tmp_path: Path) -> None:
+    job = client.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
+    done = wait_for(client, job["id"], {"succeeded", "failed"})
+    assert done["status"] == "succeeded", done["error"]
+    models = load_run(tmp_path / "jobs" / job["id"])
+    assert models.env == "tower2d"
