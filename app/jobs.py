@@ -111,7 +111,11 @@ def run_worker(spec: WorkerSpec) -> None:
     assert job is not None
     import torch
 
-    torch.set_num_threads(max(1, len(os.sched_getaffinity(0))))
+    # Leave a core to the API and run below its priority: a training job never slows the lab
+    # (and OpenMP spin-waiting on every core stalls both when they compete).
+    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
+    with contextlib.suppress(OSError):
+        os.nice(10)
     print(f"{time.strftime('%H:%M:%S')} attempt {spec.attempt}: {job['kind']} {job['config']}")
     reporter = _Reporter(store, spec, parent)
     try:

@@ -8,7 +8,7 @@ import ipaddress
 import json
 import re
 import secrets
-from collections.abc import AsyncIterator, Awaitable, Callable, MutableMapping
+from collections.abc import AsyncIterator, Callable, MutableMapping
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -56,6 +56,7 @@ class Lab:
         settings.jobs_dir.mkdir(parents=True, exist_ok=True)
         self.store = JobStore(settings.db_path)
         self.viewer: Any = None
+        self.jobs_cache: tuple[int, bytes] | None = None
         self.rerun_web_url: str | None = None
         rerun_grpc: str | None = None
         if settings.rerun_enabled:
@@ -110,21 +111,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=s0.cors_origins, allow_methods=["GET", "POST"],
                            allow_headers=["Authorization", "Content-Type"])
     app.add_middleware(_BodyLimit, max_bytes=s0.max_body_bytes)
+    app.add_middleware(_RequireToken, get_token=lambda: (settings or get_settings()).token)
 
     @app.exception_handler(RequestValidationError)
     async def on_invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = [{"loc": list(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": str(e.get("type", ""))}
                   for e in exc.errors()]
         return JSONResponse({"detail": errors}, status_code=422)
-
-    @app.middleware("http")
-    async def require_token(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        token = (settings or get_settings()).token
-        if token and request.method not in ("GET", "HEAD", "OPTIONS"):
-            given = request.headers.get("authorization", "")
-            if not secrets.compare_digest(given.encode(), f"Bearer {token}".encode()):
-                return JSONResponse({"detail": "missing or wrong bearer token"}, status_code=401)
-        return await call_next(request)
 
     def job_or_404(lab: Lab, job_id: str) -> dict[str, Any]:
         job = lab.store.get(job_id) if _JOB_ID.match(job_id) else None
@@ -176,9 +169,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lab.supervisor.wake()
         return present(lab, job)
 
-    @app.get("/api/jobs")
-    def list_jobs(lab: LabDep) -> dict[str, Any]:
-        return {"jobs": [present(lab, j) for j in lab.store.list_jobs()]}
+    @app.get("/api/jobs", response_model=None)
+    async def list_jobs(lab: LabDep) -> Response:
+        # Dashboards poll this: serve cached bytes until any process writes to the store.
+        version = lab.store.version()
+        cached = lab.jobs_cache
+        if cached is None or cached[0] != version:
+            body = json.dumps({"jobs": [present(lab, j) for j in lab.store.list_jobs()]}).encode()
+            cached = lab.jobs_cache = (version, body)
+        return Response(cached[1], media_type="application/json")
 
     @app.get("/api/jobs/{job_id}")
     def get_job(job_id: str, lab: LabDep) -> dict[str, Any]:
@@ -289,6 +288,22 @@ def _check_limits(kind: str, values: dict[str, Any], lab: Lab) -> None:
             other = job["config"].get("env")
             raise RequestValidationError([{"loc": ("body", "config", field), "type": "value_error",
                                            "msg": f"{field} is a {other} job, not {values.get('env')}"}])
+
+
+class _RequireToken:
+    """With a token configured, mutating requests need ``Authorization: Bearer <token>`` (401)."""
+
+    def __init__(self, app: Any, *, get_token: Callable[[], str | None]) -> None:
+        self.app, self.get_token = app, get_token
+
+    async def __call__(self, scope: MutableMapping[str, Any], receive: Any, send: Any) -> None:
+        token = self.get_token()
+        if scope["type"] == "http" and token and scope["method"] not in ("GET", "HEAD", "OPTIONS"):
+            given = dict(scope.get("headers", [])).get(b"authorization", b"")
+            if not secrets.compare_digest(given, f"Bearer {token}".encode()):
+                await JSONResponse({"detail": "missing or wrong bearer token"}, status_code=401)(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
 
 
 class _BodyLimit:
