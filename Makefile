@@ -1,14 +1,17 @@
-# The two entry points of the README: `make lab` (set up + run the lab) and `make test`.
-.PHONY: setup lab test lint
+# The two entry points of the README: `make lab` (set up + start the lab server) and `make test`.
+.PHONY: setup lab demo test lint
 
 setup:
 	bash scripts/setup.sh
 
 lab: setup
+	.venv/bin/mpcu serve
+
+demo: setup
 	.venv/bin/mpcu demo
 
 lint:
-	.venv/bin/ruff check mpcu app tests
+	.venv/bin/ruff check mpcu app tests scripts
 	.venv/bin/mypy
 
 test: setup lint

@@ -12,3 +12,10 @@ if ! .venv/bin/python -c "import torch" 2>/dev/null; then
     .venv/bin/pip install --quiet --disable-pip-version-check "torch==2.13.0"
 fi
 .venv/bin/pip install --quiet --disable-pip-version-check -e ".[dev]"
+# The browser test drives Debian's Chromium by path (never a downloaded browser). As root on a
+# machine without it (CI), install it; elsewhere the test skips and says why.
+if [ ! -x /usr/bin/chromium ] && [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y --no-install-recommends chromium \
+        || { apt-get update && apt-get install -y --no-install-recommends chromium; }
+fi

@@ -158,7 +158,8 @@ def test_unknown_jobs_and_bad_artifact_names_are_404(client: TestClient) -> None
     job = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 8}}).json()
     wait_for(client, job["id"], {"succeeded"})
     # (A literal ".." segment is resolved by the client before it is sent; encoded, it reaches the server.)
-    for name in ["...", "%2e%2e", "%2E%2E%2Fconfig.json", "..%2Flab.sqlite3", "%2Fetc%2Fpasswd", ".hidden", "no-such-file"]:
+    bad = ["...", "%2e%2e", "%2E%2E%2Fconfig.json", "..%2Flab.sqlite3", "%2Fetc%2Fpasswd", ".hidden", "no-such-file"]
+    for name in bad:
         r = client.get(f"/api/jobs/{job['id']}/artifacts/{name}")
         assert r.status_code == 404, name
     assert client.get(f"/api/jobs/{job['id']}/artifacts/../../lab.sqlite3").status_code == 404
@@ -179,7 +180,8 @@ def test_token_guards_mutations(tmp_path: Path) -> None:
 
 
 def test_refuses_to_start_beyond_loopback_without_token(tmp_path: Path) -> None:
-    with pytest.raises(RuntimeError, match="MPCU_TOKEN"), TestClient(create_app(make_settings(tmp_path, host="0.0.0.0"))):
+    app = create_app(make_settings(tmp_path, host="0.0.0.0"))
+    with pytest.raises(RuntimeError, match="MPCU_TOKEN"), TestClient(app):
         pass
 
 
@@ -190,8 +192,8 @@ def test_cors_closed_by_default(client: TestClient) -> None:
 
 def test_queue_honours_the_concurrency_limit(tmp_path: Path) -> None:
     with TestClient(create_app(make_settings(tmp_path, max_concurrent_jobs=1))) as c:
-        ids = [c.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 300, "seed": i}}).json()["id"]
-               for i in range(3)]
+        ids = [c.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 300, "seed": i}})
+               .json()["id"] for i in range(3)]
         seen_running = 0
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:

@@ -20,7 +20,14 @@ _DATA = Path(tempfile.mkdtemp(prefix="mpcu-fuzz-"))
 _SETTINGS = Settings(data_dir=_DATA, rerun_enabled=False, paused=True)
 app = create_app(_SETTINGS)
 app.state.lab = Lab(_SETTINGS)
-atexit.register(lambda: (app.state.lab.close(), shutil.rmtree(_DATA, ignore_errors=True)))
+
+
+@atexit.register
+def _cleanup() -> None:
+    app.state.lab.close()
+    shutil.rmtree(_DATA, ignore_errors=True)
+
+
 
 schema = schemathesis.openapi.from_asgi("/openapi.json", app)
 CASES_PER_OPERATION = 40  # 11 operations: > 300 generated cases in all
