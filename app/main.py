@@ -63,7 +63,8 @@ class Lab:
             try:
                 from app.recording import LiveViewer
 
-                self.viewer = LiveViewer(grpc_port=settings.rerun_port, web_port=settings.rerun_web_port)
+                self.viewer = LiveViewer(grpc_port=settings.rerun_port, web_port=settings.rerun_web_port,
+                                         log_path=settings.data_dir / "rerun-viewer.log", die_with_parent=True)
                 self.viewer.start()
                 self.rerun_web_url, rerun_grpc = self.viewer.web_url, self.viewer.grpc_url
             except Exception as exc:  # the lab works without the live viewer; recordings still land

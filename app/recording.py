@@ -1,0 +1,636 @@
+"""Rerun recordings of training jobs (``.rrd`` file plus an optional live stream) and the local live viewer."""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import importlib.util
+import logging
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from types import TracebackType
+from typing import IO, Any
+from urllib.parse import quote, urlsplit
+
+import numpy as np
+import numpy.typing as npt
+import rerun as rr
+import rerun.blueprint as rrb
+
+__all__ = [
+    "LiveViewer",
+    "RecordingError",
+    "TrainRecorder",
+    "merge_rrd",
+    "metric_entity_path",
+    "rerun_cli",
+    "rpy_to_quaternion",
+    "verify_rrd",
+]
+
+FloatArray = npt.NDArray[np.floating[Any]]
+
+STEP_TIMELINE = "step"
+"""Sequence timeline of the training metrics (optimiser steps)."""
+TIME_TIMELINE = "time"
+"""Duration timeline of the scenario trajectories, in seconds of simulated time."""
+
+_BALL_RGBA = (230, 90, 40, 255)
+_BOX_RGBA = ((60, 120, 220, 255), (70, 170, 110, 255), (200, 170, 50, 255), (150, 90, 190, 255))
+_FLOOR_RGBA = (200, 200, 200, 255)
+_BALL_CATEGORY = 0
+_ENTITY_PART = re.compile(r"[^A-Za-z0-9_.\-]+")
+_log = logging.getLogger(__name__)
+
+
+class RecordingError(RuntimeError):
+    """The rerun CLI is missing, a recording failed verification, or the live viewer failed to start."""
+
+
+def metric_entity_path(key: str) -> str:
+    """Entity path of one progress metric.
+
+    ``*_loss`` goes under ``loss/`` (``heldout_dynamics_loss`` -> ``loss/heldout_dynamics``), ``*_pose_error``
+    under ``pose_error/``, ``lr`` stays ``lr`` and any other key lands under ``metrics/`` so it is still recorded.
+    """
+    name = _ENTITY_PART.sub("_", key).strip("_") or "unnamed"
+    for suffix, group in (("_loss", "loss"), ("_pose_error", "pose_error")):
+        if name.endswith(suffix) and len(name) > len(suffix):
+            return f"{group}/{name.removesuffix(suffix)}"
+    return "lr" if name == "lr" else f"metrics/{name}"
+
+
+def rpy_to_quaternion(rpy: FloatArray) -> FloatArray:
+    """Quaternions ``(x, y, z, w)`` (rerun's order) ``[..., 4]`` from roll, pitch, yaw ``[..., 3]``.
+
+    The rotation is ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, the layout of ``mpcu/state.py``.
+    """
+    half = np.asarray(rpy, dtype=np.float64) / 2.0
+    cr, cp, cy = np.cos(half[..., 0]), np.cos(half[..., 1]), np.cos(half[..., 2])
+    sr, sp, sy = np.sin(half[..., 0]), np.sin(half[..., 1]), np.sin(half[..., 2])
+    w = cr * cp * cy + sr * sp * sy
+    x = sr * cp * cy - cr * sp * sy
+    y = cr * sp * cy + sr * cp * sy
+    z = cr * cp * sy - sr * sp * cy
+    return np.stack([x, y, z, w], axis=-1)
+
+
+def _blueprint(n_scenarios: int) -> rrb.Blueprint:
+    """Default layout: metric plots on the left, one 3-D view per scenario and the evaluation text on the right."""
+    if n_scenarios > 0:
+        scenes: rrb.Container | rrb.Spatial3DView = rrb.Tabs(
+            *(rrb.Spatial3DView(origin=f"scenarios/{k}", name=f"scenario {k}") for k in range(n_scenarios))
+        )
+    else:
+        scenes = rrb.Spatial3DView(origin="scenarios", name="scenarios")
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="loss", name="losses"),
+                rrb.TimeSeriesView(origin="pose_error", name="pose error"),
+                rrb.TimeSeriesView(origin="/", contents=["+ /lr", "+ /metrics/**"], name="learning rate"),
+            ),
+            rrb.Vertical(scenes, rrb.TextDocumentView(origin="evaluation", name="evaluation"), row_shares=[3, 1]),
+        ),
+        collapse_panels=True,
+    )
+
+
+class TrainRecorder:
+    """One training job's rerun recording: written to an ``.rrd`` file and, optionally, streamed live.
+
+    Metric reports are buffered and sent as columns (``rr.send_columns``), one chunk per metric per flush,
+    at most ``flush_interval_s`` after the previous flush when reports keep arriving, and on :meth:`close`.
+    The recorder owns an explicit :class:`rerun.RecordingStream`; it never touches rerun's global recording.
+    """
+
+    def __init__(
+        self,
+        path: Path,
+        *,
+        application_id: str = "mpcu-lab",
+        recording_id: str,
+        live_url: str | None = None,
+        flush_interval_s: float = 2.0,
+        close_timeout_s: float = 2.0,
+    ) -> None:
+        """Open the recording.
+
+        Args:
+            path: the ``.rrd`` file to write (overwritten; its folder must exist).
+            application_id: rerun's application id, shared by every job of the lab.
+            recording_id: this recording's id (the job id); a resumed job's attempts share it, so
+                :func:`merge_rrd` joins their files into one recording.
+            live_url: a rerun gRPC proxy URL (``rerun+http://127.0.0.1:9876/proxy``) to stream to as well. An
+                unreachable server is not an error: a server that refuses connections now is skipped (see
+                :attr:`live`), and one that goes away later costs :meth:`close` at most about ``close_timeout_s`` + 5 s
+                (rerun's gRPC client waits that long for a last connection attempt); the file is written regardless.
+            flush_interval_s: the longest wall time buffered metric reports wait while reports keep arriving.
+            close_timeout_s: how long :meth:`close` waits for the live stream to drain.
+
+        Raises:
+            ValueError: ``live_url`` is not a ``rerun://``, ``rerun+http://`` or ``rerun+https://`` URL
+                ending in ``/proxy``.
+        """
+        if live_url is not None:
+            parts = urlsplit(live_url)
+            if parts.scheme not in ("rerun", "rerun+http", "rerun+https") or parts.path.rstrip("/") != "/proxy":
+                raise ValueError(f"live_url must look like rerun+http://HOST:PORT/proxy, got {live_url!r}")
+        self.path = Path(path)
+        self.live_url = live_url
+        self.flush_interval_s = flush_interval_s
+        self.close_timeout_s = close_timeout_s
+        self._lock = threading.Lock()
+        self._closed = False
+        self._steps: dict[str, list[int]] = {}
+        self._values: dict[str, list[float]] = {}
+        self._named: set[str] = set()
+        self._last_step = 0
+        self._last_flush = time.monotonic()
+        self._stream = rr.RecordingStream(application_id, recording_id=recording_id)
+        sinks: list[rr.FileSink | rr.GrpcSink] = [rr.FileSink(self.path)]
+        self._live = live_url is not None and _accepts_connections(live_url)
+        if live_url is not None and not self._live:
+            _log.warning("rerun live server %s is unreachable; recording to %s only", live_url, self.path)
+        if self._live and live_url is not None:
+            sinks.append(rr.GrpcSink(live_url))
+        self._stream.set_sinks(*sinks, default_blueprint=_blueprint(0))
+
+    @property
+    def live(self) -> bool:
+        """Whether the recording also streams to ``live_url`` (false when the server was unreachable at start)."""
+        return self._live
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` has run."""
+        return self._closed
+
+    def log_metrics(self, step: int, metrics: Mapping[str, float]) -> None:
+        """Buffer one progress report; flush the buffer if the last flush is ``flush_interval_s`` old.
+
+        Args:
+            step: the optimiser step of the report (timeline ``step``).
+            metrics: figures by name (``dynamics_loss``, ``heldout_curiosity_loss``, ``lr``, ...); see
+                :func:`metric_entity_path` for where each lands.
+        """
+        with self._lock:
+            self._check_open()
+            self._last_step = int(step)
+            for key, value in metrics.items():
+                path = metric_entity_path(key)
+                self._steps.setdefault(path, []).append(int(step))
+                self._values.setdefault(path, []).append(float(value))
+                if path not in self._named:
+                    self._named.add(path)
+                    self._stream.log(path, rr.SeriesLines(names=key), static=True)
+            due = time.monotonic() - self._last_flush >= self.flush_interval_s
+        if due:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send every buffered metric report, one column chunk per metric (a no-op once closed)."""
+        with self._lock:
+            if not self._closed:
+                self._flush_locked()
+
+    def log_evaluation(self, summary: Mapping[str, float | int | str], *, step: int | None = None) -> None:
+        """Record an evaluation summary.
+
+        Numbers become scalars ``evaluation/<key>`` at ``step`` (default: the last metric report's step); the whole
+        summary, strings included, also becomes the markdown table ``evaluation/summary``.
+        """
+        rows = ["| metric | value |", "|---|---|"]
+        with self._lock:
+            self._check_open()
+            at = self._last_step if step is None else int(step)
+            for key, value in summary.items():
+                shown = f"{value:.6g}" if isinstance(value, float) else str(value)
+                rows.append(f"| {key} | {shown} |")
+                if isinstance(value, int | float):
+                    name = _ENTITY_PART.sub("_", key).strip("_") or "unnamed"
+                    self._stream.send_columns(
+                        f"evaluation/{name}",
+                        indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=[at])],
+                        columns=rr.Scalars.columns(scalars=[float(value)]),
+                    )
+            self._stream.log(
+                "evaluation/summary", rr.TextDocument("\n".join(rows), media_type=rr.MediaType.MARKDOWN), static=True
+            )
+
+    def log_trajectories(
+        self,
+        states: FloatArray,
+        *,
+        box_edge: float,
+        ball_radius: float,
+        control_dt: float,
+        categories: Sequence[int],
+    ) -> None:
+        """Record scenario trajectories in 3-D over the ``time`` timeline (seconds of simulated time).
+
+        Per scenario ``k``: ``scenarios/{k}/ball`` (ellipsoid of radius ``ball_radius``), ``scenarios/{k}/box{i}``
+        (cubes of edge ``box_edge``), ``scenarios/{k}/ball_path`` and a floor ``scenarios/{k}/floor`` at z = 0.
+
+        Args:
+            states: object states ``[K, T+1, N, 13]`` (layout of ``mpcu/state.py``).
+            box_edge: box edge length in metres.
+            ball_radius: ball radius in metres.
+            control_dt: seconds between consecutive states.
+            categories: ``[N]`` category ids (0 ball, 1 box).
+
+        Raises:
+            ValueError: the shapes disagree.
+        """
+        arr = np.asarray(states, dtype=np.float64)
+        if arr.ndim != 4 or arr.shape[-1] != 13:
+            raise ValueError(f"states must be [K, T+1, N, 13], got shape {arr.shape}")
+        n_scen, n_times, n_obj, _ = arr.shape
+        if len(categories) != n_obj:
+            raise ValueError(f"categories has {len(categories)} entries for {n_obj} objects")
+        times = rr.TimeColumn(TIME_TIMELINE, duration=np.arange(n_times, dtype=np.float64) * control_dt)
+        with self._lock:
+            self._check_open()
+            for k in range(n_scen):
+                root = f"scenarios/{k}"
+                self._log_floor(root, arr[k, :, :, 0:3], margin=4 * max(box_edge, ball_radius))
+                n_balls = n_boxes = 0
+                for i, category in enumerate(categories):
+                    pos, quat = arr[k, :, i, 0:3], rpy_to_quaternion(arr[k, :, i, 6:9])
+                    if int(category) == _BALL_CATEGORY:
+                        name = "ball" if n_balls == 0 else f"ball{n_balls}"
+                        n_balls += 1
+                        columns = rr.Ellipsoids3D.columns(
+                            centers=pos,
+                            half_sizes=np.full((n_times, 3), ball_radius),
+                            quaternions=quat,
+                            colors=np.tile(_BALL_RGBA, (n_times, 1)).astype(np.uint8),
+                        )
+                        self._stream.log(
+                            f"{root}/{name}_path",
+                            rr.LineStrips3D([pos], colors=[_BALL_RGBA], radii=[ball_radius / 10]),
+                            static=True,
+                        )
+                    else:
+                        name = f"box{n_boxes}"
+                        color = _BOX_RGBA[n_boxes % len(_BOX_RGBA)]
+                        n_boxes += 1
+                        self._stream.log(
+                            f"{root}/{name}",
+                            rr.Boxes3D.from_fields(fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
+                            static=True,
+                        )
+                        columns = rr.Boxes3D.columns(
+                            centers=pos,
+                            half_sizes=np.full((n_times, 3), box_edge / 2),
+                            quaternions=quat,
+                            colors=np.tile(color, (n_times, 1)).astype(np.uint8),
+                        )
+                    self._stream.send_columns(f"{root}/{name}", indexes=[times], columns=columns)
+            self._stream.send_blueprint(_blueprint(n_scen))
+
+    def close(self) -> None:
+        """Flush the buffer and close the sinks, leaving a complete ``.rrd`` (idempotent).
+
+        A dead live server raises nothing here; the file is finished either way.
+        """
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            try:
+                self._flush_locked()
+            finally:
+                if self._live:
+                    # A live server that went away makes this flush time out (it raises); the file is unaffected.
+                    with contextlib.suppress(Exception):
+                        self._stream.flush(timeout_sec=self.close_timeout_s)
+                # Drops the sinks: the file sink writes its footer and closes the file before this returns.
+                self._stream.disconnect()
+
+    def __enter__(self) -> TrainRecorder:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"the recording {self.path} is closed")
+
+    def _flush_locked(self) -> None:
+        for path, steps in self._steps.items():
+            if steps:
+                self._stream.send_columns(
+                    path,
+                    indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=steps)],
+                    columns=rr.Scalars.columns(scalars=self._values[path]),
+                )
+        self._steps = {}
+        self._values = {}
+        self._last_flush = time.monotonic()
+
+    def _log_floor(self, root: str, positions: FloatArray, *, margin: float) -> None:
+        """A thin slab under every position the scenario visits (``positions`` ``[T+1, N, 3]``)."""
+        low = positions[..., :2].reshape(-1, 2).min(axis=0) - margin
+        high = positions[..., :2].reshape(-1, 2).max(axis=0) + margin
+        thickness = 0.002
+        centre = [(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, -thickness / 2]
+        half = [(high[0] - low[0]) / 2, (high[1] - low[1]) / 2, thickness / 2]
+        self._stream.log(
+            f"{root}/floor",
+            rr.Boxes3D(
+                centers=[centre], half_sizes=[half], colors=[_FLOOR_RGBA], fill_mode=rr.components.FillMode.Solid
+            ),
+            static=True,
+        )
+
+
+def rerun_cli() -> Path:
+    """The ``rerun`` executable of the installed rerun-sdk.
+
+    The native binary inside the ``rerun_cli`` package comes first: the ``rerun`` script next to
+    ``sys.executable`` is a Python wrapper that runs that binary as a child, so stopping the wrapper by its
+    PID would leave the real server running.
+
+    Raises:
+        RecordingError: neither is installed.
+    """
+    suffix = ".exe" if sys.platform.startswith("win") else ""
+    candidates: list[Path] = []
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        candidates.append(Path(spec.origin).parent / f"rerun{suffix}")
+    candidates.append(Path(sys.executable).parent / f"rerun{suffix}")
+    for candidate in candidates:
+        if candidate.is_file() and os.access(candidate, os.X_OK):
+            return candidate
+    tried = ", ".join(str(c) for c in candidates)
+    raise RecordingError(f"the rerun CLI of rerun-sdk {rr.__version__} is missing (looked for {tried})")
+
+
+def verify_rrd(path: Path, *, timeout_s: float = 120.0) -> None:
+    """Check that the installed rerun loads ``path`` completely (``rerun rrd verify``, footers included).
+
+    Raises:
+        RecordingError: the file is missing or fails verification; the message carries the CLI's output.
+    """
+    if not Path(path).is_file():
+        raise RecordingError(f"no recording at {path}")
+    done = subprocess.run(
+        [str(rerun_cli()), "rrd", "verify", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        stdin=subprocess.DEVNULL,
+        check=False,
+    )
+    if done.returncode != 0:
+        output = (done.stdout + done.stderr).strip()
+        raise RecordingError(f"rerun rrd verify {path} failed (exit {done.returncode}): {output}")
+
+
+def merge_rrd(sources: Sequence[Path], output: Path, *, timeout_s: float = 300.0) -> None:
+    """Merge recordings into one verified ``.rrd`` (``rerun rrd merge``), replacing ``output`` atomically.
+
+    For a resumed job: the recording of the interrupted attempt (even one cut off by SIGKILL, which lacks the
+    footer that :func:`verify_rrd` demands) plus the new attempt's. Chunks of the same recording id join one
+    recording. ``output`` may be one of ``sources``.
+
+    Raises:
+        RecordingError: a source is missing, or the merge or its verification failed.
+    """
+    missing = [str(s) for s in sources if not Path(s).is_file()]
+    if missing or not sources:
+        raise RecordingError(f"nothing to merge: missing {', '.join(missing) or 'sources'}")
+    output = Path(output)
+    partial = output.with_name(f".{output.name}.merging")
+    try:
+        done = subprocess.run(
+            [str(rerun_cli()), "rrd", "merge", "--continue-on-error", *map(str, sources), "-o", str(partial)],
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            stdin=subprocess.DEVNULL,
+            check=False,
+        )
+        if done.returncode != 0:
+            raise RecordingError(f"rerun rrd merge failed (exit {done.returncode}): {done.stderr.strip()[-4000:]}")
+        verify_rrd(partial, timeout_s=timeout_s)
+        os.replace(partial, output)
+    finally:
+        partial.unlink(missing_ok=True)
+
+
+def _accepts_connections(url: str) -> bool:
+    """Whether the host and port of ``url`` accept a TCP connection now (true when the URL names no port)."""
+    parts = urlsplit(url)
+    if parts.hostname is None or parts.port is None:
+        return True
+    return _port_open(parts.hostname, parts.port, timeout_s=0.5)
+
+
+def _port_open(host: str, port: int, *, timeout_s: float = 0.25) -> bool:
+    with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=timeout_s):
+        return True
+    return False
+
+
+class LiveViewer:
+    """The rerun web viewer and its gRPC proxy, served by the rerun CLI on one address (127.0.0.1 by default).
+
+    Training jobs stream to :attr:`grpc_url`; a browser opens :attr:`web_url`. The CLI runs with ``--serve-web``
+    (no native window, no browser opened) and the bind address applies to both servers.
+    """
+
+    def __init__(
+        self,
+        *,
+        grpc_port: int,
+        web_port: int,
+        host: str = "127.0.0.1",
+        server_memory_limit: str = "512MiB",
+        startup_timeout_s: float = 30.0,
+        log_path: Path | None = None,
+        die_with_parent: bool = False,
+    ) -> None:
+        """Describe the viewer; nothing starts until :meth:`start`.
+
+        Args:
+            grpc_port: port of the gRPC proxy that SDKs stream to and the web viewer reads from.
+            web_port: port of the HTTP server of the web viewer.
+            host: the one address both servers bind.
+            server_memory_limit: how much log data the proxy buffers for late viewers (oldest dropped first).
+            startup_timeout_s: how long :meth:`start` waits for both ports.
+            log_path: where the CLI's output goes (appended); a temporary file when ``None``.
+            die_with_parent: on Linux, ask the kernel to stop the CLI when the thread that started it ends
+                (PR_SET_PDEATHSIG), so a server killed with SIGKILL leaves no viewer holding the ports. Only
+                for a long-lived starting thread: a pool thread that exits would take the viewer with it.
+        """
+        self.grpc_port = grpc_port
+        self.web_port = web_port
+        self.host = host
+        self.server_memory_limit = server_memory_limit
+        self.startup_timeout_s = startup_timeout_s
+        self.log_path = log_path
+        self.die_with_parent = die_with_parent
+        self._process: subprocess.Popen[bytes] | None = None
+        self._log: IO[bytes] | None = None
+        self._log_file: Path | None = None
+        self._log_is_temporary = False
+
+    @property
+    def grpc_url(self) -> str:
+        """The proxy URL for :class:`TrainRecorder` (``live_url``) and ``rr.GrpcSink``."""
+        return f"rerun+http://{self._url_host}:{self.grpc_port}/proxy"
+
+    @property
+    def web_url(self) -> str:
+        """The web viewer page, told to open the live stream of :attr:`grpc_url`."""
+        return f"http://{self._url_host}:{self.web_port}/?url={quote(self.grpc_url, safe='')}"
+
+    @property
+    def pid(self) -> int | None:
+        """The CLI's process id while it runs."""
+        return self._process.pid if self._process is not None else None
+
+    @property
+    def running(self) -> bool:
+        """Whether the CLI process is alive."""
+        return self._process is not None and self._process.poll() is None
+
+    def command(self) -> list[str]:
+        """The CLI command line :meth:`start` runs."""
+        return [
+            str(rerun_cli()),
+            "--serve-web",
+            "--bind", self.host,
+            "--port", str(self.grpc_port),
+            "--web-viewer-port", str(self.web_port),
+            "--server-memory-limit", self.server_memory_limit,
+            "--hide-welcome-screen",
+        ]  # fmt: skip
+
+    def start(self) -> LiveViewer:
+        """Start the CLI and wait until both ports accept connections.
+
+        Raises:
+            RecordingError: a port is already taken, the CLI exited, or the ports did not open within
+                ``startup_timeout_s``; the message carries the CLI's output.
+        """
+        if self._process is not None:
+            raise RecordingError("this viewer was already started")
+        for port in (self.grpc_port, self.web_port):
+            if _port_open(self.host, port):
+                raise RecordingError(f"port {port} on {self.host} is already in use")
+        if self.log_path is not None:
+            self._log_file, self._log_is_temporary = Path(self.log_path), False
+        else:
+            handle, name = tempfile.mkstemp(prefix="rerun-viewer-", suffix=".log")
+            os.close(handle)
+            self._log_file, self._log_is_temporary = Path(name), True
+        # O_APPEND: the CLI's writes always land at the end while this process reads the file separately.
+        self._log = open(self._log_file, "ab")  # noqa: SIM115 - open for the life of the process
+        self._process = subprocess.Popen(
+            self.command(),
+            stdin=subprocess.DEVNULL,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            env=self._environment(),
+            preexec_fn=_die_with_parent_hook() if self.die_with_parent and sys.platform == "linux" else None,
+        )
+        deadline = time.monotonic() + self.startup_timeout_s
+        while True:
+            if self._process.poll() is not None:
+                output = self._output()
+                code = self._process.returncode
+                self._close_log()
+                self._process = None
+                raise RecordingError(f"the rerun viewer exited with status {code} before serving: {output}")
+            if _port_open(self.host, self.grpc_port) and _port_open(self.host, self.web_port):
+                return self
+            if time.monotonic() > deadline:
+                output = self._output()
+                self.stop()
+                raise RecordingError(
+                    f"the rerun viewer did not open ports {self.grpc_port} and {self.web_port} on {self.host} "
+                    f"within {self.startup_timeout_s:g} s: {output}"
+                )
+            time.sleep(0.05)
+
+    def stop(self, *, timeout_s: float = 5.0) -> None:
+        """Stop the CLI, by its own PID only: SIGTERM, then SIGKILL after ``timeout_s`` (idempotent)."""
+        process, self._process = self._process, None
+        if process is not None and process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        self._close_log()
+
+    def output(self) -> str:
+        """What the CLI has printed so far (its stdout and stderr)."""
+        return self._output()
+
+    def __enter__(self) -> LiveViewer:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()
+
+    @property
+    def _url_host(self) -> str:
+        return f"[{self.host}]" if ":" in self.host else self.host
+
+    def _environment(self) -> dict[str, str]:
+        env = dict(os.environ)
+        # rerun's usage analytics skip CI machines; this viewer must not reach the network either (the lab is
+        # loopback-only), and this keeps the user's own analytics setting untouched.
+        env.setdefault("CI", "1")
+        return env
+
+    def _output(self, limit: int = 4000) -> str:
+        if self._log_file is None:
+            return ""
+        try:
+            text = self._log_file.read_text(errors="replace").strip()
+        except OSError:
+            return ""
+        return text[-limit:] if text else "(no output)"
+
+    def _close_log(self) -> None:
+        log, self._log = self._log, None
+        if log is not None:
+            log.close()
+        if self._log_is_temporary and self._log_file is not None:
+            self._log_file.unlink(missing_ok=True)
+            self._log_file = None
+
+
+def _die_with_parent_hook() -> Callable[[], None]:
+    """A ``preexec_fn`` asking Linux to SIGTERM the child when the parent thread ends (PR_SET_PDEATHSIG).
+
+    ``prctl`` is looked up here, before the fork, so the child only makes the one system call.
+    """
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    pr_set_pdeathsig = 1
+
+    def hook() -> None:
+        prctl(pr_set_pdeathsig, int(signal.SIGTERM))
+
+    return hook
