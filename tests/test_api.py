@@ -231,3 +231,22 @@ def test_finished_run_loads(client: TestClient, tmp_path: Path) -> None:
     assert done["status"] == "succeeded", done["error"]
     models = load_run(tmp_path / "jobs" / job["id"])
     assert models.env == "tower2d"
+
+
+def test_train_job_records_and_streams_to_the_live_viewer(tmp_path: Path) -> None:
+    from app.recording import verify_rrd
+    from tests.servers import free_port
+
+    settings = Settings(data_dir=tmp_path, rerun_port=free_port(), rerun_web_port=free_port(),
+                        max_scenarios=5000, max_steps=5000)
+    with TestClient(create_app(settings)) as c:
+        info = c.get("/api/info").json()
+        assert info["rerun_web_url"].startswith(f"http://127.0.0.1:{settings.rerun_web_port}/")
+        job = c.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
+        assert job["links"]["rerun"] == info["rerun_web_url"]
+        done = wait_for(c, job["id"], {"succeeded", "failed"})
+        assert done["status"] == "succeeded", done["error"]
+        import httpx
+
+        assert httpx.get(info["rerun_web_url"], timeout=10).status_code == 200
+    verify_rrd(tmp_path / "jobs" / job["id"] / "recording.rrd")
