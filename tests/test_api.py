@@ -250,3 +250,16 @@ def test_train_job_records_and_streams_to_the_live_viewer(tmp_path: Path) -> Non
 
         assert httpx.get(info["rerun_web_url"], timeout=10).status_code == 200
     verify_rrd(tmp_path / "jobs" / job["id"] / "recording.rrd")
+
+
+def test_mpcu_serve_refuses_a_public_bind_without_token(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "MPCU_TOKEN"} | {"MPCU_DATA_DIR": str(tmp_path)}
+    r = subprocess.run([sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())",
+                        "serve", "--host", "0.0.0.0", "--port", "1"], env=env, capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2
+    assert r.stderr.count("\n") == 1 and "MPCU_TOKEN" in r.stderr
