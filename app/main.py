@@ -162,7 +162,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             config = KINDS[body.kind].validate_json(json.dumps(body.config))
         except ValidationError as exc:
             raise RequestValidationError([
-                {**e, "loc": ("body", "config", *e.get("loc", ()))} for e in exc.errors(include_url=False)
+                {**e, "loc": ("body", "config", *(e.get("loc") or _field_of(str(e.get("msg", "")))))}
+                for e in exc.errors(include_url=False)
             ]) from None
         values = KINDS[body.kind].dump_python(config, mode="json")
         _check_limits(body.kind, values, lab)
@@ -266,6 +267,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         return {"models": shipped + trained}
 
     return app
+
+
+def _field_of(message: str) -> tuple[str, ...]:
+    """The field a core ``__post_init__`` check names (its messages start with the field)."""
+    if "unknown scene" in message:
+        return ("env",)
+    if "unknown planner" in message:
+        return ("planner",)
+    match = re.search(r"(?:Value error, )?([a-z_]+) must", message)
+    return (match.group(1),) if match else ()
 
 
 def _check_limits(kind: str, values: dict[str, Any], lab: Lab) -> None:

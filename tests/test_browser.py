@@ -1,0 +1,225 @@
+"""The dashboard in real Chromium against a real lab server: start a train job from the form, watch it succeed."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from urllib.parse import urljoin, urlsplit
+
+import pytest
+from playwright.sync_api import BrowserContext, ConsoleMessage, Page, Route, expect, sync_playwright
+
+from tests.support import REPO_ROOT
+
+CHROMIUM = Path("/usr/bin/chromium")
+"""Debian's Chromium (``apt-get install chromium``); the test never downloads a browser."""
+CHROMIUM_ARGS = [
+    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+    "--disable-component-update", "--no-first-run",
+]
+LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost"})
+SERVER_START_S = 120.0
+"""The server imports torch, mujoco and rerun and starts the rerun viewer: generous on 2 busy cores."""
+JOB_TIMEOUT_MS = 240_000
+"""A train job of 300 scenarios and 200 steps (plus its curiosity steps and a short evaluation)."""
+SCREENSHOT = Path("/tmp/dashboard.png")
+
+pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LabServer:
+    """A lab server running as a uvicorn subprocess."""
+
+    url: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+    def log_tail(self, chars: int = 4000) -> str:
+        return self.log_path.read_text(errors="replace")[-chars:]
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        port: int = sock.getsockname()[1]
+        return port
+
+
+def wait_healthy(server: LabServer, timeout_s: float) -> None:
+    """Poll ``GET /healthz`` until it answers ok; fail with the server's log if it dies or never does."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if server.process.poll() is not None:
+            pytest.fail(f"server exited with {server.process.returncode}:\n{server.log_tail()}")
+        try:
+            with urllib.request.urlopen(f"{server.url}/healthz", timeout=2) as response:
+                if response.status == 200:
+                    return
+        except (urllib.error.URLError, ConnectionError, TimeoutError):
+            pass
+        time.sleep(0.25)
+    pytest.fail(f"server not healthy after {timeout_s:.0f} s:\n{server.log_tail()}")
+
+
+def stop(process: subprocess.Popen[bytes]) -> None:
+    """Stop the server by its PID: terminate, then kill if it lingers."""
+    if process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait(timeout=15)
+
+
+@pytest.fixture(scope="module")
+def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
+    """The real server (``uvicorn app.main:app``) on free loopback ports, with a fresh data dir."""
+    root = tmp_path_factory.mktemp("lab")
+    port = free_port()
+    # Inherited MPCU_* settings (a token, other ports) would make the run depend on the caller's shell.
+    env = {key: value for key, value in os.environ.items() if not key.startswith("MPCU_")}
+    env.update({
+        "MPCU_DATA_DIR": str(root / "data"),
+        "MPCU_PORT": str(port),
+        "MPCU_RERUN_PORT": str(free_port()),
+        "MPCU_RERUN_WEB_PORT": str(free_port()),
+        "MPCU_VISER_PORT": str(free_port()),
+        "OMP_NUM_THREADS": "1",
+    })
+    log_path = root / "server.log"
+    with log_path.open("wb") as log:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1", "--port", str(port)],
+            cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
+        )
+    server = LabServer(url=f"http://127.0.0.1:{port}", process=process, log_path=log_path)
+    try:
+        wait_healthy(server, SERVER_START_S)
+        yield server
+    finally:
+        stop(process)
+
+
+@dataclasses.dataclass(kw_only=True)
+class Browser:
+    """A Chromium context that only reaches loopback, and the off-host requests it refused."""
+
+    context: BrowserContext
+    blocked: list[str]
+
+
+@pytest.fixture
+def browser(tmp_path: Path) -> Iterator[Browser]:
+    """Debian's Chromium with a fresh profile; every request off loopback is aborted (hermetic)."""
+    blocked: list[str] = []
+
+    def only_loopback(route: Route) -> None:
+        if urlsplit(route.request.url).hostname in LOOPBACK_HOSTS:
+            route.continue_()
+        else:
+            blocked.append(route.request.url)
+            route.abort()
+
+    with sync_playwright() as playwright:
+        context = playwright.chromium.launch_persistent_context(
+            str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
+            viewport={"width": 1440, "height": 900},
+        )
+        try:
+            context.route("**/*", only_loopback)
+            yield Browser(context=context, blocked=blocked)
+        finally:
+            context.close()
+
+
+def console_errors(page: Page) -> list[str]:
+    """A list that fills with the page's console errors and uncaught exceptions."""
+    errors: list[str] = []
+
+    def on_console(message: ConsoleMessage) -> None:
+        if message.type == "error":
+            errors.append(f"console: {message.text} ({message.location.get('url', '')})")
+
+    page.on("console", on_console)
+    page.on("pageerror", lambda error: errors.append(f"pageerror: {error}"))
+    return errors
+
+
+def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Browser) -> None:
+    page = browser.context.new_page()
+    errors = console_errors(page)
+
+    response = page.goto(f"{lab_server.url}/")
+    assert response is not None and response.status == 200
+    expect(page).to_have_title(re.compile("MPCu Lab"))
+    expect(page.locator("#job-form")).to_be_visible()
+    expect(page.locator("header a[href='/docs']")).to_be_visible()
+    expect(page.locator("#f-env option[value='tower2d']")).to_have_count(1)  # scenes come from /api/info
+
+    page.select_option("#f-kind", "train")
+    page.select_option("#f-env", "tower2d")
+    page.fill("#f-n", "300")
+    page.fill("#f-steps", "200")
+    page.fill("#f-seed", "0")
+    with page.expect_response(lambda r: urlsplit(r.url).path == "/api/jobs" and r.request.method == "POST") as posted:
+        page.click("#f-submit")
+    assert posted.value.status == 201, posted.value.text()
+    job_id = posted.value.json()["id"]
+
+    # The new job appears without a reload, with a progress bar fed by its event stream.
+    row = page.locator(f"tr[data-job-id='{job_id}']")
+    bar = row.locator("[role=progressbar]")
+    expect(bar).to_be_visible()
+    expect(row).to_have_attribute("data-status", "succeeded", timeout=JOB_TIMEOUT_MS)
+    expect(bar).to_have_attribute("aria-valuenow", "100")
+    expect(row.locator(".badge.succeeded")).to_be_visible()
+    assert int(row.get_attribute("data-events") or "0") >= 1, "no server-sent event reached the page"
+
+    # Every artifact the API lists is a download link on the row, and the links work.
+    listed = page.request.get(f"{lab_server.url}/api/jobs/{job_id}/artifacts").json()["artifacts"]
+    links = row.locator("a.artifact")
+    expect(links).to_have_count(len(listed))
+    assert {a["name"] for a in listed} == set(links.all_text_contents())
+    assert "recording.rrd" in {a["name"] for a in listed}
+    href = links.first.get_attribute("href")
+    assert href is not None
+    assert page.request.get(urljoin(lab_server.url, href)).status == 200
+
+    rerun = row.locator("a.rerun-link")
+    expect(rerun).to_have_count(1)
+    viewer_url = rerun.get_attribute("href")
+    assert viewer_url is not None
+
+    assert not re.search(r"\b(null|undefined|NaN)\b", row.inner_text()), row.inner_text()
+
+    page.screenshot(path=str(SCREENSHOT), full_page=True)
+    assert errors == [], errors
+    assert browser.blocked == [], f"the dashboard reached off-host: {browser.blocked}"
+
+    # A config the server refuses (422) is shown inline, on the field it names. Last, because Chromium
+    # logs the refused request as a console error.
+    page.fill("#f-n", "1000000000")
+    page.click("#f-submit")
+    expect(page.locator("#form-error")).to_contain_text("n")
+    expect(page.locator("#field-n")).to_have_class(re.compile(r"\binvalid\b"))
+    expect(page.locator("#field-n .field-error")).to_be_visible()
+    expect(page.locator("#jobs-body tr")).to_have_count(1)
+
+    # The live rerun web viewer for this job loads from the lab, on loopback.
+    viewer = browser.context.new_page()
+    viewer_response = viewer.goto(viewer_url, wait_until="domcontentloaded")
+    assert viewer_response is not None and viewer_response.status == 200, viewer_url
+    expect(viewer.locator("canvas").first).to_be_visible(timeout=30_000)  # the viewer is one wasm canvas
