@@ -81,7 +81,10 @@ def test_train_job_streams_events_and_becomes_a_model(client: TestClient) -> Non
     assert events[-1]["status"] == "succeeded", events[-1]["error"]
     steps = [e["progress"]["step"] for e in events if e["status"] == "running"]
     assert (steps and steps == sorted(steps)) or len({e["progress"]["phase"] for e in events}) > 1
-    assert any("heldout_dynamics_loss" in e["progress"]["metrics"] for e in events)
+    # Events carry the latest state (a fast phase may fall between two polls); metrics do arrive,
+    # and the result holds the held-out losses.
+    assert any(e["progress"]["metrics"] for e in events)
+    assert "heldout_dynamics_loss" in events[-1]["result"] and "heldout_curiosity_loss" in events[-1]["result"]
     models = client.get("/api/models").json()["models"]
     assert {"default-tower2d", "default-tower3d", job["id"]} <= {m["id"] for m in models}
     names = {a["name"] for a in client.get(f"/api/jobs/{job['id']}/artifacts").json()["artifacts"]}

@@ -387,6 +387,9 @@ def test_die_with_parent_stops_the_viewer_when_its_owner_is_killed() -> None:
         while alive(pid) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert not alive(pid)
+        # The kernel may finish tearing the listeners down a moment after the process is gone.
+        while (port_open(grpc_port) or port_open(web_port)) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert not port_open(grpc_port) and not port_open(web_port)
     finally:
         if owner.poll() is None:
