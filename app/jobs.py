@@ -146,13 +146,16 @@ class _Reporter:
         self.started = time.time()
         self._last_check = 0.0
         self._stop = False
+        self._metrics: dict[str, float] = {}
         self.on_metrics: Callable[[int, dict[str, float]], None] | None = None
 
     def progress(self, *, step: int, total: int, phase: str, metrics: dict[str, float]) -> None:
         elapsed = time.time() - self.started
         eta = elapsed * (total - step) / step if step > 0 else None
+        # A report without figures (generation, evaluation) keeps the latest ones on show.
+        self._metrics = metrics or self._metrics
         ok = self.store.set_progress(self.spec.job_id, self.spec.attempt, {
-            "step": step, "total": total, "phase": phase, "metrics": metrics, "eta_s": eta,
+            "step": step, "total": total, "phase": phase, "metrics": self._metrics, "eta_s": eta,
         })
         if not ok:  # the job moved on without us (cancelled, interrupted): stop
             self._stop = True
@@ -185,7 +188,7 @@ def _run_kind(
                         should_stop=rep.should_stop)
         return {"scenarios": meta["n"], "env": meta["env"]}
     if kind == "train":
-        return _run_train(TrainJobConfig(**config), job_dir, rep, store, spec, on_progress)
+        return _run_train(TrainJobConfig(**config), job_dir, rep, store, spec)
     if kind == "evaluate":
         from mpcu.evaluate import EvalConfig, evaluate, export_records
         from mpcu.storage import load_run, write_json
@@ -202,14 +205,18 @@ def _run_kind(
     raise ValueError(f"unknown job kind {kind!r}")
 
 
+EVAL_EPISODES = 50
+"""Held-out layouts of the evaluation that ends every train job."""
+
+
 def _run_train(
-    cfg: TrainJobConfig, job_dir: Path, rep: _Reporter, store: JobStore, spec: WorkerSpec,
-    on_progress: Callable[[Any], None],
+    cfg: TrainJobConfig, job_dir: Path, rep: _Reporter, store: JobStore, spec: WorkerSpec
 ) -> dict[str, Any]:
     from app.recording import TrainRecorder
     from mpcu.data import generate
     from mpcu.envs import make_env
     from mpcu.evaluate import EvalConfig, evaluate
+    from mpcu.progress import Progress
     from mpcu.storage import (
         load_dataset,
         load_train_state,
@@ -220,6 +227,17 @@ def _run_train(
     from mpcu.train import train
 
     env = make_env(cfg.env)
+    # One bar over the job's stages: scenarios generated, optimiser steps, evaluation episodes.
+    generating = cfg.data is None and not (job_dir / "dataset.npz").exists()
+    n_gen = cfg.n if generating else 0
+    grand_total = n_gen + cfg.steps + cfg.curiosity_steps + EVAL_EPISODES
+
+    def staged(offset: int, phase: str | None = None) -> Callable[[Progress], None]:
+        def on_progress(p: Progress) -> None:
+            rep.progress(step=offset + p.step, total=grand_total, phase=phase or p.phase, metrics=dict(p.metrics))
+
+        return on_progress
+
     if cfg.data is not None:
         source = store.get(cfg.data)
         if source is None or source["kind"] != "generate" or source["status"] != Status.SUCCEEDED:
@@ -229,7 +247,7 @@ def _run_train(
         data_path = job_dir / "dataset.npz"
         if not data_path.exists():
             generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path,
-                     on_progress=on_progress, should_stop=rep.should_stop)
+                     on_progress=staged(0, "generate"), should_stop=rep.should_stop)
     data = load_dataset(data_path)
     if data.meta["env"] != cfg.env:
         raise ValueError(f"dataset is for {data.meta['env']}, not {cfg.env}")
@@ -246,11 +264,13 @@ def _run_train(
                 recorder.log_metrics(int(row["step"]), {k: v for k, v in row.items() if k not in ("step",)})
         recorder.log_trajectories(data.states[:3], box_edge=env.box_edge, ball_radius=env.config.ball_radius,
                                   control_dt=env.control_dt, categories=env.categories)
-        result = train(data, cfg.train_config(), on_progress=on_progress, should_stop=rep.should_stop,
+        result = train(data, cfg.train_config(), on_progress=staged(n_gen), should_stop=rep.should_stop,
                        on_checkpoint=lambda s: save_train_state(state_path, s), resume=resume)
         save_run(job_dir, result.models, history=result.history, summary=result.summary)
         rep.on_metrics = None
-        summary = evaluate(EvalConfig(env=cfg.env, planner="gradient", episodes=50, seed=1), result.models).summary
+        eval_stage = staged(n_gen + cfg.steps + cfg.curiosity_steps, "evaluate")
+        summary = evaluate(EvalConfig(env=cfg.env, planner="gradient", episodes=EVAL_EPISODES, seed=1),
+                           result.models, on_progress=eval_stage).summary
         recorder.log_evaluation(summary)
         write_json(job_dir / "evaluation.json", summary)
     return {**result.summary, "interaction_rate": summary["interaction_rate"],
