@@ -101,7 +101,11 @@ def _blueprint(n_scenarios: int) -> rrb.Blueprint:
             ),
             rrb.Vertical(scenes, rrb.TextDocumentView(origin="evaluation", name="evaluation"), row_shares=[3, 1]),
         ),
-        collapse_panels=True,
+        # Open on the `step` timeline, where the loss curves live; the time panel stays visible so
+        # the `time` timeline (the 3-D trajectories) is one click away.
+        rrb.TimePanel(timeline="step", state="expanded"),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
     )
 
 
