@@ -257,6 +257,8 @@ def _run_train(
         print(f"resuming from step {resume.step}")
     recorder = TrainRecorder(job_dir / "recording.rrd", recording_id=f"{spec.job_id}-{spec.attempt}",
                              live_url=spec.rerun_url)
+    print(f"recording to {job_dir / 'recording.rrd'}; live viewer: "
+          f"{spec.rerun_url if recorder.live else 'off'}")
     with recorder:
         rep.on_metrics = recorder.log_metrics
         if resume is not None:
