@@ -61,7 +61,7 @@ class Lab:
         rerun_grpc: str | None = None
         if settings.rerun_enabled:
             try:
-                from app.recording import LiveViewer
+                from app.viewer import LiveViewer
 
                 self.viewer = LiveViewer(grpc_port=settings.rerun_port, web_port=settings.rerun_web_port,
                                          log_path=settings.data_dir / "rerun-viewer.log", die_with_parent=True)

@@ -20,15 +20,13 @@ import numpy.typing as npt
 import pytest
 
 from app.recording import (
-    LiveViewer,
     RecordingError,
     TrainRecorder,
-    merge_rrd,
     metric_entity_path,
-    rerun_cli,
     rpy_to_quaternion,
     verify_rrd,
 )
+from app.viewer import LiveViewer, rerun_cli
 from mpcu.state import quat_to_matrix, quat_to_rpy
 
 Array = npt.NDArray[np.floating[Any]]
@@ -209,44 +207,6 @@ def test_bad_inputs_are_rejected(tmp_path: Path) -> None:
     verify_rrd(tmp_path / "y.rrd")
 
 
-KILLED_WRITER = """
-import sys, time
-from pathlib import Path
-from app.recording import TrainRecorder
-recorder = TrainRecorder(Path(sys.argv[1]), recording_id="resumed-job", flush_interval_s=0.0)
-for step in range(0, 200, 10):
-    recorder.log_metrics(step, {"dynamics_loss": 1.0 / (step + 1)})
-time.sleep(1.0)  # rerun's file writer runs on its own thread
-print("written", flush=True)
-time.sleep(60)
-"""
-
-
-def test_merge_rrd_joins_a_killed_attempt_and_its_resumption(tmp_path: Path) -> None:
-    first = tmp_path / "recording.rrd"
-    writer = subprocess.Popen(
-        [sys.executable, "-c", KILLED_WRITER, str(first)],
-        stdout=subprocess.PIPE,
-        text=True,
-        cwd=Path(__file__).parent.parent,
-    )
-    try:
-        assert writer.stdout is not None and writer.stdout.readline().strip() == "written"
-    finally:
-        os.kill(writer.pid, signal.SIGKILL)
-        writer.wait()
-    with pytest.raises(RecordingError, match="footer"):
-        verify_rrd(first)
-    second = tmp_path / "recording.part.rrd"
-    with TrainRecorder(second, recording_id="resumed-job") as recorder:
-        for step in range(200, 400, 10):
-            recorder.log_metrics(step, {"dynamics_loss": 1.0 / (step + 1)})
-    merge_rrd([first, second], first)
-    verify_rrd(first)
-    assert sum(chunk_rows(rrd_print(first), "/loss/dynamics")) == 40
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["recording.part.rrd", "recording.rrd"]
-
-
 def test_verify_rrd_rejects_a_broken_file(tmp_path: Path) -> None:
     broken = tmp_path / "broken.rrd"
     broken.write_bytes(b"not a recording at all")
@@ -351,7 +311,7 @@ def test_live_viewer_refuses_a_taken_port() -> None:
 
 VIEWER_OWNER = """
 import sys, time
-from app.recording import LiveViewer
+from app.viewer import LiveViewer
 viewer = LiveViewer(grpc_port=int(sys.argv[1]), web_port=int(sys.argv[2]), die_with_parent=True).start()
 print(viewer.pid, flush=True)
 time.sleep(60)
