@@ -25,7 +25,7 @@ from mpcu.models import TrainedModels, to_model_state
 from mpcu.objectives import curiosity_objective
 from mpcu.planners import PLANNERS, make_planner
 from mpcu.progress import Progress, ProgressFn
-from mpcu.sim import Simulator
+from mpcu.sim import Rollouts, Simulator
 from mpcu.state import FloatArray
 
 MOVED_FRACTION = 0.1
@@ -155,7 +155,11 @@ class Outcome:
 
 def measure(env: Env, sim: Simulator, qpos: FloatArray, qvel: FloatArray, action: FloatArray) -> Outcome:
     """Simulate ``action [B, A]`` from ``qpos, qvel`` and measure the boxes."""
-    rollouts = sim.run(qpos, qvel, action)
+    return outcome_of(env, sim.run(qpos, qvel, action))
+
+
+def outcome_of(env: Env, rollouts: Rollouts) -> Outcome:
+    """Measure the boxes of simulated scenarios (first against last state)."""
     start, end = env.box_positions(rollouts.qpos[:, 0]), env.box_positions(rollouts.qpos[:, -1])
     disp = np.linalg.norm(end - start, axis=-1)
     return Outcome(displacement=disp, moved=disp > MOVED_FRACTION * env.box_edge,

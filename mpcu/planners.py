@@ -40,6 +40,10 @@ class Plan:
     """Objective evaluations spent (one per action scored)."""
     all_iterates: torch.Tensor | None = None
     """``[K, R, H, A]`` every iterate of every restart (``gradient`` only)."""
+    all_scores: torch.Tensor | None = None
+    """``[K, R]`` objective value of every iterate of every restart (``gradient`` only)."""
+    best_restart: int = 0
+    """The restart that produced ``action`` (restart 0 starts at ``initial``)."""
 
 
 class Planner(Protocol):
@@ -127,7 +131,7 @@ class GradientPlanner:
         return Plan(
             action=every[k_best, r_best].clone(), score=float(all_scores[k_best, r_best]),
             iterates=every[:, r_best], iterate_scores=all_scores[:, r_best],
-            evaluations=restarts * iterations, all_iterates=every,
+            evaluations=restarts * iterations, all_iterates=every, all_scores=all_scores, best_restart=r_best,
         )
 
 

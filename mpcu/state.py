@@ -58,6 +58,53 @@ def quat_to_matrix(quat: FloatArray) -> FloatArray:
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+def rpy_to_matrix(rpy: FloatArray) -> FloatArray:
+    """Rotation matrices ``[..., 3, 3]`` from roll, pitch, yaw ``[..., 3]`` (``R = Rz Ry Rx``)."""
+    cr, sr = np.cos(rpy[..., 0]), np.sin(rpy[..., 0])
+    cp, sp = np.cos(rpy[..., 1]), np.sin(rpy[..., 1])
+    cy, sy = np.cos(rpy[..., 2]), np.sin(rpy[..., 2])
+    rows = [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def matrix_to_rpy(matrix: FloatArray) -> FloatArray:
+    """Roll, pitch, yaw ``[..., 3]`` of rotation matrices ``[..., 3, 3]`` (inverse of :func:`rpy_to_matrix`)."""
+    roll = np.arctan2(matrix[..., 2, 1], matrix[..., 2, 2])
+    pitch = np.arcsin(np.clip(-matrix[..., 2, 0], -1.0, 1.0))
+    yaw = np.arctan2(matrix[..., 1, 0], matrix[..., 0, 0])
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def rot6d_to_matrix(rot6d: FloatArray) -> FloatArray:
+    """The nearest rotation ``[..., 3, 3]`` to 6-D features ``[..., 6]`` (Gram-Schmidt on the two columns).
+
+    A model's predicted features need not be orthonormal; this is the projection of
+    Zhou et al. 2019 that turns them back into a rotation.
+    """
+    a, b = rot6d[..., 0:3], rot6d[..., 3:6]
+    c0 = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-12)
+    b = b - (c0 * b).sum(-1, keepdims=True) * c0
+    c1 = b / np.maximum(np.linalg.norm(b, axis=-1, keepdims=True), 1e-12)
+    return np.stack([c0, c1, np.cross(c0, c1)], axis=-1)
+
+
+def rpy_to_quat(rpy: FloatArray) -> FloatArray:
+    """Quaternions ``(w, x, y, z)`` ``[..., 4]`` (MuJoCo's and viser's order) from roll, pitch, yaw ``[..., 3]``."""
+    half = np.asarray(rpy, dtype=np.float64) / 2.0
+    cr, cp, cy = np.cos(half[..., 0]), np.cos(half[..., 1]), np.cos(half[..., 2])
+    sr, sp, sy = np.sin(half[..., 0]), np.sin(half[..., 1]), np.sin(half[..., 2])
+    return np.stack([
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ], axis=-1)
+
+
 def rpy_to_rot6d(rpy: torch.Tensor) -> torch.Tensor:
     """Continuous 6-D rotation features (first two columns of ``R``) from rpy ``[..., 3]``.
 

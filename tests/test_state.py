@@ -42,3 +42,18 @@ def test_rpy_of_axis_rotations() -> None:
         expected = np.zeros(3)
         expected[axis] = angle
         np.testing.assert_allclose(quat_to_rpy(np.asarray([quat])), [expected], atol=1e-12)
+
+
+def test_rotation_conversions_agree() -> None:
+    from mpcu.state import matrix_to_rpy, quat_to_matrix, rot6d_to_matrix, rpy_to_matrix, rpy_to_quat, rpy_to_rot6d
+
+    rpy = np.random.default_rng(1).uniform([-3, -1.5, -3], [3, 1.5, 3], size=(200, 3))
+    matrix = rpy_to_matrix(rpy)
+    np.testing.assert_allclose(matrix @ np.swapaxes(matrix, -1, -2), np.broadcast_to(np.eye(3), matrix.shape),
+                               atol=1e-12)
+    np.testing.assert_allclose(matrix_to_rpy(matrix), rpy, atol=1e-9)
+    np.testing.assert_allclose(quat_to_matrix(rpy_to_quat(rpy)), matrix, atol=1e-12)
+    np.testing.assert_allclose(rot6d_to_matrix(rpy_to_rot6d(torch.from_numpy(rpy)).numpy()), matrix, atol=1e-12)
+    # Gram-Schmidt turns perturbed features back into the nearest-by-construction rotation.
+    noisy = rpy_to_rot6d(torch.from_numpy(rpy)).numpy() * 1.3
+    np.testing.assert_allclose(rot6d_to_matrix(noisy), matrix, atol=1e-12)
