@@ -17,16 +17,16 @@ def serve(argv: Sequence[str]) -> int:
 
     import uvicorn
 
-    from app.main import is_loopback
-    from app.settings import get_settings
+    from app.settings import get_settings, is_loopback
 
     settings = get_settings()
     parser = core_cli._Parser(prog="mpcu serve", description="Start the lab server (FastAPI + uvicorn).")
     parser.add_argument("--host", default=settings.host, help="bind address (default MPCU_HOST or 127.0.0.1)")
     parser.add_argument("--port", type=int, default=settings.port, help="port (default MPCU_PORT or 8000)")
     args = parser.parse_args(list(argv))
-    if not is_loopback(args.host) and not settings.token:
-        sys.stderr.write("mpcu: error: binding beyond loopback needs MPCU_TOKEN (mutating requests require it)\n")
+    if not is_loopback(args.host) and not settings.token and not settings.allow_open:
+        sys.stderr.write("mpcu: error: binding beyond loopback needs MPCU_TOKEN (mutating requests require it)"
+                         " or MPCU_ALLOW_OPEN=1 for a local demo\n")
         return core_cli.EXIT_USAGE
     os.environ["MPCU_HOST"], os.environ["MPCU_PORT"] = args.host, str(args.port)
     get_settings.cache_clear()

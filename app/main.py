@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ipaddress
 import json
 import re
 import secrets
@@ -39,15 +38,6 @@ class JobRequest(BaseModel):
     config: dict[str, Any] = Field(default_factory=dict)
 
 
-def is_loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 class Lab:
     """The running lab's state, created in the lifespan hook."""
 
@@ -64,18 +54,42 @@ class Lab:
                 from app.viewer import LiveViewer
 
                 self.viewer = LiveViewer(grpc_port=settings.rerun_port, web_port=settings.rerun_web_port,
+                                         host=settings.host, url_host=settings.link_host,
                                          log_path=settings.data_dir / "rerun-viewer.log", die_with_parent=True)
                 self.viewer.start()
                 self.rerun_web_url, rerun_grpc = self.viewer.web_url, self.viewer.grpc_url
             except Exception as exc:  # the lab works without the live viewer; recordings still land
                 print(f"mpcu: live rerun viewer unavailable: {exc}")
                 self.viewer = None
+        self.scene: Any = None
+        self.scene_url: str | None = None
+        if settings.scene_enabled:
+            self._start_scene(rerun_grpc)
         self.interrupted = self.store.interrupt_running()
         self.supervisor = Supervisor(self.store, settings.jobs_dir, max_concurrent=settings.max_concurrent_jobs,
                                      rerun_url=rerun_grpc, paused=settings.paused)
         self.supervisor.start()
 
+    def _start_scene(self, rerun_grpc: str | None) -> None:
+        from app.jobs import resolve_model
+        from app.scene import ModelCatalog, SceneServer
+
+        def models(env: str) -> list[tuple[str, str]]:
+            trained = [(j["id"], f"train job {j['id']}") for j in self.store.list_jobs()
+                       if j["kind"] == "train" and j["status"] == Status.SUCCEEDED and j["config"].get("env") == env]
+            return [(f"default-{env}", "shipped"), *trained]
+
+        def resolve(model_id: str, env: str) -> Path:
+            return resolve_model(model_id, env, self.store, self.settings.jobs_dir)
+
+        s = self.settings
+        self.scene = SceneServer(ModelCatalog(models, resolve), host=s.host, port=s.viser_port,
+                                 live_url=rerun_grpc, sessions_dir=s.data_dir / "scene-sessions").start()
+        self.scene_url = f"http://{s.link_host}:{self.scene.port}/"
+
     def close(self) -> None:
+        if self.scene is not None:
+            self.scene.stop()
         self.supervisor.stop()
         if self.viewer is not None:
             self.viewer.stop()
@@ -96,8 +110,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         s = settings or get_settings()
-        if not is_loopback(s.host) and not s.token:
-            raise RuntimeError("MPCU_HOST is not loopback: set MPCU_TOKEN, mutating requests will require it")
+        if s.open_without_token:
+            raise RuntimeError("MPCU_HOST is not loopback: set MPCU_TOKEN (mutating requests will require it) "
+                               "or MPCU_ALLOW_OPEN=1 for a local demo")
         lab = Lab(s)
         app.state.lab = lab
         try:
@@ -134,7 +149,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             "created_at": job["created_at"], "started_at": job["started_at"], "finished_at": job["finished_at"],
             "error": job["error"], "progress": progress, "result": job["result"], "attempt": job["attempt"],
             "links": {"self": base, "events": f"{base}/events", "artifacts": f"{base}/artifacts",
-                      "rerun": lab.rerun_web_url if job["kind"] == "train" else None, "scene": None},
+                      "rerun": lab.rerun_web_url if job["kind"] == "train" else None,
+                      "scene": lab.scene_url if job["kind"] == "train" and job["status"] == Status.SUCCEEDED else None},
         }
 
     @app.get("/", include_in_schema=False)
@@ -152,7 +168,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     def info(lab: LabDep) -> dict[str, Any]:
         s = lab.settings
         return {"version": mpcu.__version__, "envs": list(ENV_NAMES), "kinds": list(KINDS),
-                "planners": list(PLANNERS), "rerun_web_url": lab.rerun_web_url, "scene_url": None,
+                "planners": list(PLANNERS), "rerun_web_url": lab.rerun_web_url, "scene_url": lab.scene_url,
                 "limits": {"max_scenarios": s.max_scenarios, "max_steps": s.max_steps,
                            "max_episodes": s.max_episodes, "max_concurrent_jobs": s.max_concurrent_jobs}}
 

@@ -20,12 +20,14 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from app.viewer import RecordingError, port_open, rerun_cli
+from mpcu.state import rpy_to_quat
 
 __all__ = [
     "RecordingError",
     "TrainRecorder",
     "metric_entity_path",
     "rpy_to_quaternion",
+    "send_trajectory",
     "verify_rrd",
 ]
 
@@ -62,14 +64,7 @@ def rpy_to_quaternion(rpy: FloatArray) -> FloatArray:
 
     The rotation is ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, the layout of ``mpcu/state.py``.
     """
-    half = np.asarray(rpy, dtype=np.float64) / 2.0
-    cr, cp, cy = np.cos(half[..., 0]), np.cos(half[..., 1]), np.cos(half[..., 2])
-    sr, sp, sy = np.sin(half[..., 0]), np.sin(half[..., 1]), np.sin(half[..., 2])
-    w = cr * cp * cy + sr * sp * sy
-    x = sr * cp * cy - cr * sp * sy
-    y = cr * sp * cy + sr * cp * sy
-    z = cr * cp * sy - sr * sp * cy
-    return np.stack([x, y, z, w], axis=-1)
+    return np.roll(rpy_to_quat(rpy), -1, axis=-1)
 
 
 def _blueprint(n_scenarios: int) -> rrb.Blueprint:
@@ -246,49 +241,14 @@ class TrainRecorder:
         arr = np.asarray(states, dtype=np.float64)
         if arr.ndim != 4 or arr.shape[-1] != 13:
             raise ValueError(f"states must be [K, T+1, N, 13], got shape {arr.shape}")
-        n_scen, n_times, n_obj, _ = arr.shape
-        if len(categories) != n_obj:
-            raise ValueError(f"categories has {len(categories)} entries for {n_obj} objects")
-        times = rr.TimeColumn(TIME_TIMELINE, duration=np.arange(n_times, dtype=np.float64) * control_dt)
+        if len(categories) != arr.shape[2]:
+            raise ValueError(f"categories has {len(categories)} entries for {arr.shape[2]} objects")
         with self._lock:
             self._check_open()
-            for k in range(n_scen):
-                root = f"scenarios/{k}"
-                self._log_floor(root, arr[k, :, :, 0:3], margin=4 * max(box_edge, ball_radius))
-                n_balls = n_boxes = 0
-                for i, category in enumerate(categories):
-                    pos, quat = arr[k, :, i, 0:3], rpy_to_quaternion(arr[k, :, i, 6:9])
-                    if int(category) == _BALL_CATEGORY:
-                        name = "ball" if n_balls == 0 else f"ball{n_balls}"
-                        n_balls += 1
-                        columns = rr.Ellipsoids3D.columns(
-                            centers=pos,
-                            half_sizes=np.full((n_times, 3), ball_radius),
-                            quaternions=quat,
-                            colors=np.tile(_BALL_RGBA, (n_times, 1)).astype(np.uint8),
-                        )
-                        self._stream.log(
-                            f"{root}/{name}_path",
-                            rr.LineStrips3D([pos], colors=[_BALL_RGBA], radii=[ball_radius / 10]),
-                            static=True,
-                        )
-                    else:
-                        name = f"box{n_boxes}"
-                        color = _BOX_RGBA[n_boxes % len(_BOX_RGBA)]
-                        n_boxes += 1
-                        self._stream.log(
-                            f"{root}/{name}",
-                            rr.Boxes3D.from_fields(fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
-                            static=True,
-                        )
-                        columns = rr.Boxes3D.columns(
-                            centers=pos,
-                            half_sizes=np.full((n_times, 3), box_edge / 2),
-                            quaternions=quat,
-                            colors=np.tile(color, (n_times, 1)).astype(np.uint8),
-                        )
-                    self._stream.send_columns(f"{root}/{name}", indexes=[times], columns=columns)
-            self._stream.send_blueprint(_blueprint(n_scen))
+            for k in range(arr.shape[0]):
+                send_trajectory(self._stream, f"scenarios/{k}", arr[k], box_edge=box_edge, ball_radius=ball_radius,
+                                control_dt=control_dt, categories=categories)
+            self._stream.send_blueprint(_blueprint(arr.shape[0]))
 
     def close(self) -> None:
         """Flush the buffer and close the sinks, leaving a complete ``.rrd`` (idempotent).
@@ -333,20 +293,69 @@ class TrainRecorder:
         self._values = {}
         self._last_flush = time.monotonic()
 
-    def _log_floor(self, root: str, positions: FloatArray, *, margin: float) -> None:
-        """A thin slab under every position the scenario visits (``positions`` ``[T+1, N, 3]``)."""
-        low = positions[..., :2].reshape(-1, 2).min(axis=0) - margin
-        high = positions[..., :2].reshape(-1, 2).max(axis=0) + margin
-        thickness = 0.002
-        centre = [(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, -thickness / 2]
-        half = [(high[0] - low[0]) / 2, (high[1] - low[1]) / 2, thickness / 2]
-        self._stream.log(
-            f"{root}/floor",
-            rr.Boxes3D(
-                centers=[centre], half_sizes=[half], colors=[_FLOOR_RGBA], fill_mode=rr.components.FillMode.Solid
-            ),
-            static=True,
-        )
+
+def send_trajectory(
+    stream: rr.RecordingStream,
+    root: str,
+    states: FloatArray,
+    *,
+    box_edge: float,
+    ball_radius: float,
+    control_dt: float,
+    categories: Sequence[int],
+    floor: bool = True,
+    alpha: int = 255,
+) -> None:
+    """Send one trajectory under ``root`` over the ``time`` timeline: ``root/ball`` (an ellipsoid),
+    ``root/box{i}`` (cubes), ``root/ball_path`` and, with ``floor``, a slab ``root/floor`` at z = 0.
+
+    Args:
+        states: object states ``[T+1, N, 13]`` (layout of ``mpcu/state.py``).
+        alpha: opacity of every body's colour (a model's prediction is drawn translucent).
+    """
+    n_times = states.shape[0]
+    times = rr.TimeColumn(TIME_TIMELINE, duration=np.arange(n_times, dtype=np.float64) * control_dt)
+    if floor:
+        _log_floor(stream, root, states[:, :, 0:3], margin=4 * max(box_edge, ball_radius))
+    n_balls = n_boxes = 0
+    for i, category in enumerate(categories):
+        pos, quat = states[:, i, 0:3], rpy_to_quaternion(states[:, i, 6:9])
+        if int(category) == _BALL_CATEGORY:
+            name = "ball" if n_balls == 0 else f"ball{n_balls}"
+            n_balls += 1
+            rgba = (*_BALL_RGBA[:3], alpha)
+            columns = rr.Ellipsoids3D.columns(
+                centers=pos, half_sizes=np.full((n_times, 3), ball_radius), quaternions=quat,
+                colors=np.tile(rgba, (n_times, 1)).astype(np.uint8),
+            )
+            stream.log(f"{root}/{name}_path", rr.LineStrips3D([pos], colors=[rgba], radii=[ball_radius / 10]),
+                       static=True)
+        else:
+            name = f"box{n_boxes}"
+            rgba = (*_BOX_RGBA[n_boxes % len(_BOX_RGBA)][:3], alpha)
+            n_boxes += 1
+            stream.log(f"{root}/{name}",
+                       rr.Boxes3D.from_fields(fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
+                       static=True)
+            columns = rr.Boxes3D.columns(
+                centers=pos, half_sizes=np.full((n_times, 3), box_edge / 2), quaternions=quat,
+                colors=np.tile(rgba, (n_times, 1)).astype(np.uint8),
+            )
+        stream.send_columns(f"{root}/{name}", indexes=[times], columns=columns)
+
+
+def _log_floor(stream: rr.RecordingStream, root: str, positions: FloatArray, *, margin: float) -> None:
+    """A thin slab under every position the scenario visits (``positions`` ``[T+1, N, 3]``)."""
+    low = positions[..., :2].reshape(-1, 2).min(axis=0) - margin
+    high = positions[..., :2].reshape(-1, 2).max(axis=0) + margin
+    thickness = 0.002
+    centre = [(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, -thickness / 2]
+    half = [(high[0] - low[0]) / 2, (high[1] - low[1]) / 2, thickness / 2]
+    stream.log(
+        f"{root}/floor",
+        rr.Boxes3D(centers=[centre], half_sizes=[half], colors=[_FLOOR_RGBA], fill_mode=rr.components.FillMode.Solid),
+        static=True,
+    )
 
 
 def verify_rrd(path: Path, *, timeout_s: float = 120.0) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import ipaddress
 from pathlib import Path
 from typing import Annotated
 
@@ -18,10 +19,18 @@ class Settings(BaseSettings):
     data_dir: Path = Path("lab-data")
     """SQLite database and one artifact folder per job."""
     host: str = "127.0.0.1"
-    """Bind address; anything but loopback requires ``token``."""
+    """Bind address of the API, the 3-D scene and the rerun viewer; anything but loopback requires ``token``
+    (or ``allow_open``)."""
+    public_host: str | None = None
+    """Host name browsers use in links to the scene and viewer ports (default: the bind address, or 127.0.0.1
+    when binding every interface, as in a container with published ports)."""
+    allow_open: bool = False
+    """Serve beyond loopback without a token: anyone who reaches the port can start jobs. For a local demo only."""
     port: Annotated[int, Field(ge=1, le=65535)] = 8000
-    viser_port: Annotated[int, Field(ge=1, le=65535)] = 8080
-    """The 3-D scene (viser) port."""
+    viser_port: Annotated[int, Field(ge=0, le=65535)] = 8080
+    """The 3-D scene (viser) port; when taken, the next free one is used (0: any free port)."""
+    scene_enabled: bool = True
+    """Serve the interactive 3-D scene (viser)."""
     rerun_port: Annotated[int, Field(ge=1, le=65535)] = 9876
     """The rerun gRPC server port (recordings stream here)."""
     rerun_web_port: Annotated[int, Field(ge=1, le=65535)] = 9090
@@ -46,12 +55,34 @@ class Settings(BaseSettings):
     """Origins allowed by CORS; empty (the default) means CORS closed."""
 
     @property
+    def link_host(self) -> str:
+        """The host part of links the lab hands to browsers."""
+        if self.public_host:
+            return self.public_host
+        return "127.0.0.1" if self.host in ("0.0.0.0", "::", "") else self.host
+
+    @property
+    def open_without_token(self) -> bool:
+        """True when the bind address is not loopback, no token is set and ``allow_open`` does not allow it."""
+        return not is_loopback(self.host) and not self.token and not self.allow_open
+
+    @property
     def db_path(self) -> Path:
         return self.data_dir / "lab.sqlite3"
 
     @property
     def jobs_dir(self) -> Path:
         return self.data_dir / "jobs"
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name or an address) is this machine's loopback."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 @functools.cache

@@ -68,6 +68,7 @@ class LiveViewer:
         grpc_port: int,
         web_port: int,
         host: str = "127.0.0.1",
+        url_host: str | None = None,
         server_memory_limit: str = "512MiB",
         startup_timeout_s: float = 30.0,
         log_path: Path | None = None,
@@ -79,6 +80,8 @@ class LiveViewer:
             grpc_port: port of the gRPC proxy that SDKs stream to and the web viewer reads from.
             web_port: port of the HTTP server of the web viewer.
             host: the one address both servers bind.
+            url_host: the host name in :attr:`grpc_url` and :attr:`web_url` (default ``host``; give one when
+                ``host`` binds every interface).
             server_memory_limit: how much log data the proxy buffers for late viewers (oldest dropped first).
             startup_timeout_s: how long :meth:`start` waits for both ports.
             log_path: where the CLI's output goes (appended); a temporary file when ``None``.
@@ -89,6 +92,7 @@ class LiveViewer:
         self.grpc_port = grpc_port
         self.web_port = web_port
         self.host = host
+        self.url_host = url_host or host
         self.server_memory_limit = server_memory_limit
         self.startup_timeout_s = startup_timeout_s
         self.log_path = log_path
@@ -203,7 +207,7 @@ class LiveViewer:
 
     @property
     def _url_host(self) -> str:
-        return f"[{self.host}]" if ":" in self.host else self.host
+        return f"[{self.url_host}]" if ":" in self.url_host else self.url_host
 
     def _environment(self) -> dict[str, str]:
         env = dict(os.environ)

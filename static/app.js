@@ -275,6 +275,11 @@ async function loadInfo() {
       option.disabled = kinds.size > 0 && !kinds.has(option.value);
     });
     document.getElementById("server-version").textContent = info.version ? `v${info.version}` : "";
+    const sceneLink = document.getElementById("scene-link");
+    if (info.scene_url) {
+      sceneLink.href = info.scene_url;
+      sceneLink.hidden = false;
+    }
   } catch (error) {
     showNotice(`Could not load /api/info: ${describeError(error)}`);
   }

@@ -23,7 +23,8 @@ def free_port() -> int:
 @contextmanager
 def server(data_dir: Path, **env_overrides: str) -> Iterator[tuple[subprocess.Popen[bytes], httpx.Client]]:
     port = free_port()
-    env = {**os.environ, "MPCU_DATA_DIR": str(data_dir), "MPCU_RERUN_ENABLED": "false", "MPCU_PORT": str(port),
+    env = {**os.environ, "MPCU_DATA_DIR": str(data_dir), "MPCU_RERUN_ENABLED": "false", "MPCU_SCENE_ENABLED": "false",
+           "MPCU_PORT": str(port),
            "OMP_NUM_THREADS": "1", **env_overrides}
     log = open(data_dir / f"server-{port}.log", "wb")  # noqa: SIM115
     proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",

@@ -21,7 +21,8 @@ TINY_TRAIN = {"env": "tower2d", "n": 120, "steps": 40, "curiosity_steps": 20, "e
 
 
 def make_settings(tmp: Path, **kw: Any) -> Settings:
-    return Settings(data_dir=tmp, rerun_enabled=False, max_scenarios=5000, max_steps=5000, **kw)
+    return Settings(data_dir=tmp, rerun_enabled=False, scene_enabled=False, max_scenarios=5000, max_steps=5000,
+                    **kw)
 
 
 @pytest.fixture
@@ -240,7 +241,7 @@ def test_train_job_records_and_streams_to_the_live_viewer(tmp_path: Path) -> Non
     from app.recording import verify_rrd
     from tests.servers import free_port
 
-    settings = Settings(data_dir=tmp_path, rerun_port=free_port(), rerun_web_port=free_port(),
+    settings = Settings(data_dir=tmp_path, rerun_port=free_port(), rerun_web_port=free_port(), scene_enabled=False,
                         max_scenarios=5000, max_steps=5000)
     with TestClient(create_app(settings)) as c:
         info = c.get("/api/info").json()

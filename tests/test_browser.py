@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import io
+import math
 import os
 import re
 import socket
@@ -13,8 +15,10 @@ import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 from urllib.parse import urljoin, urlsplit
 
+import numpy as np
 import pytest
 from playwright.sync_api import BrowserContext, ConsoleMessage, Page, Route, expect, sync_playwright
 
@@ -31,7 +35,9 @@ SERVER_START_S = 120.0
 """The server imports torch, mujoco and rerun and starts the rerun viewer: generous on 2 busy cores."""
 JOB_TIMEOUT_MS = 240_000
 """A train job of 300 scenarios and 200 steps (plus its curiosity steps and a short evaluation)."""
-SCREENSHOT = Path("/tmp/dashboard.png")
+ARTIFACTS = REPO_ROOT / "test-artifacts"
+"""Screenshots the browser tests keep (git-ignored; CI can collect the folder)."""
+SCREENSHOT = ARTIFACTS / "dashboard.png"
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
 
@@ -159,6 +165,7 @@ def console_errors(page: Page) -> list[str]:
 
 
 def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Browser) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
     page = browser.context.new_page()
     errors = console_errors(page)
 
@@ -223,3 +230,97 @@ def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Br
     viewer_response = viewer.goto(viewer_url, wait_until="domcontentloaded")
     assert viewer_response is not None and viewer_response.status == 200, viewer_url
     expect(viewer.locator("canvas").first).to_be_visible(timeout=30_000)  # the viewer is one wasm canvas
+
+    # The 3-D scene is linked from the header and from the succeeded train job; it opens its websocket.
+    info = page.request.get(f"{lab_server.url}/api/info").json()
+    assert info["scene_url"], info
+    expect(page.locator("header #scene-link")).to_have_attribute("href", info["scene_url"])
+    expect(row.locator("a.scene-link")).to_have_attribute("href", info["scene_url"])
+    scene = browser.context.new_page()
+    with scene.expect_websocket(timeout=30_000) as socket_info:
+        scene_response = scene.goto(info["scene_url"])
+    assert scene_response is not None and scene_response.status == 200
+    assert urlsplit(socket_info.value.url).hostname in LOOPBACK_HOSTS
+    expect(scene.locator("canvas").first).to_be_visible(timeout=30_000)
+
+
+# ---------------------------------------------------------------------------------------------------------
+# The interactive 3-D scene, served in-process so the test can see what the server received
+# ---------------------------------------------------------------------------------------------------------
+
+@pytest.fixture
+def scene_server(tmp_path: Path) -> Iterator[Any]:
+    from app.scene import ModelCatalog, SceneServer
+    from mpcu.storage import default_run_dir
+
+    catalog = ModelCatalog(lambda env: [(f"default-{env}", "shipped")], lambda model_id, env: default_run_dir(env))
+    server = SceneServer(catalog, port=0, sessions_dir=tmp_path / "sessions").start()
+    try:
+        yield server
+    finally:
+        server.stop()
+
+
+def _project(camera: Any, point: np.ndarray) -> tuple[float, float]:
+    """Pixel of a world point in the client's view (viser reports an OpenCV camera: z ahead, y down)."""
+    import viser.transforms as vtf
+
+    rotation = vtf.SO3(np.asarray(camera.wxyz)).as_matrix()
+    p = rotation.T @ (np.asarray(point, dtype=float) - np.asarray(camera.position))
+    focal = (camera.image_height / 2) / math.tan(camera.fov / 2)
+    return focal * p[0] / p[2] + camera.image_width / 2, focal * p[1] / p[2] + camera.image_height / 2
+
+
+def _drawn(png: bytes) -> tuple[float, int, int]:
+    """(pixel standard deviation, distinct colours, strongly blue pixels) of a screenshot."""
+    from PIL import Image
+
+    rgb = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.int32)
+    blue = int(((rgb[..., 2] > 120) & (rgb[..., 2] > rgb[..., 0] + 60) & (rgb[..., 2] > rgb[..., 1] + 30)).sum())
+    return float(rgb.std()), len(np.unique(rgb.reshape(-1, 3), axis=0)), blue
+
+
+def test_scene_draws_and_takes_a_mouse_drag(scene_server: Any, browser: Browser) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    page = browser.context.new_page()
+    errors = console_errors(page)
+    with page.expect_websocket(timeout=30_000) as socket_info:
+        response = page.goto(f"http://127.0.0.1:{scene_server.port}/")
+    assert response is not None and response.status == 200
+    assert urlsplit(socket_info.value.url).port == scene_server.port
+    expect(page.locator("canvas").first).to_be_visible(timeout=30_000)
+
+    deadline = time.monotonic() + 60
+    while not scene_server.sessions or not next(iter(scene_server.sessions.values())).plans_done:
+        assert time.monotonic() < deadline, "the scene never drew its first plan"
+        time.sleep(0.1)
+    session = next(iter(scene_server.sessions.values()))
+    page.wait_for_timeout(2000)  # software WebGL: let a few frames render
+    before_png = page.screenshot(path=str(ARTIFACTS / "scene-before-drag.png"))
+    spread, colours, blue = _drawn(before_png)
+    assert spread > 10 and colours > 200, f"the canvas looks blank (std {spread:.1f}, {colours} colours)"
+    assert blue > 200, f"the blue ball is not on screen ({blue} blue pixels)"
+
+    # Grab the gizmo's x handle where it appears on screen and pull it along +x, slightly up.
+    plans, dragged_before = session.plans_done, session.recorder.plans[-1].dragged.copy()
+    grip = np.asarray(session.drawing.gizmo.position) + np.array([0.1, 0.0, 0.0])
+    x, y = _project(session.client.camera, grip)
+    page.mouse.move(x, y)
+    page.mouse.down()
+    for step in range(1, 11):
+        page.mouse.move(x + 12 * step, y)
+        page.wait_for_timeout(30)
+    page.mouse.up()
+    deadline = time.monotonic() + 30
+    while session.plans_done <= plans:
+        assert time.monotonic() < deadline, "the server never planned from the mouse drag"
+        time.sleep(0.05)
+    dragged = session.recorder.plans[-1].dragged
+    assert dragged[0] > dragged_before[0] + 1.0, (dragged_before, dragged)  # the drag reached the server
+    np.testing.assert_allclose(session.recorder.plans[-1].iterates[0], dragged, atol=1e-4)  # ascent from it
+    page.wait_for_timeout(1000)
+    after_png = page.screenshot(path=str(ARTIFACTS / "scene-after-drag.png"))
+    assert after_png != before_png
+    assert _drawn(after_png)[0] > 10
+    assert [e for e in errors if "WebGL" not in e] == [], errors
+    assert browser.blocked == [], f"the scene reached off-host: {browser.blocked}"

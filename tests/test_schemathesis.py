@@ -17,7 +17,7 @@ from app.settings import Settings
 
 # The real app and a real store; paused, so generated jobs are validated and stored but not run.
 _DATA = Path(tempfile.mkdtemp(prefix="mpcu-fuzz-"))
-_SETTINGS = Settings(data_dir=_DATA, rerun_enabled=False, paused=True)
+_SETTINGS = Settings(data_dir=_DATA, rerun_enabled=False, scene_enabled=False, paused=True)
 app = create_app(_SETTINGS)
 app.state.lab = Lab(_SETTINGS)
 

@@ -1,0 +1,335 @@
+"""One browser tab's scene: its GUI, its dragged force, its plans, played back on its own worker thread.
+
+Every client gets its own :class:`Session` (own scene nodes, GUI, layout, model and recording), so two
+browsers never fight over one scene. Viser delivers events on its thread pool; they only post work here.
+Plan requests are latest-wins (a drag posts many, only the newest is computed); GUI changes queue in order.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+from app.scene.catalog import ModelCatalog, ModelLoadError
+from app.scene.draw import SceneDrawing
+from app.scene.panel import Panel
+from app.scene.record import PlanRecord, SceneRecorder
+from mpcu.envs import ENV_NAMES, make_env
+from mpcu.planners import Plan
+from mpcu.probe import NonFiniteError, Probe, Trial
+from mpcu.state import FloatArray
+from mpcu.storage import atomic_path
+
+PREVIEW_INTERVAL_S = 0.08
+"""Fewest seconds between two plans computed while the gizmo is being dragged."""
+ANIMATION_BUDGET_S = 0.15
+"""Longest time the iterates take to animate after a release, before the trajectories appear."""
+
+
+@dataclasses.dataclass
+class Timing:
+    """Server-side latencies of one release, seconds from the drag-end message (after the flush to the socket)."""
+
+    plan_s: float
+    first_iterate_s: float
+    trajectories_s: float
+
+
+class ClientGone(Exception):
+    """The session closed while work was in flight."""
+
+
+class Session:
+    """The scene of one connected client."""
+
+    def __init__(self, client: viser.ClientHandle, *, catalog: ModelCatalog, live_url: str | None,
+                 sessions_dir: Path | None, env: str = "tower2d", seed: int | None = None) -> None:
+        self.client = client
+        self.catalog = catalog
+        self.sessions_dir = sessions_dir
+        self.id = f"{int(time.time())}-{client.client_id}"
+        self.recorder = SceneRecorder(self.id, live_url=live_url)
+        self.timings: collections.deque[Timing] = collections.deque(maxlen=1000)
+        self.plans_done = 0
+        self._rng = np.random.default_rng(seed if seed is not None else client.client_id)
+        self._cond = threading.Condition()
+        self._latest: tuple[str, FloatArray, float] | None = None  # (kind, world force, t_received)
+        self._control: collections.deque[Callable[[], None]] = collections.deque()
+        self._closed = False
+        self._last_preview = 0.0
+        self._probe: Probe | None = None
+        self._env_name = env
+        self._model_id = f"default-{env}"
+        self._layout_seed = int(self._rng.integers(1 << 31))
+        self._force: FloatArray = np.zeros(3)
+        self._result: tuple[Plan, Trial, Trial] | None = None
+        self._frame = 0
+        self._playing = True
+        self._next_frame_at = 0.0
+        self.panel = Panel(client, envs=ENV_NAMES, on_event=self._on_panel)
+        self.drawing = SceneDrawing(client, on_drag=self._on_drag)
+        self._thread = threading.Thread(target=self._loop, name=f"scene-session-{client.client_id}", daemon=True)
+        self._thread.start()
+        self.post(lambda: self._load(env=env, model_id=self._model_id, new_layout=False))
+
+    # -- called from viser's threads --------------------------------------------------------------
+    def post(self, job: Callable[[], None]) -> None:
+        """Queue a GUI-driven change (run in order on the session's thread)."""
+        with self._cond:
+            self._control.append(job)
+            self._cond.notify()
+
+    def request_plan(self, kind: str, world_force: FloatArray, received: float) -> None:
+        """Ask for a plan from ``world_force``: ``preview`` (while dragging) or ``full`` (on release)."""
+        with self._cond:
+            self._latest = (kind, np.asarray(world_force, dtype=float), received)
+            self._cond.notify()
+
+    def _on_drag(self, phase: str, world_force: FloatArray) -> None:
+        now = time.perf_counter()
+        if phase == "end":
+            self.request_plan("full", world_force, now)
+        elif phase == "update" and now - self._last_preview >= PREVIEW_INTERVAL_S:
+            self._last_preview = now
+            self.request_plan("preview", world_force, now)
+
+    def _on_panel(self, event: str, value: Any) -> None:
+        if event == "env":
+            self.post(lambda: self._load(env=str(value), model_id=f"default-{value}", new_layout=False))
+        elif event == "model":
+            self.post(lambda: self._load(env=self._env_name, model_id=str(value), new_layout=False))
+        elif event == "randomise":
+            self.post(lambda: self._load(env=self._env_name, model_id=self._model_id, new_layout=True))
+        elif event == "reset":
+            self.post(lambda: self._load(env=self._env_name, model_id=self._model_id, new_layout=False, reset=True))
+        elif event == "refresh_models":
+            self.post(self._refresh_models)
+        elif event == "planner":
+            self.post(lambda: self.request_plan("full", self._force, time.perf_counter()))
+        elif event == "play":
+            self.post(lambda: self._set_playing(bool(value)))
+        elif event == "time":
+            self.post(lambda: self._scrub(float(value)))
+        elif event == "visibility":
+            self.post(self._apply_visibility)
+        elif event == "download":
+            self.post(self._download)
+
+    def close(self) -> None:
+        """Stop the worker and save the session's recording (called when the client disconnects)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout=10)
+        if self._probe is not None:
+            self._probe.close()
+        if self.sessions_dir is not None and self.recorder.plans:
+            try:
+                self.sessions_dir.mkdir(parents=True, exist_ok=True)
+                with atomic_path(self.sessions_dir / f"{self.id}.rrd") as tmp:
+                    tmp.write_bytes(self.recorder.export())
+            except Exception as exc:  # a full disk must not take the server down
+                print(f"mpcu scene: could not save session {self.id}: {exc}")
+        self.recorder.close()
+
+    # -- the session's thread ----------------------------------------------------------------------
+    def _loop(self) -> None:
+        while True:
+            with self._cond:
+                while not self._closed and not self._control and self._latest is None:
+                    wait = self._next_frame_at - time.perf_counter() if self._animating() else None
+                    if wait is not None and wait <= 0:
+                        break
+                    self._cond.wait(timeout=wait)
+                if self._closed:
+                    return
+                control = self._control.popleft() if self._control else None
+                latest = None
+                if control is None and self._latest is not None:
+                    latest, self._latest = self._latest, None
+            try:
+                if control is not None:
+                    control()
+                elif latest is not None:
+                    self._plan(*latest)
+                else:
+                    self._advance()
+            except ClientGone:
+                return
+            except (ModelLoadError, NonFiniteError, ValueError) as exc:
+                self.panel.error(str(exc))
+            except Exception as exc:  # one session's bug must not stop the others or the server
+                self.panel.error(f"{type(exc).__name__}: {exc}")
+
+    def _superseded(self) -> bool:
+        with self._cond:
+            if self._closed:
+                raise ClientGone
+            return self._latest is not None or bool(self._control)
+
+    def _animating(self) -> bool:
+        return self._playing and self._result is not None
+
+    # -- scene, model and layout -----------------------------------------------------------------------
+    def _refresh_models(self) -> None:
+        options = [m for m, _ in self.catalog.models(self._env_name)]
+        self.panel.set_models(options, self._model_id)
+
+    def _load(self, *, env: str, model_id: str, new_layout: bool, reset: bool = False) -> None:
+        if env not in ENV_NAMES:
+            raise ValueError(f"unknown scene {env!r}")
+        models = self.catalog.load(model_id, env)  # raises ModelLoadError: the old scene stays
+        env_changed = env != self._env_name or self._probe is None
+        if new_layout:
+            self._layout_seed = int(self._rng.integers(1 << 31))
+        scene = make_env(env)
+        layout = scene.sample_layouts(1, generator=np.random.default_rng(self._layout_seed))
+        probe = Probe(scene, models, layout)
+        if self._probe is not None:
+            self._probe.close()
+        self._probe, self._env_name, self._model_id = probe, env, model_id
+        self._result = None
+        self.panel.set_env(env, horizon=scene.horizon, step=scene.control_dt)
+        self._refresh_models()
+        self.drawing.build(probe, reset_camera=env_changed or new_layout or reset)
+        if env_changed or new_layout or reset or not np.any(self._force):
+            self._force = self._default_force(probe)
+        self.drawing.set_force(self._force)
+        self.request_plan("full", self._force, time.perf_counter())
+
+    @staticmethod
+    def _default_force(probe: Probe) -> FloatArray:
+        """A push of 40% of the maximum straight away from the tower: a miss, for MPCu to improve on."""
+        away = probe.ball_centre - probe.initial_states[1, 0:3]
+        away[2] = 0.0
+        away /= max(float(np.linalg.norm(away)), 1e-9)
+        return np.asarray(away * 0.4 * probe.env.max_force)
+
+    # -- planning ----------------------------------------------------------------------------------
+    def _plan(self, kind: str, world_force: FloatArray, received: float) -> None:
+        probe = self._probe
+        if probe is None:
+            return
+        env = probe.env
+        action = probe.clamp(world_to_action(world_force, env.action_dim))
+        self._force = action_to_world(action)
+        config = self.panel.probe_config()
+        plan = probe.plan(action, config)
+        planned = time.perf_counter()
+        path, scores = animated_path(plan)
+        world_path = np.stack([action_to_world(a) for a in path])
+        self.drawing.set_force(self._force)
+        self.drawing.show_iterates(world_path[:1], scores[:1])
+        self.client.flush()
+        first = time.perf_counter()
+        if kind == "preview":
+            self.drawing.show_iterates(world_path, scores)
+            self.drawing.show_restarts(plan, action_to_world)
+            self.panel.show_curiosity(scores)
+            return
+        trials = probe.trials(np.stack([action, plan.action[0].double().numpy()]))
+        pre, post = trials
+        frame_s = min(0.03, ANIMATION_BUDGET_S / max(1, len(world_path) - 1))
+        for k in range(2, len(world_path) + 1):
+            if self._superseded():
+                return
+            time.sleep(frame_s)
+            self.drawing.show_iterates(world_path[:k], scores[:k])
+        self.drawing.show_restarts(plan, action_to_world)
+        self.drawing.show_chosen(action_to_world(plan.action[0].double().numpy()))
+        self._result = (plan, pre, post)
+        self._frame = 0
+        self._next_frame_at = time.perf_counter() + env.control_dt
+        self.drawing.show_trials(pre, post, frame=0)
+        self._apply_visibility()
+        self.client.flush()
+        shown = time.perf_counter()
+        timing = Timing(plan_s=planned - received, first_iterate_s=first - received, trajectories_s=shown - received)
+        self.timings.append(timing)
+        self.panel.show_readout(plan=plan, config=config, pre=pre, post=post, timing=timing,
+                                restart=plan.best_restart)
+        self.panel.show_curiosity(scores)
+        self.panel.set_time(0.0)
+        self.recorder.log(PlanRecord(
+            env=env.name, model=self._model_id, planner=config.planner, ball_centre=probe.ball_centre,
+            arrow_scale=self.drawing.arrow_scale, dragged=self._force, iterates=world_path, iterate_scores=scores,
+            chosen=action_to_world(plan.action[0].double().numpy()), pre=pre, post=post, box_edge=env.box_edge,
+            ball_radius=float(env.model.geom_size[env.model.body_geomadr[1], 0]), control_dt=env.control_dt,
+            categories=env.categories))
+        self.plans_done += 1  # last: a reader that sees the count also sees the plan's record
+
+    # -- playback ----------------------------------------------------------------------------------
+    def _advance(self) -> None:
+        if self._result is None or self._probe is None:
+            return
+        n = self._result[1].true_states.shape[0]
+        self._frame += 1
+        env = self._probe.env
+        if self._frame >= n:
+            self._frame = 0
+        # Hold the last frame a moment before looping, so the outcome can be seen.
+        self._next_frame_at = time.perf_counter() + (0.8 if self._frame == n - 1 else env.control_dt)
+        self._show_frame()
+
+    def _show_frame(self) -> None:
+        if self._result is None or self._probe is None:
+            return
+        _, pre, post = self._result
+        with self.client.atomic():
+            self.drawing.show_trials(pre, post, frame=self._frame)
+        self.panel.set_time(self._frame * self._probe.env.control_dt)
+
+    def _set_playing(self, playing: bool) -> None:
+        self._playing = playing
+        self._next_frame_at = time.perf_counter()
+
+    def _scrub(self, t: float) -> None:
+        if self._result is None or self._probe is None:
+            return
+        self._playing = False
+        self.panel.set_playing(False)
+        n = self._result[1].true_states.shape[0]
+        self._frame = int(np.clip(round(t / self._probe.env.control_dt), 0, n - 1))
+        self._show_frame()
+
+    def _apply_visibility(self) -> None:
+        self.drawing.set_visibility(**self.panel.visibility(), have_trials=self._result is not None)
+
+    def _download(self) -> None:
+        if not self.recorder.plans:
+            self.panel.error("nothing to download yet: drag the force first")
+            return
+        self.client.send_file_download(f"mpcu-scene-{self.id}.rrd", self.recorder.export())
+
+
+def world_to_action(world: FloatArray, action_dim: int) -> FloatArray:
+    """A world-frame force ``[3]`` as a scene action (``(fx, fz)`` in planar scenes)."""
+    w = np.asarray(world, dtype=float)
+    return np.array([w[0], w[2]]) if action_dim == 2 else w.copy()
+
+
+def action_to_world(action: FloatArray) -> FloatArray:
+    """A scene action as the world-frame force ``[3]``."""
+    a = np.asarray(action, dtype=float).reshape(-1)
+    return np.array([a[0], 0.0, a[1]]) if a.shape[0] == 2 else a.copy()
+
+
+def animated_path(plan: Plan) -> tuple[FloatArray, FloatArray]:
+    """The search path the scene animates (``[K, A]`` forces, ``[K]`` scores).
+
+    For ``gradient`` it is restart 0, the ascent that starts at the dragged force; the chosen force may
+    come from another restart (:attr:`Plan.best_restart`), drawn faintly. Other planners animate their
+    own best-so-far path.
+    """
+    if plan.all_iterates is not None and plan.all_scores is not None:
+        return plan.all_iterates[:, 0, 0].double().numpy(), plan.all_scores[:, 0].double().numpy()
+    return plan.iterates[:, 0].double().numpy(), plan.iterate_scores.double().numpy()
