@@ -21,8 +21,8 @@ TINY_TRAIN = {"env": "tower2d", "n": 120, "steps": 40, "curiosity_steps": 20, "e
 
 
 def make_settings(tmp: Path, **kw: Any) -> Settings:
-    return Settings(data_dir=tmp, rerun_enabled=False, scene_enabled=False, max_scenarios=5000, max_steps=5000,
-                    **kw)
+    return Settings(**{"data_dir": tmp, "rerun_enabled": False, "scene_enabled": False, "max_scenarios": 5000,
+                       "max_steps": 5000, **kw})
 
 
 @pytest.fixture
@@ -267,3 +267,19 @@ def test_mpcu_serve_refuses_a_public_bind_without_token(tmp_path: Path) -> None:
                        timeout=60)
     assert r.returncode == 2
     assert r.stderr.count("\n") == 1 and "MPCU_TOKEN" in r.stderr
+
+
+def test_the_lab_serves_the_3d_scene_and_links_it(tmp_path: Path) -> None:
+    import httpx
+
+    with TestClient(create_app(make_settings(tmp_path, scene_enabled=True, viser_port=0))) as c:
+        info = c.get("/api/info").json()
+        scene_url = info["scene_url"]
+        assert scene_url.startswith("http://127.0.0.1:") and not scene_url.endswith(":0/"), scene_url
+        page = httpx.get(scene_url, timeout=30)
+        assert page.status_code == 200 and "<html" in page.text.lower()  # viser's client, from its wheel
+        job = c.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
+        assert job["links"]["scene"] is None  # linked once the job has a model to show
+        done = wait_for(c, job["id"], {"succeeded", "failed"})
+        assert done["status"] == "succeeded", done["error"]
+        assert c.get(f"/api/jobs/{job['id']}").json()["links"]["scene"] == scene_url

@@ -31,6 +31,7 @@ class SceneServer:
         self.sessions_dir = sessions_dir
         self.sessions: dict[int, Session] = {}
         self._lock = threading.Lock()
+        self._gone: set[int] = set()
         self._server: viser.ViserServer | None = None
 
     @property
@@ -51,11 +52,18 @@ class SceneServer:
     def _connect(self, client: viser.ClientHandle) -> None:
         session = Session(client, catalog=self.catalog, live_url=self.live_url, sessions_dir=self.sessions_dir)
         with self._lock:
-            self.sessions[client.client_id] = session
+            # Viser runs both callbacks on its thread pool: a client can be gone before its session exists.
+            gone = client.client_id in self._gone
+            if not gone:
+                self.sessions[client.client_id] = session
+        if gone:
+            session.close()
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             session = self.sessions.pop(client.client_id, None)
+            if session is None:
+                self._gone.add(client.client_id)
         if session is not None:
             session.close()
 

@@ -187,7 +187,14 @@ class Session:
     def _load(self, *, env: str, model_id: str, new_layout: bool, reset: bool = False) -> None:
         if env not in ENV_NAMES:
             raise ValueError(f"unknown scene {env!r}")
-        models = self.catalog.load(model_id, env)  # raises ModelLoadError: the old scene stays
+        try:
+            models = self.catalog.load(model_id, env)
+        except ModelLoadError:
+            # The old scene, model and plan stay; the dropdowns go back to saying so.
+            if self._probe is not None:
+                self.panel.set_env(self._env_name, horizon=self._probe.env.horizon, step=self._probe.env.control_dt)
+                self._refresh_models()
+            raise
         env_changed = env != self._env_name or self._probe is None
         if new_layout:
             self._layout_seed = int(self._rng.integers(1 << 31))
@@ -249,8 +256,9 @@ class Session:
         self._result = (plan, pre, post)
         self._frame = 0
         self._next_frame_at = time.perf_counter() + env.control_dt
-        self.drawing.show_trials(pre, post, frame=0)
-        self._apply_visibility()
+        with self.client.atomic():
+            self.drawing.show_trials(pre, post, frame=0)
+            self._apply_visibility()
         self.client.flush()
         shown = time.perf_counter()
         timing = Timing(plan_s=planned - received, first_iterate_s=first - received, trajectories_s=shown - received)
