@@ -225,3 +225,46 @@ def test_the_session_downloads_as_a_complete_rrd(scene: SceneServer, tmp_path: P
         path = tmp_path / "session.rrd"
         path.write_bytes(content)
         verify_rrd(path)
+
+
+def test_scrubbing_time_pauses_and_places_the_bodies(scene: SceneServer) -> None:
+    client, session = connect(scene)
+    with client:
+        before = client.count()
+        client.send(_messages.GuiUpdateMessage(gui_uuid(client, "GuiSliderMessage", "Time (s)"), {"value": 0.5}))
+        wait_until(lambda: not session._playing)
+        time.sleep(0.3)
+        record = session.recorder.plans[-1]
+        frame = round(0.5 / 0.05)
+        moves = [m for m in client.messages[before:]
+                 if m.type == "SetPositionMessage" and m.name == "/post/mujoco/ball"]
+        assert moves, "scrubbing moved nothing"
+        np.testing.assert_allclose(moves[-1].body["position"], record.post.true_states[frame, 0, 0:3], atol=1e-6)
+        ghost = [m for m in client.messages[before:] if m.type == "SetPositionMessage" and m.name == "/post/model/ball"]
+        np.testing.assert_allclose(ghost[-1].body["position"], record.post.predicted_states[frame, 0, 0:3], atol=1e-6)
+        # Paused: no more frames arrive.
+        count = client.count()
+        time.sleep(0.4)
+        assert not [m for m in client.messages[count:] if m.name == "/post/mujoco/ball"]
+
+
+def test_the_3d_scene_and_a_new_layout(scene: SceneServer) -> None:
+    client, session = connect(scene)
+    with client:
+        before = client.count()
+        client.send(_messages.GuiUpdateMessage(gui_uuid(client, "GuiDropdownMessage", "Scene"), {"value": "tower3d"}))
+        wait_until(lambda: session.recorder.plans[-1].env == "tower3d")
+        gizmo = [m for m in client.messages[before:] if m.type == "TransformControlsMessage"][-1]
+        assert gizmo.body["props"]["active_axes"] == [True, True, True]
+        plans = session.plans_done
+        force = np.array([10.0, -12.0, 8.0])
+        drag_to(client, session, force)
+        wait_until(lambda: session.plans_done > plans)
+        np.testing.assert_allclose(session.recorder.plans[-1].dragged, force, atol=1e-9)
+        assert session.recorder.plans[-1].model == "default-tower3d"
+        centre = session.drawing.centre.copy()
+        plans = session.plans_done
+        client.send(_messages.GuiUpdateMessage(gui_uuid(client, "GuiButtonMessage", "Randomise layout"),
+                                               {"value": True}))
+        wait_until(lambda: session.plans_done > plans)
+        assert not np.allclose(session.drawing.centre, centre)

@@ -116,7 +116,10 @@ class SceneDrawing:
             force[1] = 0.0
         return np.asarray(force)
 
-    def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
+    async def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
+        # Async on purpose: viser runs async callbacks on its event loop in arrival order (thread-pool callbacks
+        # may run out of order, and an "update" handled after the "end" would supersede the release's plan).
+        # Nothing here awaits or blocks for long: a lock held for a few message queues, then a posted request.
         self._dragging = event.phase != "end"
         force = self._force_at(np.asarray(event.target.position))
         with self._lock:
