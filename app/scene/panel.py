@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -78,11 +78,19 @@ class Panel:
                               (self.download, "download")):
             button.on_click(self._clicked(event))
 
-    def _clicked(self, event: str) -> Callable[[Any], None]:
-        return lambda e: self._user(e, event, None)
+    # Async handlers: viser awaits them on its event loop in arrival order (sync ones run on a thread pool, out
+    # of order, so a fast scrub could end on an older frame). They only post work to the session.
+    def _clicked(self, event: str) -> Callable[[Any], Coroutine[Any, Any, None]]:
+        async def handler(e: Any) -> None:
+            self._user(e, event, None)
+
+        return handler
 
     def _bind(self, handle: Any, event: str, value: Callable[[Any], Any]) -> None:
-        handle.on_update(lambda e: self._user(e, event, value(e.target)))
+        async def handler(e: Any) -> None:
+            self._user(e, event, value(e.target))
+
+        handle.on_update(handler)
 
     def _user(self, e: Any, event: str, value: Any) -> None:
         if e.client is not None:  # a change made by this server (client None) is not the user's
