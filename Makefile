@@ -1,5 +1,5 @@
 # The two entry points of the README: `make lab` (set up + start the lab server) and `make test`.
-.PHONY: setup lab demo test lint
+.PHONY: setup lab demo test lint docker-smoke
 
 setup:
 	bash scripts/setup.sh
@@ -13,6 +13,11 @@ demo: setup
 lint:
 	.venv/bin/ruff check mpcu app tests scripts
 	.venv/bin/mypy
+	.venv/bin/hadolint Dockerfile
 
 test: setup lint
 	.venv/bin/python -m pytest -q
+
+# The Docker demo built and run with podman (no Docker engine or registry needed; as root).
+docker-smoke:
+	bash scripts/docker-smoke.sh
