@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import math
+import re
+import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,6 +20,7 @@ from app.scene import ModelCatalog, SceneServer
 from app.scene.client import Received, SceneClient
 from app.scene.draw import ARROW_LENGTH
 from app.scene.session import Session
+from app.viewer import rerun_cli
 from mpcu.storage import default_run_dir, load_run, save_run
 
 TIMEOUT_S = 60.0
@@ -225,6 +228,12 @@ def test_the_session_downloads_as_a_complete_rrd(scene: SceneServer, tmp_path: P
         path = tmp_path / "session.rrd"
         path.write_bytes(content)
         verify_rrd(path)
+        # Each plan: curiosity per iterate, the force iterates as arrows, both trajectories with their ghosts.
+        printed = subprocess.run([str(rerun_cli()), "rrd", "print", str(path)], capture_output=True, text=True,
+                                 timeout=120, check=True).stdout
+        for entity in ("curiosity", "curiosity_by_iterate", "force/iterates", "force/dragged", "force/chosen",
+                       "pre/mujoco/ball", "pre/model/ball", "post/mujoco/box2", "post/model/box2", "summary"):
+            assert re.search(rf"/plans/\d+/{entity} ", printed), entity
 
 
 def test_scrubbing_time_pauses_and_places_the_bodies(scene: SceneServer) -> None:
