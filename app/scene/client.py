@@ -118,7 +118,7 @@ class SceneClient:
 
     def created(self, name: str, *, after: int = 0, timeout_s: float = 30.0) -> Received:
         """The next message that creates (or re-creates) the scene node ``name``."""
-        return self.wait_for(lambda m: m.name == name and m.type.endswith("Message") and "props" in m.body,
+        return self.wait_for(lambda m: m.name == name and "props" in m.body,
                              after=after, timeout_s=timeout_s)
 
     def gizmo_owner(self, name: str = "/force/gizmo", *, timeout_s: float = 30.0) -> str:

@@ -127,10 +127,10 @@ class SceneDrawing:
         self.on_drag(event.phase, force)
 
     @_serialised
-    def set_force(self, world: FloatArray, *, move_gizmo: bool = True) -> None:
+    def set_force(self, world: FloatArray) -> None:
         """Show the dragged force; move the gizmo to its tip unless the user holds it."""
         self._draw_dragged(world)
-        if move_gizmo and self.gizmo is not None and not self._dragging:
+        if self.gizmo is not None and not self._dragging:
             self.gizmo.position = self.centre + np.asarray(world, dtype=float) * self.arrow_scale
 
     def _draw_dragged(self, world: FloatArray) -> None:
@@ -155,11 +155,12 @@ class SceneDrawing:
 
     @_serialised
     def show_restarts(self, plan: Plan, to_world: Callable[[FloatArray], FloatArray]) -> None:
-        """The tip paths of every other restart, faint (gradient only)."""
+        """The tip paths of every other restart, faint (gradient only); ``to_world`` maps actions ``[B, A]``
+        to world forces ``[B, 3]`` (the scene's ``world_force``)."""
         if plan.all_iterates is None or plan.all_iterates.shape[1] < 2:
             return
         every = plan.all_iterates[:, 1:, 0].double().numpy()  # [K, R-1, A]
-        world = np.apply_along_axis(to_world, -1, every)
+        world = to_world(every.reshape(-1, every.shape[-1])).reshape(*every.shape[:-1], 3)
         tips = self.centre + world * self.arrow_scale
         if tips.shape[0] < 2:
             return

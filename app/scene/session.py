@@ -57,7 +57,6 @@ class Session:
         self.sessions_dir = sessions_dir
         self.id = f"{int(time.time())}-{client.client_id}"
         self.recorder = SceneRecorder(self.id, live_url=live_url)
-        self.timings: collections.deque[Timing] = collections.deque(maxlen=1000)
         self.plans_done = 0
         self._rng = np.random.default_rng(seed if seed is not None else client.client_id)
         self._cond = threading.Condition()
@@ -228,19 +227,20 @@ class Session:
             return
         env = probe.env
         action = probe.clamp(world_to_action(world_force, env.action_dim))
-        self._force = action_to_world(action)
+        self._force = env.world_force(action[None])[0]
         config = self.panel.probe_config()
         plan = probe.plan(action, config)
         planned = time.perf_counter()
         path, scores = animated_path(plan)
-        world_path = np.stack([action_to_world(a) for a in path])
+        world_path = env.world_force(path)
+        chosen = env.world_force(plan.action.double().numpy())[0]
         self.drawing.set_force(self._force)
         self.drawing.show_iterates(world_path[:1], scores[:1])
         self.client.flush()
         first = time.perf_counter()
         if kind == "preview":
             self.drawing.show_iterates(world_path, scores)
-            self.drawing.show_restarts(plan, action_to_world)
+            self.drawing.show_restarts(plan, env.world_force)
             self.panel.show_curiosity(scores)
             return
         trials = probe.trials(np.stack([action, plan.action[0].double().numpy()]))
@@ -251,8 +251,8 @@ class Session:
                 return
             time.sleep(frame_s)
             self.drawing.show_iterates(world_path[:k], scores[:k])
-        self.drawing.show_restarts(plan, action_to_world)
-        self.drawing.show_chosen(action_to_world(plan.action[0].double().numpy()))
+        self.drawing.show_restarts(plan, env.world_force)
+        self.drawing.show_chosen(chosen)
         self._result = (plan, pre, post)
         self._frame = 0
         self._next_frame_at = time.perf_counter() + env.control_dt
@@ -262,7 +262,6 @@ class Session:
         self.client.flush()
         shown = time.perf_counter()
         timing = Timing(plan_s=planned - received, first_iterate_s=first - received, trajectories_s=shown - received)
-        self.timings.append(timing)
         self.panel.show_readout(plan=plan, config=config, pre=pre, post=post, timing=timing,
                                 restart=plan.best_restart)
         self.panel.show_curiosity(scores)
@@ -270,7 +269,7 @@ class Session:
         self.recorder.log(PlanRecord(
             env=env.name, model=self._model_id, planner=config.planner, ball_centre=probe.ball_centre,
             arrow_scale=self.drawing.arrow_scale, dragged=self._force, iterates=world_path, iterate_scores=scores,
-            chosen=action_to_world(plan.action[0].double().numpy()), pre=pre, post=post, box_edge=env.box_edge,
+            chosen=chosen, pre=pre, post=post, box_edge=env.box_edge,
             ball_radius=float(env.model.geom_size[env.model.body_geomadr[1], 0]), control_dt=env.control_dt,
             categories=env.categories))
         self.plans_done += 1  # last: a reader that sees the count also sees the plan's record
@@ -323,12 +322,6 @@ def world_to_action(world: FloatArray, action_dim: int) -> FloatArray:
     """A world-frame force ``[3]`` as a scene action (``(fx, fz)`` in planar scenes)."""
     w = np.asarray(world, dtype=float)
     return np.array([w[0], w[2]]) if action_dim == 2 else w.copy()
-
-
-def action_to_world(action: FloatArray) -> FloatArray:
-    """A scene action as the world-frame force ``[3]``."""
-    a = np.asarray(action, dtype=float).reshape(-1)
-    return np.array([a[0], 0.0, a[1]]) if a.shape[0] == 2 else a.copy()
 
 
 def animated_path(plan: Plan) -> tuple[FloatArray, FloatArray]:
