@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcu.checks import check_seed
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.envs.base import Env
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
@@ -36,6 +37,7 @@ class GenerateConfig:
             raise ValueError(f"n must be positive, got {self.n}")
         if self.chunk <= 0:
             raise ValueError(f"chunk must be positive, got {self.chunk}")
+        check_seed(self.seed)
 
 
 def sample_forces(n: int, env: Env, *, generator: np.random.Generator) -> FloatArray:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mpcu.checks import NonFiniteError, check_seed
 from mpcu.data import sample_forces
 from mpcu.envs import ENV_NAMES, Layout, make_env
 from mpcu.envs.base import Env
@@ -69,6 +70,7 @@ class EvalConfig:
             raise ValueError(f"budget must be positive, got {self.budget}")
         if self.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
+        check_seed(self.seed)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -224,6 +226,9 @@ def evaluate(
             times.append(time.perf_counter() - start)
             actions[i] = plan.action[0].detach().numpy()
             scores[i] = plan.score
+            if plan.evaluations > 0 and not (np.isfinite(scores[i]) and np.all(np.isfinite(actions[i]))):
+                # A diverged model scores every force NaN: its "choice" would be measured as a real result.
+                raise NonFiniteError(f"the model's curiosity score is {scores[i]} on case {i}: it cannot be evaluated")
             evals.append(plan.evaluations)
             if on_progress is not None:
                 on_progress(Progress(step=i + 1, total=n, metrics={}, phase="plan"))

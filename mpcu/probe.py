@@ -13,6 +13,7 @@ import math
 import numpy as np
 import torch
 
+from mpcu.checks import NonFiniteError as NonFiniteError  # re-exported: the scene catches it from here
 from mpcu.envs import Layout, make_env, project_to_ball
 from mpcu.envs.base import Env
 from mpcu.evaluate import Outcome, outcome_of
@@ -22,10 +23,6 @@ from mpcu.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, 
 from mpcu.sim import Simulator
 from mpcu.state import CATEGORY, LINVEL, N_FEATURES, POS, RPY, FloatArray, matrix_to_rpy, rot6d_to_matrix
 from mpcu.train import scenario_errors
-
-
-class NonFiniteError(ValueError):
-    """The model produced a NaN or an infinity; the message says where."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.models import (
     CuriosityModel,
@@ -60,8 +61,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not (0.0 < self.holdout < 1.0):
             raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be positive and finite, got {self.lr}")
+        if not (math.isfinite(self.lr) and 0 < self.lr <= LR_LIMIT):
+            raise ValueError(f"lr must be in (0, {LR_LIMIT:g}], got {self.lr}")
+        check_seed(self.seed)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -153,6 +155,14 @@ def scenario_errors(
     return torch.cat(out)
 
 
+def _check_loss(loss: torch.Tensor, phase: str, step: int, config: TrainConfig) -> None:
+    """Stop a diverged run at once: a NaN loss would otherwise train to the end and "succeed"."""
+    value = float(loss.detach())
+    if not math.isfinite(value):
+        raise NonFiniteError(f"the {phase} loss became {value} at step {step + 1}: training diverged "
+                             f"(lr {config.lr:g}; try a smaller one)")
+
+
 def _lr_at(step: int, total: int, peak: float) -> float:
     warm = min(1.0, (step + 1) / 200)
     return peak * warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / total)))
@@ -239,6 +249,7 @@ def train(
             group["lr"] = _lr_at(step, config.steps, config.lr)
         batch = _Transitions(tr.state[idx], tr.action[idx], tr.next_state[idx])
         loss = dyn_loss(batch)
+        _check_loss(loss, "dynamics", step, config)
         opt.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
         opt.step()
@@ -259,6 +270,8 @@ def train(
     # Curiosity: regress log(mean one-step pose error) of the trained dynamics model.
     dyn.eval()
     log_err = torch.log(scenario_errors(dyn, states, action, push_steps))
+    if not bool(torch.isfinite(log_err).all()):
+        raise NonFiniteError("the trained dynamics model's errors are not finite: it cannot train a curiosity model")
     cur = CuriosityModel(model_cfg)
     s0 = states[:, 0]
     cur.inputs.fit(relative_inputs(s0[train_idx], model_cfg.horizontal_dims))
@@ -272,6 +285,7 @@ def train(
         for group in opt_c.param_groups:
             group["lr"] = _lr_at(step, config.curiosity_steps, config.lr)
         loss = ((cur(s0[idx], action[idx]) - y[idx]) ** 2).mean()
+        _check_loss(loss, "curiosity", step, config)
         opt_c.zero_grad(set_to_none=True)
         loss.backward()
         opt_c.step()

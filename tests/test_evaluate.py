@@ -10,7 +10,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
+from mpcu.checks import NonFiniteError
+from mpcu.data import GenerateConfig
 from mpcu.envs import ENV_NAMES, Layout, TowerEnv, make_env
 from mpcu.evaluate import (
     MOVED_FRACTION,
@@ -268,3 +271,20 @@ def test_layout_from_cases_matches_documented_coordinates() -> None:
     np.testing.assert_allclose(states[:, 0, :2], cases.layout.ball, atol=1e-9)
     np.testing.assert_allclose(states[:, 0, 2], env.config.ball_radius, atol=2e-3)  # resting on the floor
     assert isinstance(cases.layout, Layout)
+
+
+def test_evaluate_refuses_a_model_with_non_finite_scores(tiny: TinyRuns) -> None:
+    models = copy.deepcopy(tiny.run("tower2d").result.models)
+    with torch.no_grad():
+        for p in models.curiosity.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(NonFiniteError, match="curiosity score is nan"):
+        evaluate(EvalConfig(env="tower2d", planner="gradient", episodes=2), models)
+
+
+def test_configs_bound_seeds() -> None:
+    for make in (EvalConfig, GenerateConfig):
+        with pytest.raises(ValueError, match=r"^seed must be in \[0, 2\*\*32\)"):
+            make(seed=-1)
+        with pytest.raises(ValueError, match=r"^seed must be in"):
+            make(seed=2**64 + 1)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from mpcu.checks import NonFiniteError
 from mpcu.envs import ENV_NAMES
 from mpcu.models import to_model_state
 from mpcu.progress import Progress
@@ -191,3 +192,21 @@ def test_save_run_overwrites_atomically(tiny: TinyRuns, tmp_path: Path) -> None:
     save_run(tmp_path / "r", run.result.models)
     assert sorted(p.name for p in (tmp_path / "r").iterdir()) == ["config.json", "model.pt"]
     assert state_dicts_equal(load_run(tmp_path / "r").dynamics, run.result.models.dynamics)
+
+
+def test_diverging_training_fails_with_a_clear_error(tiny: TinyRuns) -> None:
+    # One corrupt value in the data is enough to make every loss NaN: the run must stop, not "succeed".
+    data = load_dataset(tiny.dataset_path("tower2d"))
+    states = np.array(data.states)
+    states[:, 3, 0, 0] = np.inf
+    bad = dataclasses.replace(data, states=states)
+    with pytest.raises(NonFiniteError, match=r"dynamics loss became (nan|inf) at step 1: training diverged"):
+        train(bad, QUICK)
+
+
+def test_train_config_bounds_lr_and_seed() -> None:
+    for bad, field in (({"lr": 1e30}, "lr"), ({"lr": 0.0}, "lr"), ({"seed": -1}, "seed"),
+                       ({"seed": 2**64 + 1}, "seed")):
+        with pytest.raises(ValueError, match=f"^{field} must be"):
+            TrainConfig(**bad)  # type: ignore[arg-type]
+    TrainConfig(seed=2**32 - 1, lr=1.0)
