@@ -30,7 +30,15 @@ def serve(argv: Sequence[str]) -> int:
         return core_cli.EXIT_USAGE
     os.environ["MPCU_HOST"], os.environ["MPCU_PORT"] = args.host, str(args.port)
     get_settings.cache_clear()
-    uvicorn.run("app.main:app", host=args.host, port=args.port, log_level="info")
+    from app import lock
+
+    try:
+        # Held for the life of the process; the app's start-up takes the same hold again (re-entrant).
+        lock.acquire(settings.data_dir, holder={"url": f"http://{get_settings().link_host}:{args.port}/"})
+    except lock.DataDirBusyError as exc:
+        sys.stderr.write(f"mpcu: error: {exc}; stop it first, or set MPCU_DATA_DIR to another directory\n")
+        return core_cli.EXIT_USAGE
+    uvicorn.run("app.main:app", host=args.host, port=args.port, log_level="info", http="app.http:Protocol")
     return 0
 
 

@@ -24,9 +24,10 @@ from typing import Any
 
 from pydantic import ConfigDict, TypeAdapter
 
-from app.db import JobStore, Status, TransitionError
+from app.db import JobStore, Status, StoreFullError, TransitionError, is_disk_full
 from mpcu.data import GenerateConfig
 from mpcu.evaluate import EvalJobConfig
+from mpcu.storage import remove_scratch
 from mpcu.train import TrainJobConfig
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=256, strict=True)
@@ -50,7 +51,6 @@ KINDS: dict[str, TypeAdapter[Any]] = {
     "train": TypeAdapter(TrainSchema),
     "evaluate": TypeAdapter(EvaluateSchema),
 }
-RESUMABLE = {"train"}
 
 
 def shipped_models() -> list[dict[str, Any]]:
@@ -116,26 +116,63 @@ def run_worker(spec: WorkerSpec) -> None:
     torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
     with contextlib.suppress(OSError):
         os.nice(10)
-    print(f"{time.strftime('%H:%M:%S')} attempt {spec.attempt}: {job['kind']} {job['config']}")
+    print(f"{time.strftime('%H:%M:%S')} attempt {spec.attempt} (worker pid {os.getpid()}): {job['kind']} "
+          f"{job['config']}")
+    removed = remove_scratch(job_dir)
+    if removed:
+        print(f"removed scratch of an earlier attempt: {', '.join(removed)}")
     reporter = _Reporter(store, spec, parent)
     try:
         result = _run_kind(job["kind"], job["config"], job_dir, reporter, store, spec)
     except InterruptedError:
-        print("stopped: cancel requested")
-        _finish(store, spec, Status.CANCELLED)
+        if reporter.moved_on:
+            print("stopped: this attempt is no longer the job's (the job was interrupted or resumed elsewhere)")
+        else:
+            print("stopped: cancel requested")
+            _finish(store, spec, Status.CANCELLED)
     except Exception as exc:
         traceback.print_exc()
-        _finish(store, spec, Status.FAILED, error=f"{type(exc).__name__}: {exc}")
+        _finish(store, spec, Status.FAILED, error=describe_error(exc, spec.jobs_dir.parent))
     else:
         print("succeeded")
         _finish(store, spec, Status.SUCCEEDED, result=result)
     finally:
-        log.flush()
+        with contextlib.suppress(OSError):
+            log.flush()
+
+
+EXIT_DISK_FULL = 28
+"""A worker's exit status when the full disk kept it from recording its end state (ENOSPC's number)."""
 
 
 def _finish(store: JobStore, spec: WorkerSpec, to: Status, **kw: Any) -> None:
-    with contextlib.suppress(TransitionError, KeyError):
+    try:
         store.transition(spec.job_id, to, attempt=spec.attempt, **kw)
+    except (TransitionError, KeyError):
+        pass  # the job moved on without this attempt
+    except StoreFullError:
+        # The supervisor records the end state when there is room again; the exit status says why.
+        with contextlib.suppress(OSError):
+            print(f"could not record {to}: the disk is full")
+        os._exit(EXIT_DISK_FULL)
+
+
+def describe_error(exc: BaseException, data_dir: Path) -> str:
+    """A job's error for users: the exception in one line, a full disk said plainly, no absolute server paths."""
+    text = f"{type(exc).__name__}: {exc}"
+    if is_disk_full(exc):
+        text = f"the disk is full (no space left for the lab's data): {text}"
+    return redact_paths(text, data_dir)
+
+
+def redact_paths(text: str, data_dir: Path) -> str:
+    """``text`` with the data directory and the installation's folders shown relative, not as absolute paths."""
+    roots = [(str(data_dir.resolve()), "$MPCU_DATA_DIR"), (str(data_dir), "$MPCU_DATA_DIR"),
+             (str(Path(__file__).resolve().parent.parent), "<lab>"), (sys.prefix, "<python>")]
+    for root, name in sorted(roots, key=lambda r: -len(r[0])):
+        if root and root not in (".", "/"):
+            text = text.replace(root, name)
+    return text
 
 
 class _Reporter:
@@ -147,6 +184,8 @@ class _Reporter:
         self._last_check = 0.0
         self._stop = False
         self._metrics: dict[str, float] = {}
+        self.moved_on = False
+        """The job is no longer this attempt's (interrupted by a restart, or resumed): stop without writing."""
         self.on_metrics: Callable[[int, dict[str, float]], None] | None = None
 
     def progress(self, *, step: int, total: int, phase: str, metrics: dict[str, float]) -> None:
@@ -159,6 +198,8 @@ class _Reporter:
         })
         if not ok:  # the job moved on without us (cancelled, interrupted): stop
             self._stop = True
+            job = self.store.get(self.spec.job_id)
+            self.moved_on = job is None or job["attempt"] != self.spec.attempt or job["status"] != Status.RUNNING
         if metrics and self.on_metrics is not None:
             self.on_metrics(step, metrics)
 
@@ -299,6 +340,9 @@ class Supervisor:
         self.rerun_url = rerun_url
         self._procs: dict[str, tuple[multiprocessing.process.BaseProcess, int]] = {}
         self._cancel_seen: dict[str, float] = {}
+        self._unrecorded: dict[str, tuple[int, Status, str | None]] = {}
+        """End states of dead workers not yet written (the disk was full): retried every tick."""
+        self._last_error: tuple[str, float] | None = None
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="mpcu-supervisor", daemon=True)
@@ -327,13 +371,28 @@ class Supervisor:
         while not self._stopping.is_set():
             try:
                 self._tick()
-            except Exception:  # keep supervising; the next tick retries
-                traceback.print_exc()
+            except Exception as exc:  # keep supervising; the next tick retries
+                self._report(exc)
             self._wake.wait(0.2)
             self._wake.clear()
 
+    def _report(self, exc: Exception) -> None:
+        """One line per distinct error, at most every 30 s (a full disk fails every tick)."""
+        key, now = f"{type(exc).__name__}: {exc}", time.monotonic()
+        if self._last_error is not None and self._last_error[0] == key and now - self._last_error[1] < 30:
+            return
+        self._last_error = (key, now)
+        if isinstance(exc, StoreFullError):
+            print(f"mpcu supervisor: {key} (retrying; the lab answers 507 until there is room)", file=sys.stderr)
+        else:
+            traceback.print_exc()
+
     def _tick(self) -> None:
         now = time.monotonic()
+        for job_id, (attempt, to, error) in list(self._unrecorded.items()):
+            with contextlib.suppress(TransitionError, KeyError):
+                self.store.transition(job_id, to, attempt=attempt, error=error)
+            del self._unrecorded[job_id]
         for job_id, (proc, attempt) in list(self._procs.items()):
             job = self.store.get(job_id)
             if not proc.is_alive():
@@ -342,10 +401,13 @@ class Supervisor:
                 self._cancel_seen.pop(job_id, None)
                 if job is not None and job["status"] == Status.RUNNING and job["attempt"] == attempt:
                     to = Status.CANCELLED if job["cancel_requested"] else Status.FAILED
-                    with contextlib.suppress(TransitionError):
-                        self.store.transition(job_id, to, attempt=attempt,
-                                              error=None if to is Status.CANCELLED
-                                              else f"worker exited with code {proc.exitcode}")
+                    error = None if to is Status.CANCELLED else _death(proc.exitcode, job)
+                    self._unrecorded[job_id] = (attempt, to, error)
+                    with contextlib.suppress(OSError):
+                        remove_scratch(self.jobs_dir / job_id)
+                    with contextlib.suppress(TransitionError, KeyError):
+                        self.store.transition(job_id, to, attempt=attempt, error=error)
+                    del self._unrecorded[job_id]
                 continue
             if job is not None and job["cancel_requested"]:
                 first = self._cancel_seen.setdefault(job_id, now)
@@ -365,3 +427,16 @@ class Supervisor:
             proc.start()
             self._procs[job["id"]] = (proc, started["attempt"])
             running += 1
+
+
+def _death(exitcode: int | None, job: dict[str, Any]) -> str:
+    """Why a worker ended without recording its end state, for the job's error."""
+    if exitcode == EXIT_DISK_FULL:
+        why = "the disk is full: the worker could not record its end state"
+    elif exitcode is not None and exitcode < 0:
+        name = signal.Signals(-exitcode).name if -exitcode in signal.Signals._value2member_map_ else str(-exitcode)
+        why = f"the worker was killed by {name}" + (" (out of memory?)" if name == "SIGKILL" else "")
+    else:
+        why = f"the worker exited with code {exitcode}"
+    hint = "resume continues from its last checkpoint" if job["kind"] == "train" else "resume runs it again"
+    return f"{why}; {hint}"

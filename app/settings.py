@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import functools
 import ipaddress
+import json
 from pathlib import Path
 from typing import Annotated
 
-from pydantic import Field
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -31,14 +32,32 @@ class Settings(BaseSettings):
     """The 3-D scene (viser) port; when taken, the next free one is used (0: any free port)."""
     scene_enabled: bool = True
     """Serve the interactive 3-D scene (viser)."""
-    rerun_port: Annotated[int, Field(ge=1, le=65535)] = 9876
-    """The rerun gRPC server port (recordings stream here)."""
+    rerun_port: Annotated[int, Field(ge=0, le=65535)] = 0
+    """The rerun gRPC proxy's port, on 127.0.0.1 only: the lab's own writers (train jobs, the scene) stream here;
+    browsers read the stream through ``rerun_web_port``. 0 (the default): a free port, so no web page can aim a
+    DNS-rebinding attack at a known one (the proxy checks no ``Host``)."""
     rerun_web_port: Annotated[int, Field(ge=1, le=65535)] = 9090
-    """The rerun web viewer port."""
+    """The rerun web viewer's port, and its live stream's (read-only), behind the lab's access checks."""
     rerun_enabled: bool = True
     """Serve the live rerun viewer (recordings are written to .rrd either way)."""
+    # -- access --
     token: str | None = None
-    """Bearer token required on mutating requests (required when not bound to loopback)."""
+    """The lab's secret, required by every port (API, 3-D scene, rerun viewer; not ``/healthz``) as
+    ``Authorization: Bearer <token>``, or as the cookie a visit to ``/?token=<token>`` sets; required when not
+    bound to loopback (see ``app/security.py``)."""
+    allowed_hosts: Annotated[list[str], NoDecode] = []
+    """Host names the lab answers to (the ``Host`` header, port ignored) besides the bind address, ``public_host``,
+    localhost, 127.0.0.1 and [::1]; ``.example.com`` allows its subdomains, ``*`` any host. Comma-separated or a
+    JSON list. Binding every interface with a token and neither this nor ``public_host`` accepts any host name."""
+
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _split_hosts(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            return json.loads(text) if text.startswith("[") else [h.strip() for h in text.split(",") if h.strip()]
+        return value
+    # -- end access --
     paused: bool = False
     """Accept and queue jobs but start none (maintenance; API fuzzing)."""
     max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 1
@@ -53,6 +72,27 @@ class Settings(BaseSettings):
     """Request bodies past this are refused (413)."""
     cors_origins: list[str] = []
     """Origins allowed by CORS; empty (the default) means CORS closed."""
+    # -- robustness --
+    max_queued_jobs: Annotated[int, Field(ge=1)] = 100
+    """Jobs that may wait in the queue; past this ``POST /api/jobs`` answers 429."""
+    max_event_streams: Annotated[int, Field(ge=1)] = 1000
+    """Server-sent-event streams open at once; past this a new one answers 503."""
+    event_stream_max_s: Annotated[float, Field(gt=0)] = 3600.0
+    """An event stream ends after this long (browsers' EventSource reconnects by itself)."""
+    event_send_timeout_s: Annotated[float, Field(gt=0)] = 10.0
+    """A client whose event stream does not drain within this is disconnected."""
+    body_timeout_s: Annotated[float, Field(gt=0)] = 30.0
+    """A request body must arrive within this (408 otherwise)."""
+    header_timeout_s: Annotated[float, Field(gt=0)] = 10.0
+    """A request's headers must arrive within this of its first byte or of the connection (408 and close)."""
+    min_free_bytes: Annotated[int, Field(ge=0)] = 1 << 20
+    """Below this much free space under ``data_dir``, new work is refused (507) and ``/healthz`` is degraded."""
+    # -- scene --
+    scene_sessions_keep: Annotated[int, Field(ge=0)] = 20
+    """Session recordings (``.rrd``) kept in ``data_dir/scene-sessions``: saving one deletes the oldest past
+    this (0 saves none)."""
+    scene_sessions_max_bytes: Annotated[int, Field(ge=0)] = 256 * 1024 * 1024
+    """Total size of the kept session recordings: saving one deletes the oldest past this (the newest stays)."""
 
     @property
     def link_host(self) -> str:

@@ -69,6 +69,28 @@ def atomic_path(target: str | os.PathLike[str]) -> Iterator[Path]:
         tmp_path.unlink(missing_ok=True)
 
 
+def remove_scratch(folder: str | os.PathLike[str]) -> list[str]:
+    """Delete what a killed writer left in ``folder``: :func:`atomic_path` temporaries and dataset scratch.
+
+    Both are named ``.<target>.<random>`` (the only dot-files this module makes); finished files are untouched.
+
+    Returns:
+        The names removed.
+    """
+    removed: list[str] = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return removed
+    for entry in folder.iterdir():
+        if entry.name.startswith(".") and entry.name.count(".") >= 2:
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry, ignore_errors=True)
+            else:
+                entry.unlink(missing_ok=True)
+            removed.append(entry.name)
+    return sorted(removed)
+
+
 def write_json(path: str | os.PathLike[str], obj: Any) -> None:
     """Write ``obj`` as indented JSON, atomically."""
     with atomic_path(path) as tmp:

@@ -7,9 +7,10 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -21,13 +22,16 @@ def free_port() -> int:
 
 
 @contextmanager
-def server(data_dir: Path, **env_overrides: str) -> Iterator[tuple[subprocess.Popen[bytes], httpx.Client]]:
+def server(data_dir: Path, *, log_dir: Path | None = None,
+           **env_overrides: str) -> Iterator[tuple[subprocess.Popen[bytes], httpx.Client]]:
     port = free_port()
     env = {**os.environ, "MPCU_DATA_DIR": str(data_dir), "MPCU_RERUN_ENABLED": "false", "MPCU_SCENE_ENABLED": "false",
            "MPCU_PORT": str(port),
            "OMP_NUM_THREADS": "1", **env_overrides}
-    log = open(data_dir / f"server-{port}.log", "wb")  # noqa: SIM115
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1",
+    log_path = (log_dir or data_dir) / f"server-{port}.log"
+    log = open(log_path, "wb")  # noqa: SIM115
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--http", "app.http:Protocol",
+                             "--host", "127.0.0.1",
                              "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
     try:
@@ -38,19 +42,56 @@ def server(data_dir: Path, **env_overrides: str) -> Iterator[tuple[subprocess.Po
                     break
             except httpx.TransportError:
                 pass
-            assert proc.poll() is None, (data_dir / f"server-{port}.log").read_text()
+            assert proc.poll() is None, log_path.read_text()
             assert time.monotonic() < deadline, "server did not come up"
             time.sleep(0.1)
         yield proc, client
     finally:
         client.close()
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop(proc, timeout_s=10)
         log.close()
 
 
+def stop(proc: subprocess.Popen[Any], *, timeout_s: float = 5) -> None:
+    """End a process this test started, by its PID: SIGTERM, then SIGKILL after ``timeout_s``."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def start_checkpointed_train(client: httpx.Client, data_dir: Path, *, curiosity_steps: int = 20) -> tuple[str, Path]:
+    """A small generate job, then a train job on it that checkpoints every 100 steps; returns once step 300 is
+    reached and a checkpoint is on disk: ``(train job id, its train_state.pt)``."""
+    gen = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 40}}).json()
+    wait(client, gen["id"], lambda j: j["status"] == "succeeded")
+    train = client.post("/api/jobs", json={"kind": "train", "config": {
+        "env": "tower2d", "data": gen["id"], "steps": 8000, "curiosity_steps": curiosity_steps, "eval_every": 100,
+        "hidden": 32, "batch_size": 32}}).json()
+    state = data_dir / "jobs" / train["id"] / "train_state.pt"
+    wait(client, train["id"], lambda j: j["progress"].get("step", 0) >= 300 and state.exists())
+    return train["id"], state
+
+
+def wait(client: httpx.Client, job_id: str, ok: Callable[[dict[str, Any]], bool],
+         timeout: float = 120) -> dict[str, Any]:
+    """Poll a job until ``ok(job)``; fails the test after ``timeout`` seconds with the job's last state."""
+    deadline = time.monotonic() + timeout
+    job: dict[str, Any] = {}
+    while time.monotonic() < deadline:
+        job = client.get(f"/api/jobs/{job_id}").json()
+        if ok(job):
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"timed out: {job}")
+
+
+def worker_of(data_dir: Path, job_id: str, attempt: int = 1) -> int:
+    """The pid of the worker process running ``attempt`` of a job (its log names it)."""
+    for line in (data_dir / "jobs" / job_id / "log.txt").read_text().splitlines():
+        if f"attempt {attempt} (worker pid " in line:
+            return int(line.split("worker pid ")[1].split(")")[0])
+    raise AssertionError(f"no worker of attempt {attempt} of job {job_id} in its log")

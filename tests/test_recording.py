@@ -28,6 +28,7 @@ from app.recording import (
 )
 from app.viewer import LiveViewer, rerun_cli
 from mpcu.state import quat_to_matrix, quat_to_rpy
+from tests.servers import stop
 
 Array = npt.NDArray[np.floating[Any]]
 
@@ -236,12 +237,7 @@ def received_by_proxy(grpc_url: str, entity: str, folder: Path, *, timeout_s: fl
             for part in folder.glob("*.rrd"):
                 rows = chunk_rows(rrd_print(part, "--continue-on-error=true"), entity)
     finally:
-        reader.terminate()
-        try:
-            reader.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            reader.kill()
-            reader.wait()
+        stop(reader)
     return rows
 
 

@@ -4,36 +4,23 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from pathlib import Path
-from typing import Any
 
-import httpx
-
-from mpcu.storage import load_dataset, load_run
-from tests.servers import server
-
-
-def wait(client: httpx.Client, job_id: str, ok: Any, timeout: float = 120) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job: dict[str, Any] = client.get(f"/api/jobs/{job_id}").json()
-        if ok(job):
-            return job
-        time.sleep(0.1)
-    raise AssertionError(f"timed out: {job}")
+from mpcu.storage import load_dataset, load_run, load_train_state
+from tests.servers import server, start_checkpointed_train, wait, worker_of
 
 
 def test_sigkill_restart_interrupted_then_resume_succeeds(tmp_path: Path) -> None:
     with server(tmp_path) as (proc, c):
-        gen = c.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 40}}).json()
-        wait(c, gen["id"], lambda j: j["status"] == "succeeded")
-        train = c.post("/api/jobs", json={"kind": "train", "config": {
-            "env": "tower2d", "data": gen["id"], "steps": 8000, "curiosity_steps": 50, "eval_every": 100,
-            "hidden": 32, "batch_size": 32}}).json()
-        state = tmp_path / "jobs" / train["id"] / "train_state.pt"
-        wait(c, train["id"], lambda j: j["progress"].get("step", 0) >= 300 and state.exists())
-        os.kill(proc.pid, signal.SIGKILL)
+        train_id, state = start_checkpointed_train(c, tmp_path, curiosity_steps=50)
+        gen_id = next(j["id"] for j in c.get("/api/jobs").json()["jobs"] if j["kind"] == "generate")
+        train, gen = {"id": train_id}, {"id": gen_id}
+        # Freeze the worker, then read the checkpoint it leaves: the resume must start exactly there (a
+        # checkpoint replaces the file atomically, so what is on disk is always whole).
+        worker = worker_of(tmp_path, train["id"])
+        os.kill(worker, signal.SIGSTOP)
+        checkpoint = load_train_state(state).step
+        os.kill(proc.pid, signal.SIGKILL)  # the frozen worker dies with it (PR_SET_PDEATHSIG)
         proc.wait(timeout=10)
     with server(tmp_path) as (_, c):
         jobs = {j["id"]: j for j in c.get("/api/jobs").json()["jobs"]}
@@ -50,6 +37,6 @@ def test_sigkill_restart_interrupted_then_resume_succeeds(tmp_path: Path) -> Non
         assert done["attempt"] == 2
         log = (tmp_path / "jobs" / train["id"] / "log.txt").read_text()
         resumed = [line for line in log.splitlines() if line.startswith("resuming from step")]
-        assert resumed and int(resumed[0].split()[-1]) >= 300
+        assert resumed == [f"resuming from step {checkpoint}"] and checkpoint >= 300
     models = load_run(tmp_path / "jobs" / train["id"])
     assert models.env == "tower2d"
