@@ -89,11 +89,11 @@ ENV MPCU_HOST=0.0.0.0 \
     MPCU_DATA_DIR=/data \
     MPCU_PORT=8000 \
     MPCU_VISER_PORT=8080 \
-    MPCU_RERUN_WEB_PORT=9090 \
-    MPCU_RERUN_PORT=9876
+    MPCU_RERUN_WEB_PORT=9090
 VOLUME ["/data"]
-# API + dashboard, viser 3-D scene, rerun web viewer, rerun gRPC (the viewer page streams from it).
-EXPOSE 8000 8080 9090 9876
+# API + dashboard, viser 3-D scene, rerun web viewer (which also serves its read-only live stream). The rerun gRPC
+# proxy that jobs write to stays on the container's loopback.
+EXPOSE 8000 8080 9090
 USER 10001:10001
 WORKDIR /home/mpcu
 HEALTHCHECK --interval=30s --timeout=5s --start-period=90s --retries=3 \

@@ -1,4 +1,4 @@
-"""The live rerun web viewer: the rerun CLI serving its gRPC proxy and web viewer on one address."""
+"""The live rerun web viewer: the rerun CLI serving its gRPC proxy and web viewer, and the lab's guarded front."""
 
 from __future__ import annotations
 
@@ -19,6 +19,15 @@ from typing import IO
 from urllib.parse import quote
 
 import rerun as rr
+
+from app.gateway import Gateway, GatewayError, RequestHead, Route, Upstream
+from app.security import AccessPolicy, Decision
+
+PROXY_READS = frozenset({
+    "/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadMessages",
+    "/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadTables",
+})
+"""The gRPC methods of rerun 0.41's message proxy that only read (``WriteMessages`` and ``WriteTable`` write)."""
 
 
 class RecordingError(RuntimeError):
@@ -246,3 +255,112 @@ def _die_with_parent_hook() -> Callable[[], None]:
         prctl(pr_set_pdeathsig, int(signal.SIGTERM))
 
     return hook
+
+
+def viewer_route(*, web: Upstream, grpc: Upstream) -> Route:
+    """The public viewer port's route: page files to the web server, the proxy's read methods to the gRPC server.
+
+    gRPC-web calls are POSTs to ``/<package>.<Service>/<Method>`` with a ``application/grpc-web*`` body; only
+    :data:`PROXY_READS` pass, so nobody outside the machine writes into the live stream.
+    """
+
+    def route(head: RequestHead) -> Upstream | Decision:
+        content_type = (head.header("content-type") or "").lower()
+        if head.path.startswith(("/rerun.", "/grpc.")) or content_type.startswith("application/grpc"):
+            if head.method == "POST" and head.path in PROXY_READS:
+                return grpc
+            return Decision(403, "the live stream is read-only from outside the lab's machine")
+        if head.method in ("GET", "HEAD"):
+            return web
+        return Decision(405, f"{head.method} is not served here")
+
+    return route
+
+
+def free_loopback_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+class GuardedViewer:
+    """The live viewer as the lab serves it: the rerun CLI on loopback, behind one public port that checks access.
+
+    The CLI's web server and gRPC proxy listen on 127.0.0.1 only. One :class:`~app.gateway.Gateway` on the public
+    port serves both, so the browser's gRPC-web calls are same-origin and carry the lab's cookie, and lets only the
+    proxy's read methods through. Writers on this machine (train workers, the scene) stream to :attr:`grpc_url`.
+    """
+
+    def __init__(self, policy: AccessPolicy, *, port: int, grpc_port: int, host: str = "127.0.0.1",
+                 url_host: str | None = None, log_path: Path | None = None, die_with_parent: bool = False) -> None:
+        """Args:
+            policy: the lab's access rules.
+            port: the public port (web viewer and its read-only stream).
+            grpc_port: the proxy's port on 127.0.0.1, for writers on this machine (0: a free one).
+            host: the public bind address.
+            url_host: the host name in :attr:`web_url` (default ``host``).
+            log_path, die_with_parent: as for :class:`LiveViewer`.
+        """
+        self.policy, self.port, self.host = policy, port, host
+        self.url_host = url_host or host
+        self.live = LiveViewer(grpc_port=grpc_port, web_port=0, host="127.0.0.1", log_path=log_path,
+                               die_with_parent=die_with_parent)
+        self.gateway: Gateway | None = None
+
+    @property
+    def grpc_url(self) -> str:
+        """The loopback proxy URL that writers on this machine stream to."""
+        return self.live.grpc_url
+
+    @property
+    def web_url(self) -> str:
+        """The public viewer page, told to read the live stream through the same port."""
+        host = f"[{self.url_host}]" if ":" in self.url_host else self.url_host
+        stream = f"rerun+http://{host}:{self.port}/proxy"
+        return f"http://{host}:{self.port}/?url={quote(stream, safe='')}"
+
+    @property
+    def running(self) -> bool:
+        return self.live.running and self.gateway is not None and self.gateway.running
+
+    def start(self) -> GuardedViewer:
+        """Start the CLI on loopback, then the public gateway.
+
+        Raises:
+            RecordingError: the CLI did not start, or the public port is taken.
+        """
+        pick_grpc = self.live.grpc_port == 0
+        for attempt in range(3):  # a picked free port can be taken before the CLI binds it: pick again
+            self.live.web_port = free_loopback_port()
+            if pick_grpc:
+                self.live.grpc_port = free_loopback_port()
+            try:
+                self.live.start()
+                break
+            except RecordingError:
+                if attempt == 2 or self.live.running:
+                    raise
+        route = viewer_route(web=Upstream("127.0.0.1", self.live.web_port),
+                             grpc=Upstream("127.0.0.1", self.live.grpc_port))
+        try:
+            self.gateway = Gateway(self.policy, route, host=self.host, port=self.port, name="rerun viewer").start()
+        except GatewayError as exc:
+            self.live.stop()
+            raise RecordingError(str(exc)) from None
+        return self
+
+    def stop(self) -> None:
+        """Stop the gateway, then the CLI (idempotent)."""
+        gateway, self.gateway = self.gateway, None
+        if gateway is not None:
+            gateway.stop()
+        self.live.stop()
+
+    def __enter__(self) -> GuardedViewer:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.stop()

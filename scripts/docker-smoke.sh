@@ -5,8 +5,9 @@
 #   2. base image: Debian of this machine's release, debootstrapped (scripts/docker-base.sh), unless already built
 #   3. the image, from the repository's Dockerfile (torch's CPU wheel from a local wheelhouse)
 #   4. without MPCU_TOKEN the container exits with the one-line error
-#   5. the container, with a random MPCU_TOKEN, its four ports published on free loopback ports
-#   6. HEALTHCHECK healthy; /healthz, the dashboard, /api/info, the viser scene page, the rerun viewer page
+#   5. the container, with a random MPCU_TOKEN, its three ports published on free loopback ports
+#   6. HEALTHCHECK healthy; 401 on every port without the token; with it /healthz, the dashboard, /api/info,
+#      the viser scene page, the rerun viewer page
 #   7. a tiny train job (generate + train) through the API, with the token, to `succeeded`
 # Everything this run started is removed at exit, whatever failed; the image cache stays for the next run.
 #
@@ -236,9 +237,9 @@ say "exit $code, stderr: $err"
 
 # ---------------------------------------------------------------------------------------------------------------
 step "run the container"
-read -r p_api p_scene p_web p_grpc < <(python3 -c '
+read -r p_api p_scene p_web < <(python3 -c '
 import socket
-socks = [socket.socket() for _ in range(4)]
+socks = [socket.socket() for _ in range(3)]
 for s in socks:
     s.bind(("127.0.0.1", 0))
 print(*(s.getsockname()[1] for s in socks))
@@ -251,9 +252,9 @@ pm volume create "$volume" >/dev/null
 # No healthcheck timer (podman would ask systemd for one): the smoke test runs the image's HEALTHCHECK itself.
 MPCU_TOKEN="$token" pm run --detach --name "$container" --pull=never --health-interval disable "${ulimits[@]}" \
     -e MPCU_TOKEN -v "$volume:/data" \
-    -p "127.0.0.1:$p_api:8000" -p "127.0.0.1:$p_scene:8080" -p "127.0.0.1:$p_web:9090" -p "127.0.0.1:$p_grpc:9876" \
+    -p "127.0.0.1:$p_api:8000" -p "127.0.0.1:$p_scene:8080" -p "127.0.0.1:$p_web:9090" \
     "$image" >/dev/null 2>"$work/run.err" || { cat "$work/run.err" >&2; die "podman run failed"; }
-say "container $container: api 127.0.0.1:$p_api, scene :$p_scene, rerun web :$p_web, rerun gRPC :$p_grpc"
+say "container $container: api 127.0.0.1:$p_api, scene :$p_scene, rerun web (and its read-only stream) :$p_web"
 [ "$(pm exec "$container" id -u)" != 0 ] || die "the lab runs as root"
 
 step "wait for HEALTHCHECK healthy"
@@ -269,10 +270,18 @@ say "healthy after $((SECONDS - t_step)) s"
 step "pages"
 api="http://127.0.0.1:$p_api"
 get() { curl --silent --show-error --fail --max-time 20 "$@"; }
+auth=(-H "Authorization: Bearer $token")
+# With a token every port needs it: each answers 401 without it.
+status_of() { curl --silent --output /dev/null --write-out '%{http_code}' --max-time 20 "$@"; }
+for url in "$api/api/info" "$api/api/jobs" "http://127.0.0.1:$p_scene/" "http://127.0.0.1:$p_web/"; do
+    code="$(status_of "$url")"
+    [ "$code" = 401 ] || die "$url without the token answered $code, not 401"
+done
+say "without the token: 401 on the API, the scene and the rerun viewer"
 body="$(get "$api/healthz")"; [[ "$body" == *'"ok"'* ]] || die "/healthz: $body"; say "/healthz: $body"
 body="$(get "$api/")"; [[ "$body" == *"<html"* && "$body" == *"MPCu"* ]] || die "/ is not the dashboard"; say "/: dashboard (${#body} bytes)"
 get --output /dev/null "$api/static/app.js" || die "/static/app.js"; say "/static/app.js: 200"
-info="$(get "$api/api/info")"
+info="$(get "${auth[@]}" "$api/api/info")"
 rerun_url="$(python3 -c 'import json, sys; print(json.loads(sys.argv[1])["rerun_web_url"] or "")' "$info")"
 [[ "$rerun_url" == "http://127.0.0.1:9090/"* ]] || die "/api/info rerun_web_url is '$rerun_url' (expected the 127.0.0.1 link host)"
 say "/api/info: rerun_web_url $rerun_url"
@@ -280,18 +289,15 @@ scene_url="$(python3 -c 'import json, sys; print(json.loads(sys.argv[1]).get("sc
 [ "$scene_url" = "http://127.0.0.1:8080/" ] || die "/api/info scene_url is '$scene_url' (expected http://127.0.0.1:8080/)"
 say "/api/info: scene_url $scene_url"
 deadline=$((SECONDS + 60))
-until body="$(get "http://127.0.0.1:$p_scene/" 2>&1)"; do
+until body="$(get "${auth[@]}" "http://127.0.0.1:$p_scene/" 2>&1)"; do
     [ "$SECONDS" -lt "$deadline" ] || die "viser scene (container port 8080): $body"
     sleep 2
 done
 [[ "$body" == *"<html"* || "$body" == *"<!DOCTYPE"* || "$body" == *"<!doctype"* ]] || die "the scene page is not HTML"
 say "viser scene page: ${#body} bytes"
-body="$(get "http://127.0.0.1:$p_web/")"
+body="$(get "${auth[@]}" "http://127.0.0.1:$p_web/")"
 [[ "$body" == *"<html"* || "$body" == *"<!DOCTYPE"* || "$body" == *"<!doctype"* ]] || die "the rerun viewer page is not HTML"
 say "rerun web viewer page: ${#body} bytes"
-python3 -c 'import socket, sys; socket.create_connection(("127.0.0.1", int(sys.argv[1])), timeout=5).close()' "$p_grpc" \
-    || die "rerun gRPC port (container 9876) is closed"
-say "rerun gRPC port: open"
 
 # ---------------------------------------------------------------------------------------------------------------
 step "train job through the API"
@@ -306,7 +312,7 @@ say "job $job_id queued"
 deadline=$((SECONDS + job_timeout))
 last=""
 while :; do
-    job_json="$(get "$api/api/jobs/$job_id")"
+    job_json="$(get "${auth[@]}" "$api/api/jobs/$job_id")"
     read -r status phase progress < <(python3 -c '
 import json, sys
 j = json.loads(sys.argv[1])
@@ -320,7 +326,7 @@ print(j["status"], p.get("phase") or "-", "%s/%s" % (p.get("step", 0), p.get("to
     [ "$SECONDS" -lt "$deadline" ] || die "the job did not finish within $job_timeout s"
     sleep 2
 done
-artifacts="$(get "$api/api/jobs/$job_id/artifacts")"
+artifacts="$(get "${auth[@]}" "$api/api/jobs/$job_id/artifacts")"
 for name in model.pt recording.rrd; do
     [[ "$artifacts" == *"\"$name\""* ]] || die "artifact $name missing: $artifacts"
 done

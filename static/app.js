@@ -1,8 +1,10 @@
 // MPCu Lab dashboard: the job form, the live jobs table (server-sent events), artifacts and models.
 "use strict";
 
-const TERMINAL = new Set(["succeeded", "failed", "cancelled", "interrupted"]);
-const RESUMABLE = new Set(["interrupted", "failed", "cancelled"]);
+// Only these statuses still change by themselves; what a user may do with a job comes from the server
+// (`job.actions`, the store's lifecycle rules), never from a table here.
+const ACTIVE = new Set(["queued", "running"]);
+const TERMINAL = { has: (status) => !ACTIVE.has(status) };
 const POLL_MS = 4000;
 const HISTORY_CAP = 600;
 
@@ -48,16 +50,6 @@ function svg(tag, attrs) {
   return node;
 }
 
-function authHeaders() {
-  let token = null;
-  try {
-    token = window.localStorage.getItem("mpcuToken");
-  } catch (_) {
-    token = null; // storage can be disabled; the default server needs no token
-  }
-  return token ? { Authorization: `Bearer ${token}` } : {};
-}
-
 class ApiError extends Error {
   constructor(status, detail) {
     super(typeof detail === "string" ? detail : `HTTP ${status}`);
@@ -69,10 +61,12 @@ class ApiError extends Error {
 /** Call the JSON API; throws ApiError carrying the server's `detail` on a non-2xx answer. */
 async function api(method, path, body) {
   const headers = { Accept: "application/json" };
-  if (method !== "GET") Object.assign(headers, authHeaders());
   if (body !== undefined) headers["Content-Type"] = "application/json";
+  // A lab with a token knows this browser by its cookie (HttpOnly, set by one visit to /?token=...): page scripts
+  // never hold the token. Same-origin requests carry the cookie, and the server checks their Origin.
   const response = await fetch(path, {
     method,
+    credentials: "same-origin",
     headers,
     body: body === undefined ? undefined : JSON.stringify(body),
   });
@@ -456,11 +450,17 @@ function renderRow(row, job) {
 
   const links = job.links || {};
   const actions = [];
-  if (!TERMINAL.has(job.status)) {
+  const allowed = new Set(job.actions || []);
+  if (allowed.has("cancel")) {
     actions.push(el("button", { class: "danger cancel", type: "button", onclick: () => jobAction(job.id, "cancel") }, "cancel"));
   }
-  if (job.kind === "train" && RESUMABLE.has(job.status)) {
-    actions.push(el("button", { class: "resume", type: "button", onclick: () => jobAction(job.id, "resume") }, "resume"));
+  if (allowed.has("resume")) {
+    const title = job.kind === "train" ? "continue from the last checkpoint" : "run again from the start";
+    actions.push(el("button", { class: "resume", type: "button", title, onclick: () => jobAction(job.id, "resume") }, "resume"));
+  }
+  if (allowed.has("delete")) {
+    actions.push(el("button", { class: "delete", type: "button", title: "delete the job and its files",
+      onclick: () => deleteJob(job.id) }, "delete"));
   }
   if (links.rerun) actions.push(el("a", { class: "rerun-link", href: links.rerun, target: "_blank", rel: "noopener" }, "rerun viewer"));
   if (links.scene) actions.push(el("a", { class: "scene-link", href: links.scene, target: "_blank", rel: "noopener" }, "3-D scene"));
@@ -531,6 +531,7 @@ function upsertJob(job, { fresh = false } = {}) {
 
 function openStream(job) {
   if (state.streams.has(job.id) || typeof EventSource === "undefined") return;
+  // Same-origin EventSource requests carry the lab's cookie, so the stream needs no token in its URL.
   const source = new EventSource((job.links && job.links.events) || `/api/jobs/${job.id}/events`);
   state.streams.set(job.id, source);
   source.addEventListener("progress", (event) => {
@@ -570,6 +571,19 @@ async function jobAction(jobId, action) {
     upsertJob(job);
   } catch (error) {
     showNotice(`Could not ${action} job ${jobId}: ${describeError(error)}`);
+  }
+}
+
+async function deleteJob(jobId) {
+  if (!window.confirm(`Delete job ${jobId} and all its files?`)) return;
+  try {
+    await api("DELETE", `/api/jobs/${jobId}`);
+    closeStream(jobId, false);
+    const row = state.rows.get(jobId);
+    if (row) row.remove();
+    state.rows.delete(jobId);
+  } catch (error) {
+    showNotice(`Could not delete job ${jobId}: ${describeError(error)}`);
   }
 }
 

@@ -42,7 +42,11 @@ def wait_for(client: TestClient, job_id: str, statuses: set[str], timeout: float
 
 
 def test_health_info_and_openapi(client: TestClient) -> None:
-    assert client.get("/healthz").json() == {"status": "ok"}
+    health = client.get("/healthz")
+    assert health.status_code == 200 and health.json()["status"] == "ok"
+    assert health.json()["store"]["writable"] is True and health.json()["store"]["free_bytes"] > 0
+    head = client.head("/healthz")
+    assert head.status_code == 200 and head.content == b""
     info = client.get("/api/info").json()
     assert info["envs"] == ["tower2d", "tower3d"] and "gradient" in info["planners"]
     spec = client.get("/openapi.json").json()
@@ -180,7 +184,8 @@ def test_token_guards_mutations(tmp_path: Path) -> None:
         assert c.post("/api/jobs", json=body).status_code == 401
         assert c.post("/api/jobs", json=body, headers={"Authorization": "Bearer wrong"}).status_code == 401
         assert c.post("/api/jobs", json=body, headers={"Authorization": "Bearer s3cret"}).status_code == 201
-        assert c.get("/api/jobs").status_code == 200  # reads stay open
+        assert c.get("/api/jobs").status_code == 401  # reads need the token too (tests/test_security.py)
+        assert c.get("/api/jobs", headers={"Authorization": "Bearer s3cret"}).status_code == 200
 
 
 def test_refuses_to_start_beyond_loopback_without_token(tmp_path: Path) -> None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import msgspec
@@ -48,9 +48,16 @@ def _resolve(obj: Any, buffers: list[bytes]) -> Any:
 class SceneClient:
     """A websocket client speaking viser's wire format (zstd-compressed msgpack frames)."""
 
-    def __init__(self, url: str, *, timeout_s: float = 30.0) -> None:
+    def __init__(self, url: str, *, timeout_s: float = 30.0,
+                 additional_headers: Mapping[str, str] | None = None) -> None:
+        """Args:
+            url: the scene's websocket URL (``ws://host:port/``).
+            timeout_s: how long the opening handshake may take.
+            additional_headers: sent with the handshake, e.g. the lab's ``Cookie`` when it has a token.
+        """
         self._ws: ClientConnection = connect(url, subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
-                                             max_size=64 * 1024 * 1024, open_timeout=timeout_s)
+                                             max_size=64 * 1024 * 1024, open_timeout=timeout_s,
+                                             additional_headers=dict(additional_headers or {}))
         self.messages: list[Received] = []
         self._cond = threading.Condition()
         self._closed = False
