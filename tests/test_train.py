@@ -208,5 +208,5 @@ def test_train_config_bounds_lr_and_seed() -> None:
     for bad, field in (({"lr": 1e30}, "lr"), ({"lr": 0.0}, "lr"), ({"seed": -1}, "seed"),
                        ({"seed": 2**64 + 1}, "seed")):
         with pytest.raises(ValueError, match=f"^{field} must be"):
-            TrainConfig(**bad)  # type: ignore[arg-type]
+            TrainConfig(**bad)
     TrainConfig(seed=2**32 - 1, lr=1.0)
