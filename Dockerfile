@@ -75,7 +75,7 @@ RUN apt-get update \
     && rm -rf /var/lib/apt/lists/*
 COPY --from=venv /opt/venv /opt/venv
 COPY --from=dist /dist/ /opt/mpcu/
-# The dashboard (static/) is not package data: app/main.py serves it from the folder beside the `app` package.
+# The dashboard (static/) is not package data: app/routes/meta.py serves it from the folder beside the `app` package.
 RUN pip install --no-deps /opt/mpcu/*.whl \
     && rm /opt/mpcu/*.whl \
     && ln -s /opt/mpcu/static "$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/static" \
