@@ -363,7 +363,8 @@ class Supervisor:
             proc.join(timeout=3)
             if proc.is_alive():
                 proc.kill()
-            with contextlib.suppress(TransitionError, KeyError):
+            # On a full disk this write fails too; the next start-up marks the job interrupted instead.
+            with contextlib.suppress(TransitionError, KeyError, StoreFullError):
                 self.store.transition(job_id, Status.INTERRUPTED, attempt=attempt,
                                       error="the server stopped while this job ran")
 
