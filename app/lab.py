@@ -75,7 +75,9 @@ class Lab:
         # Viser has no access hook: it listens on loopback, and the gateway on the scene's public port checks
         # every page request and websocket upgrade (its "Download session (.rrd)" goes over that websocket).
         self.scene = SceneServer(ModelCatalog(models, resolve), host="127.0.0.1", port=0,
-                                 live_url=rerun_grpc, sessions_dir=s.data_dir / "scene-sessions").start()
+                                 live_url=rerun_grpc, sessions_dir=s.data_dir / "scene-sessions",
+                                 sessions_keep=s.scene_sessions_keep,
+                                 sessions_max_bytes=s.scene_sessions_max_bytes).start()
         try:
             self.scene_gateway = Gateway(self.policy, forward_to(Upstream("127.0.0.1", self.scene.port)),
                                          host=s.host, port=s.viser_port, port_tries=100, name="3-D scene").start()

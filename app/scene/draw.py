@@ -43,7 +43,24 @@ def _serialised(method: _F) -> _F:
 
 
 DragCallback = Callable[[str, FloatArray], None]
-"""``(phase, world force)`` with phase ``start``, ``update`` or ``end``."""
+"""``(phase, world force)`` with phase ``start``, ``update`` or ``end``; the force is non-finite when the client
+sent a non-finite gizmo position (the receiver refuses it), and otherwise at most ``max_force`` long."""
+
+
+def limit_force(force: FloatArray, max_norm: float) -> FloatArray:
+    """``force`` shortened to ``max_norm`` when it is longer, without overflow for huge finite values.
+
+    Args:
+        force: ``[3]`` (or ``[A]``); returned unchanged (copied) when any entry is not finite.
+        max_norm: the longest allowed norm.
+    """
+    f = np.array(force, dtype=float)
+    peak = float(np.max(np.abs(f))) if f.size else 0.0
+    if not np.isfinite(peak) or peak == 0.0:
+        return f
+    unit = f / peak  # entries in [-1, 1]: the norm below cannot overflow
+    norm = float(np.linalg.norm(unit))
+    return f if peak * norm <= max_norm else np.asarray(unit / norm * max_norm)
 
 
 def camera_preset(probe: Probe) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
@@ -111,10 +128,11 @@ class SceneDrawing:
 
     # -- the dragged force ---------------------------------------------------------------------------
     def _force_at(self, tip: FloatArray) -> FloatArray:
-        force = (np.asarray(tip, dtype=float) - self.centre) / self.arrow_scale
+        """The world force of a gizmo position, at most ``max_force`` (the arrow's full length) long."""
+        offset = np.asarray(tip, dtype=float) - self.centre
         if self.planar:
-            force[1] = 0.0
-        return np.asarray(force)
+            offset[1] = 0.0
+        return np.asarray(limit_force(offset, ARROW_LENGTH) / self.arrow_scale)
 
     async def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         # Async on purpose: viser runs async callbacks on its event loop in arrival order (thread-pool callbacks
@@ -122,8 +140,9 @@ class SceneDrawing:
         # Nothing here awaits or blocks for long: a lock held for a few message queues, then a posted request.
         self._dragging = event.phase != "end"
         force = self._force_at(np.asarray(event.target.position))
-        with self._lock:
-            self._draw_dragged(force)
+        if np.all(np.isfinite(force)):  # a non-finite one is not drawn; the receiver refuses it
+            with self._lock:
+                self._draw_dragged(force)
         self.on_drag(event.phase, force)
 
     @_serialised

@@ -1,7 +1,15 @@
-"""A session's GUI panel: scene, model and planner settings, playback, readouts and the curiosity plot."""
+"""A session's GUI panel: scene, model and planner settings, playback, readouts and the curiosity plot.
+
+A client can send any value for any input, whatever the slider's range says: viser applies it before our
+callbacks run. The bounds below are the one definition the sliders are built from and every value read is
+checked against.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import math
 from collections.abc import Callable, Coroutine, Sequence
 from typing import TYPE_CHECKING, Any
 
@@ -20,8 +28,67 @@ PanelCallback = Callable[[str, Any], None]
 """``(event, value)``: events ``env model planner randomise reset refresh_models play time visibility download``."""
 
 _DEFAULT = GradientPlanner()
+
+
+class InputError(ValueError):
+    """A value from the client's GUI that the server refuses; the message names the input."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Bounds:
+    """The inclusive range of one numeric input, used for its slider and enforced on every value read."""
+
+    label: str
+    low: float
+    high: float
+    step: float
+    integer: bool = False
+
+    def clamp(self, value: object) -> float:
+        """``value`` as a number in ``[low, high]`` (an ``int`` for integer inputs).
+
+        Raises:
+            InputError: not a finite number.
+        """
+        try:
+            number = float(value)  # type: ignore[arg-type]
+        except (TypeError, ValueError, OverflowError):
+            raise InputError(f"{self.label} must be a number in [{self.low:g}, {self.high:g}], "
+                             f"got {shown(value)}") from None
+        if not math.isfinite(number):
+            raise InputError(f"{self.label} is not finite ({shown(value)}): it must be in "
+                             f"[{self.low:g}, {self.high:g}]")
+        number = min(max(number, self.low), self.high)
+        return float(round(number)) if self.integer else number
+
+
+ITERATIONS = Bounds("iterations", 1, 64, 1, integer=True)
+"""Gradient steps per restart (CEM rounds): the server never plans more."""
+RESTARTS = Bounds("restarts", 1, 64, 1, integer=True)
+"""Gradient restarts (samples of the sampling planners follow the budget, iterations x restarts)."""
+STEP_SIZE = Bounds("step size", 0.02, 1.0, 0.02)
+"""The first gradient step, as a fraction of the largest force."""
+MAX_NAME_LENGTH = 200
+"""Longest scene, planner or model name read from the GUI; a longer one is refused unread."""
 _DEFAULT_RESTARTS = _DEFAULT.max_restarts
 _DEFAULT_ITERATIONS = _DEFAULT.min_iterations
+
+
+def shown(value: object, limit: int = 40) -> str:
+    """``repr(value)``, cut to ``limit`` characters: a hostile value must not fill the GUI."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def checked_name(label: str, value: object, allowed: Sequence[str]) -> str:
+    """``value`` if it is one of ``allowed``.
+
+    Raises:
+        InputError: anything else (the message names the input and lists the choices).
+    """
+    if isinstance(value, str) and len(value) <= MAX_NAME_LENGTH and value in allowed:
+        return value
+    raise InputError(f"unknown {label} {shown(value)}; choose one of {', '.join(allowed)}")
 
 
 class Panel:
@@ -42,12 +109,12 @@ class Panel:
                 self.reset = gui.add_button("Reset", hint="This layout again, with the starting force")
         with gui.add_folder("Planner"):
             self.planner = gui.add_dropdown("Planner", tuple(PLANNERS), initial_value="gradient")
-            self.iterations = gui.add_slider("Iterations", 1, 64, 1, _DEFAULT_ITERATIONS,
-                                             hint="Gradient steps per restart (rounds for CEM)")
-            self.step_size = gui.add_slider("Step size", 0.02, 1.0, 0.02, _DEFAULT.step_size,
-                                            hint="First gradient step, as a fraction of the largest force")
-            self.restarts = gui.add_slider("Restarts", 1, 64, 1, _DEFAULT_RESTARTS,
-                                           hint="Restart 0 ascends from your force; the best iterate of all wins")
+            self.iterations = self._slider("Iterations", ITERATIONS, _DEFAULT_ITERATIONS,
+                                           hint="Gradient steps per restart (rounds for CEM)")
+            self.step_size = self._slider("Step size", STEP_SIZE, _DEFAULT.step_size,
+                                          hint="First gradient step, as a fraction of the largest force")
+            self.restarts = self._slider("Restarts", RESTARTS, _DEFAULT_RESTARTS,
+                                         hint="Restart 0 ascends from your force; the best iterate of all wins")
         with gui.add_folder("Playback"):
             self.play = gui.add_checkbox("Play", True)
             self.time = gui.add_slider("Time (s)", 0.0, 1.0, 0.05, 0.0)
@@ -65,15 +132,22 @@ class Panel:
                 aspect=2.0)
         self.download = gui.add_button("Download session (.rrd)", icon=viser.Icon.DOWNLOAD)
 
-        self._bind(self.env, "env", lambda h: h.value)
-        self._bind(self.model, "model", lambda h: h.value)
-        self._bind(self.planner, "planner", lambda h: h.value)
-        for slider in (self.iterations, self.step_size, self.restarts):
-            self._bind(slider, "planner", lambda h: h.value)
-        self._bind(self.play, "play", lambda h: h.value)
-        self._bind(self.time, "time", lambda h: h.value)
+        self._envs = tuple(envs)
+        self._horizon = 1.0
+        # The last accepted value of each checked input: what a refused value reverts to.
+        self._accepted: dict[str, Any] = {
+            "env": envs[0], "model": f"default-{envs[0]}", "planner": "gradient", ITERATIONS.label: _DEFAULT_ITERATIONS,
+            RESTARTS.label: _DEFAULT_RESTARTS, STEP_SIZE.label: _DEFAULT.step_size, "time": 0.0}
+        self._bind(self.env, "env", lambda h: self._checked_choice(h, "env", "scene", self._envs))
+        self._bind(self.model, "model", self._checked_model)
+        self._bind(self.planner, "planner", lambda h: self._checked_choice(h, "planner", "planner", tuple(PLANNERS)))
+        for slider, bounds in ((self.iterations, ITERATIONS), (self.step_size, STEP_SIZE),
+                               (self.restarts, RESTARTS)):
+            self._bind(slider, "planner", functools.partial(self._checked_number, bounds=bounds))
+        self._bind(self.play, "play", lambda h: bool(h.value))
+        self._bind(self.time, "time", self._checked_time)
         for box in (self.show_pre, self.show_post, self.show_ghosts):
-            self._bind(box, "visibility", lambda h: h.value)
+            self._bind(box, "visibility", lambda h: bool(h.value))
         for button, event in ((self.randomise, "randomise"), (self.reset, "reset"), (self.refresh, "refresh_models"),
                               (self.download, "download")):
             button.on_click(self._clicked(event))
@@ -88,7 +162,14 @@ class Panel:
 
     def _bind(self, handle: Any, event: str, value: Callable[[Any], Any]) -> None:
         async def handler(e: Any) -> None:
-            self._user(e, event, value(e.target))
+            if e.client is None:  # a change made by this server (client None) is not the user's
+                return
+            try:
+                checked = value(e.target)
+            except InputError as exc:  # refused: the input shows its last accepted value again
+                self.error(str(exc))
+                return
+            self._on_event(event, checked)
 
         handle.on_update(handler)
 
@@ -96,10 +177,69 @@ class Panel:
         if e.client is not None:  # a change made by this server (client None) is not the user's
             self._on_event(event, value)
 
+    def _slider(self, label: str, bounds: Bounds, initial: float, *, hint: str) -> Any:
+        return self.client.gui.add_slider(label, bounds.low, bounds.high, bounds.step, initial, hint=hint)
+
+    # -- check what the client sent (on viser's event loop, before the session sees it) ------------------
+    def _revert(self, handle: Any, key: str) -> None:
+        handle.value = self._accepted[key]
+
+    def _checked_choice(self, handle: Any, key: str, label: str, allowed: Sequence[str]) -> str:
+        try:
+            value = checked_name(label, handle.value, allowed)
+        except InputError:
+            self._revert(handle, key)
+            raise
+        self._accepted[key] = value
+        return value
+
+    def _checked_model(self, handle: Any) -> str:
+        """Only the form is checked here; whether the catalog has the model is the session's to say."""
+        value = handle.value
+        if not isinstance(value, str) or not value or len(value) > MAX_NAME_LENGTH:
+            self._revert(handle, "model")
+            raise InputError(f"unknown model {shown(value)}")
+        return value
+
+    def _checked_number(self, handle: Any, *, bounds: Bounds) -> float:
+        raw = handle.value
+        try:
+            value = bounds.clamp(raw)
+        except InputError:
+            self._revert(handle, bounds.label)
+            raise
+        self._accepted[bounds.label] = int(value) if bounds.integer else value
+        if value != raw:
+            handle.value = self._accepted[bounds.label]
+            self.error(f"{bounds.label} {shown(raw)} is outside [{bounds.low:g}, {bounds.high:g}]: using {value:g}")
+        return value
+
+    def _checked_time(self, handle: Any) -> float:
+        raw = handle.value
+        try:
+            value = Bounds("time", 0.0, self._horizon, self.time.step).clamp(raw)
+        except InputError:
+            self._revert(handle, "time")
+            raise
+        self._accepted["time"] = value
+        return value
+
     # -- read ----------------------------------------------------------------------------------------
     def probe_config(self) -> ProbeConfig:
-        return ProbeConfig(planner=str(self.planner.value), iterations=int(self.iterations.value),
-                           restarts=int(self.restarts.value), step_size=float(self.step_size.value))
+        """The planner settings, each within its bounds whatever the client sent (read on the session's thread:
+        a value that arrived a moment ago and is not yet checked is clamped here too)."""
+        def number(handle: Any, bounds: Bounds) -> float:
+            try:
+                return bounds.clamp(handle.value)
+            except InputError:
+                return float(self._accepted[bounds.label])
+
+        planner = self.planner.value
+        if planner not in PLANNERS:
+            planner = self._accepted["planner"]
+        return ProbeConfig(planner=str(planner), iterations=int(number(self.iterations, ITERATIONS)),
+                           restarts=int(number(self.restarts, RESTARTS)),
+                           step_size=number(self.step_size, STEP_SIZE))
 
     def visibility(self) -> dict[str, bool]:
         return {"pre": bool(self.show_pre.value), "post": bool(self.show_post.value),
@@ -108,12 +248,15 @@ class Panel:
     # -- write ---------------------------------------------------------------------------------------
     def set_env(self, env: str, *, horizon: float, step: float) -> None:
         self.env.value = env  # type: ignore[misc]  # mypy misses the inherited setter
+        self._accepted["env"] = env
+        self._horizon = horizon
         self.time.max = horizon
         self.time.step = step
 
     def set_models(self, options: Sequence[str], current: str) -> None:
         self.model.options = tuple(options) if options else (current,)
         self.model.value = current  # type: ignore[misc]  # mypy misses the inherited setter
+        self._accepted["model"] = current
 
     def set_time(self, t: float) -> None:
         self.time.value = round(t, 6)  # type: ignore[misc]  # mypy misses the inherited setter

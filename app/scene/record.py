@@ -1,26 +1,51 @@
-"""Rerun recordings of a scene session: every plan, streamed live and exportable as one ``.rrd``."""
+"""Rerun recordings of a scene session: every plan, streamed live and exportable as one ``.rrd``.
+
+Every rerun stream made here is disconnected and released by the object that made it. rerun-sdk 0.41 keeps
+each :class:`rerun.RecordingStream` (two native threads, ``ChunkBatcher`` and ``RecordingStream``, plus its
+buffers) in a process-wide list after Python drops it, until ``flush_and_cleanup_orphaned_recordings`` runs,
+which only ``rr.init`` and interpreter exit call; and the blueprint stream behind ``send_blueprint`` and
+``set_sinks(default_blueprint=...)`` is held by its own memory sink, so without a disconnect even that never
+frees it. :func:`release_streams` and :func:`_with_blueprint` are the two halves of the cure.
+
+Making a stream and releasing streams never overlap (:data:`_registry_lock`): rerun makes a stream holding
+the GIL and waits for its registry, while the release holds the registry and, dropping a stream's data, waits
+for the GIL, a deadlock that froze the whole server when a session opened while another's streams were freed.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
+import logging
+import os
 import tempfile
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+import rerun_bindings as bindings
 
 from app.recording import _accepts_connections, send_trajectory
 from mpcu.probe import Trial
 from mpcu.state import FloatArray
+from mpcu.storage import atomic_path
 
 ITERATE_TIMELINE = "iterate"
 """Sequence timeline of the planner's iterates within one plan."""
 MAX_PLANS = 500
 """Plans a session keeps for its recording (the oldest are dropped past this)."""
+LAYOUT_INTERVAL_S = 2.0
+"""Fewest seconds between two layouts (blueprints) sent to the live viewer by one session; a plan that arrives
+sooner gets its tab with the next layout, which the session's thread sends when the interval is up."""
+
+_log = logging.getLogger(__name__)
+_registry_lock = threading.Lock()
+"""Held to make a rerun stream and to release streams: never both at once (see the module's docstring)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -62,23 +87,136 @@ def curiosity_colours(scores: FloatArray) -> np.ndarray:
     return np.asarray(np.round(cold * (1 - t) + warm * t), dtype=np.uint8)
 
 
-class SceneRecorder:
-    """One browser session's plans: sent live to the lab's rerun viewer (when running) and kept for export."""
+def release_streams() -> None:
+    """Free every rerun stream of this process that nothing refers to any more (their threads and buffers).
 
-    def __init__(self, session_id: str, *, live_url: str | None, application_id: str = "mpcu-lab") -> None:
+    This is rerun's own ``flush_and_cleanup_orphaned_recordings`` (what ``rr.init`` calls for the same reason):
+    it flushes every live stream first (a few ms on loopback) and clears the global data recording, which the
+    lab never uses. When a live stream's viewer has gone away its flush fails and nothing is freed this time;
+    the next call tries again.
+    """
+    with _registry_lock:
+        try:
+            bindings.flush_and_cleanup_orphaned_recordings()
+        except Exception as exc:  # a severed gRPC sink fails its flush; the streams stay until the next call
+            _log.warning("rerun streams not released yet: %s", exc)
+
+
+class StreamReaper:
+    """Runs :func:`release_streams` on its own thread whenever a stream is retired, so a session that closes
+    never waits on the flush of every other session's live stream."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._pending = False
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="scene-stream-reaper", daemon=True)
+        self._thread.start()
+
+    def retired(self) -> None:
+        """A stream was disconnected and dropped: release it soon."""
+        with self._cond:
+            self._pending = True
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while not self._pending and not self._closed:
+                    self._cond.wait()
+                closed, self._pending = self._closed, False
+            release_streams()
+            if closed:
+                return
+
+    def close(self, *, timeout_s: float = 10.0) -> None:
+        """Release what is retired, then stop the thread."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=timeout_s)
+
+
+def new_stream(application_id: str, recording_id: str) -> rr.RecordingStream:
+    """A data stream (neither global nor thread default), made under :data:`_registry_lock`."""
+    with _registry_lock:
+        return rr.RecordingStream(application_id, recording_id=recording_id)
+
+
+def _with_blueprint(application_id: str, blueprint: rrb.Blueprint,
+                    use: Callable[[bindings.PyMemorySinkStorage], None]) -> None:
+    """Call ``use`` with ``blueprint`` as the in-memory stream ``send_blueprint`` and ``set_sinks`` take.
+
+    The same steps as rerun's ``create_in_memory_blueprint`` (rerun-sdk 0.41, pinned), plus a disconnect after
+    use: that stream's memory sink refers back to the stream, so dropping it alone never frees its two native
+    threads. Nothing refers to the stream once this returns, so a release right after frees it.
+    """
+    with _registry_lock:
+        stream = rr.RecordingStream._from_native(bindings.new_blueprint(
+            application_id=application_id, make_default=False, make_thread_default=False, default_enabled=True))
+    try:
+        stream.set_time("blueprint", sequence=0)
+        blueprint._log_to_stream(stream)
+        use(stream.memory_recording().storage)
+    finally:
+        stream.disconnect()
+
+
+def _set_sink(sink: rr.GrpcSink | rr.FileSink, stream: rr.RecordingStream,
+              layout: bindings.PyMemorySinkStorage) -> None:
+    bindings.set_sinks([sink], default_blueprint=layout, recording=stream.to_native())
+
+
+def _send_layout_to(stream: rr.RecordingStream, layout: bindings.PyMemorySinkStorage) -> None:
+    bindings.send_blueprint(layout, True, True, recording=stream.to_native())
+
+
+class SceneRecorder:
+    """One browser session's plans: sent live to the lab's rerun viewer (when running) and kept for export.
+
+    It owns at most one long-lived rerun stream (the live one, closed by :meth:`close`); an export and each
+    layout sent live use a short-lived stream, disconnected and handed to ``on_retired`` (by default
+    :func:`release_streams`, called at once) as soon as it is done.
+    """
+
+    def __init__(self, session_id: str, *, live_url: str | None, application_id: str = "mpcu-lab",
+                 on_retired: Callable[[], None] = release_streams) -> None:
         self.session_id = session_id
         self.application_id = application_id
         self.plans: list[PlanRecord] = []
         self._count = 0
         self._lock = threading.Lock()
+        self._on_retired = on_retired
+        self._layout_due = False
+        self._layout_sent_at = -np.inf
+        self._closed = False
         self._live: rr.RecordingStream | None = None
         if live_url is not None and _accepts_connections(live_url):
-            self._live = rr.RecordingStream(application_id, recording_id=self.recording_id)
-            self._live.set_sinks(rr.GrpcSink(live_url), default_blueprint=_blueprint(0, 0))
+            live = new_stream(application_id, self.recording_id)
+            try:
+                _with_blueprint(application_id, _blueprint(0, 0),
+                                functools.partial(_set_sink, rr.GrpcSink(live_url), live))
+                self._live = live
+            except Exception as exc:  # the session works without the live viewer; its export still has everything
+                _log.warning("scene session %s: no live rerun stream: %s", session_id, exc)
+                live.disconnect()
+            del live
+            if self._live is None:
+                self._on_retired()
 
     @property
     def recording_id(self) -> str:
         return f"scene-{self.session_id}"
+
+    @property
+    def live(self) -> bool:
+        """Whether plans stream to the live viewer."""
+        return self._live is not None
+
+    @property
+    def closed(self) -> bool:
+        """Whether :meth:`close` has run (the session's last step when it ends)."""
+        return self._closed
 
     def log(self, plan: PlanRecord) -> int:
         """Record a plan; returns its index in the session."""
@@ -89,8 +227,29 @@ class SceneRecorder:
             del self.plans[:-MAX_PLANS]
             if self._live is not None:
                 _send_plan(self._live, index, plan)
-                self._live.send_blueprint(_blueprint(max(0, index - 7), index + 1))
+                self._layout_due = True
+                self._send_layout(force=False)
             return index
+
+    def layout_due_at(self) -> float | None:
+        """When (``time.perf_counter()``) a layout waiting for :data:`LAYOUT_INTERVAL_S` should be sent, if any."""
+        with self._lock:
+            return self._layout_sent_at + LAYOUT_INTERVAL_S if self._layout_due and self._live is not None else None
+
+    def send_due_layout(self) -> None:
+        """Send the layout that waits for its interval once the interval is up (the session's thread calls this)."""
+        with self._lock:
+            self._send_layout(force=False)
+
+    def _send_layout(self, *, force: bool) -> None:
+        """The live viewer's layout: tabs for the latest plans, the newest one active (under ``_lock``)."""
+        now = time.perf_counter()
+        if self._live is None or not self._layout_due or (not force and now - self._layout_sent_at < LAYOUT_INTERVAL_S):
+            return
+        self._layout_due, self._layout_sent_at = False, now
+        _with_blueprint(self.application_id, _blueprint(max(0, self._count - 8), self._count),
+                        functools.partial(_send_layout_to, self._live))
+        self._on_retired()
 
     def export(self) -> bytes:
         """The whole session as a complete ``.rrd`` (footer included), built from the kept plans."""
@@ -98,20 +257,75 @@ class SceneRecorder:
             plans, first = list(self.plans), self._count - len(self.plans)
         with tempfile.TemporaryDirectory(prefix="mpcu-scene-") as tmp:
             path = Path(tmp) / "session.rrd"
-            stream = rr.RecordingStream(self.application_id, recording_id=self.recording_id)
-            stream.set_sinks(rr.FileSink(path), default_blueprint=_blueprint(max(first, first + len(plans) - 8),
-                                                                             first + len(plans)))
-            for k, plan in enumerate(plans):
-                _send_plan(stream, first + k, plan)
-            stream.disconnect()  # the file sink writes its footer and closes the file
+            stream = new_stream(self.application_id, self.recording_id)
+            try:
+                layout = _blueprint(max(first, first + len(plans) - 8), first + len(plans))
+                _with_blueprint(self.application_id, layout, functools.partial(_set_sink, rr.FileSink(path), stream))
+                for k, plan in enumerate(plans):
+                    _send_plan(stream, first + k, plan)
+            finally:
+                stream.disconnect()  # the file sink writes its footer and closes the file
+                del stream
+                self._on_retired()
             return path.read_bytes()
 
     def close(self) -> None:
-        if self._live is not None:
-            with contextlib.suppress(Exception):
-                self._live.flush(timeout_sec=1.0)
-            self._live.disconnect()
-            self._live = None
+        """Send the last layout, flush and disconnect the live stream, and release it (idempotent)."""
+        with self._lock:
+            live = self._live
+            if live is not None:
+                with contextlib.suppress(Exception):  # a viewer gone away must not stop the close
+                    self._send_layout(force=True)
+                with contextlib.suppress(Exception):
+                    live.flush(timeout_sec=1.0)
+                self._live = None
+        if live is not None:
+            live.disconnect()
+            del live
+            self._on_retired()
+        self._closed = True
+
+
+class SessionArchive:
+    """The folder of saved session recordings, pruned on every save to the newest ``keep`` files and at most
+    ``max_bytes`` in all (the newest file always stays)."""
+
+    def __init__(self, folder: Path, *, keep: int, max_bytes: int) -> None:
+        self.folder, self.keep, self.max_bytes = folder, keep, max_bytes
+        self._lock = threading.Lock()
+
+    @property
+    def enabled(self) -> bool:
+        return self.keep > 0
+
+    def save(self, name: str, data: bytes) -> Path | None:
+        """Write ``<name>.rrd`` atomically, then prune; ``None`` when saving is off (``keep`` 0)."""
+        if not self.enabled:
+            return None
+        path = self.folder / f"{name}.rrd"
+        with self._lock:
+            with atomic_path(path) as tmp:
+                tmp.write_bytes(data)
+            self.prune()
+        return path
+
+    def prune(self) -> list[Path]:
+        """Delete the oldest recordings past ``keep`` files or ``max_bytes``; returns the deleted paths."""
+        files: list[tuple[int, str, int, Path]] = []
+        for entry in os.scandir(self.folder) if self.folder.is_dir() else ():
+            if entry.name.endswith(".rrd") and not entry.name.startswith(".") and entry.is_file():
+                with contextlib.suppress(FileNotFoundError):
+                    st = entry.stat()
+                    files.append((st.st_mtime_ns, entry.name, st.st_size, Path(entry.path)))
+        files.sort()  # oldest first
+        total = sum(size for _, _, size, _ in files)
+        deleted: list[Path] = []
+        while len(files) > 1 and (len(files) > self.keep or total > self.max_bytes):
+            _, _, size, path = files.pop(0)
+            path.unlink(missing_ok=True)
+            total -= size
+            deleted.append(path)
+        return deleted
 
 
 def _send_plan(stream: rr.RecordingStream, index: int, plan: PlanRecord) -> None:

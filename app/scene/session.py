@@ -1,8 +1,10 @@
 """One browser tab's scene: its GUI, its dragged force, its plans, played back on its own worker thread.
 
 Every client gets its own :class:`Session` (own scene nodes, GUI, layout, model and recording), so two
-browsers never fight over one scene. Viser delivers events on its thread pool; they only post work here.
-Plan requests are latest-wins (a drag posts many, only the newest is computed); GUI changes queue in order.
+browsers never fight over one scene. Viser delivers events on its event loop; they only post work here.
+Plan requests are latest-wins (a drag posts many, only the newest is computed); GUI changes queue in order, at
+most :data:`MAX_PENDING_CHANGES` at once. Every value a client sends is checked before it costs anything
+(:mod:`app.scene.panel` holds the bounds): one client cannot make the server do unbounded work.
 """
 
 from __future__ import annotations
@@ -12,26 +14,26 @@ import dataclasses
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import viser
 
 from app.scene.catalog import ModelCatalog, ModelLoadError
-from app.scene.draw import SceneDrawing
-from app.scene.panel import Panel
-from app.scene.record import PlanRecord, SceneRecorder
+from app.scene.draw import SceneDrawing, limit_force
+from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_name, shown
+from app.scene.record import PlanRecord, SceneRecorder, SessionArchive, release_streams
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.planners import Plan
 from mpcu.probe import NonFiniteError, Probe, Trial
 from mpcu.state import FloatArray
-from mpcu.storage import atomic_path
 
 PREVIEW_INTERVAL_S = 0.08
 """Fewest seconds between two plans computed while the gizmo is being dragged."""
 ANIMATION_BUDGET_S = 0.15
 """Longest time the iterates take to animate after a release, before the trajectories appear."""
+MAX_PENDING_CHANGES = 32
+"""GUI changes a session queues at most; past this a change is refused with a message (a person never gets here)."""
 
 
 @dataclasses.dataclass
@@ -51,18 +53,30 @@ class Session:
     """The scene of one connected client."""
 
     def __init__(self, client: viser.ClientHandle, *, catalog: ModelCatalog, live_url: str | None,
-                 sessions_dir: Path | None, env: str = "tower2d", seed: int | None = None) -> None:
+                 archive: SessionArchive | None, on_retired: Callable[[], None] = release_streams,
+                 env: str = "tower2d", seed: int | None = None) -> None:
+        """Args:
+            client: the browser's viser handle.
+            catalog: the models offered.
+            live_url: the lab's rerun gRPC proxy (``None``: no live stream).
+            archive: where the session's ``.rrd`` is saved when it closes (``None``: nowhere).
+            on_retired: called when a rerun stream of this session is done with (see :class:`SceneRecorder`).
+            env: the scene shown first.
+            seed: the layouts' seed (default: the client id).
+        """
         self.client = client
         self.catalog = catalog
-        self.sessions_dir = sessions_dir
+        self.archive = archive
         self.id = f"{int(time.time())}-{client.client_id}"
-        self.recorder = SceneRecorder(self.id, live_url=live_url)
+        self.recorder = SceneRecorder(self.id, live_url=live_url, on_retired=on_retired)
         self.plans_done = 0
         self._rng = np.random.default_rng(seed if seed is not None else client.client_id)
         self._cond = threading.Condition()
         self._latest: tuple[str, FloatArray, float] | None = None  # (kind, world force, t_received)
-        self._control: collections.deque[Callable[[], None]] = collections.deque()
+        self._control: collections.deque[tuple[str | None, Callable[[], None]]] = collections.deque()
         self._closed = False
+        self._drag_refused = False
+        self._full_reported = False
         self._last_preview = 0.0
         self._probe: Probe | None = None
         self._env_name = env
@@ -80,11 +94,28 @@ class Session:
         self.post(lambda: self._load(env=env, model_id=self._model_id, new_layout=False))
 
     # -- called from viser's threads --------------------------------------------------------------
-    def post(self, job: Callable[[], None]) -> None:
-        """Queue a GUI-driven change (run in order on the session's thread)."""
+    def post(self, job: Callable[[], None], *, key: str | None = None, replace: bool = False) -> bool:
+        """Queue a GUI-driven change (run in order on the session's thread); returns whether it was queued.
+
+        While a change with the same ``key`` waits, a new one is dropped as a duplicate (a second download), or
+        with ``replace`` takes the waiting one's place (the newest time of a scrub). Past
+        :data:`MAX_PENDING_CHANGES` waiting, a change is refused with a message.
+        """
         with self._cond:
-            self._control.append(job)
-            self._cond.notify()
+            waiting = next((i for i, (k, _) in enumerate(self._control) if key is not None and k == key), None)
+            if waiting is not None:
+                if replace:
+                    self._control[waiting] = (key, job)
+                return replace
+            full = len(self._control) >= MAX_PENDING_CHANGES
+            report = full and not self._full_reported
+            self._full_reported = full
+            if not full:
+                self._control.append((key, job))
+                self._cond.notify()
+        if report:
+            self.panel.error(f"too many changes at once: {MAX_PENDING_CHANGES} are waiting; later ones are ignored")
+        return not full
 
     def request_plan(self, kind: str, world_force: FloatArray, received: float) -> None:
         """Ask for a plan from ``world_force``: ``preview`` (while dragging) or ``full`` (on release)."""
@@ -94,6 +125,13 @@ class Session:
 
     def _on_drag(self, phase: str, world_force: FloatArray) -> None:
         now = time.perf_counter()
+        if not np.all(np.isfinite(world_force)):
+            # Refused at the input: no plan runs, the gizmo goes back to the last force (said once per drag).
+            if not self._drag_refused or phase == "start":
+                self._drag_refused = True
+                self.post(self._refuse_drag, key="refuse-drag")
+            return
+        self._drag_refused = False
         if phase == "end":
             self.request_plan("full", world_force, now)
         elif phase == "update" and now - self._last_preview >= PREVIEW_INTERVAL_S:
@@ -101,26 +139,29 @@ class Session:
             self.request_plan("preview", world_force, now)
 
     def _on_panel(self, event: str, value: Any) -> None:
+        """A user change, its value already checked by the panel (the model's existence is checked here)."""
         if event == "env":
             self.post(lambda: self._load(env=str(value), model_id=f"default-{value}", new_layout=False))
         elif event == "model":
             self.post(lambda: self._load(env=self._env_name, model_id=str(value), new_layout=False))
         elif event == "randomise":
-            self.post(lambda: self._load(env=self._env_name, model_id=self._model_id, new_layout=True))
+            self.post(lambda: self._load(env=self._env_name, model_id=self._model_id, new_layout=True),
+                      key="randomise")
         elif event == "reset":
-            self.post(lambda: self._load(env=self._env_name, model_id=self._model_id, new_layout=False, reset=True))
+            self.post(lambda: self._load(env=self._env_name, model_id=self._model_id, new_layout=False, reset=True),
+                      key="reset")
         elif event == "refresh_models":
-            self.post(self._refresh_models)
+            self.post(self._refresh_models, key="refresh_models")
         elif event == "planner":
-            self.post(lambda: self.request_plan("full", self._force, time.perf_counter()))
+            self.post(lambda: self.request_plan("full", self._force, time.perf_counter()), key="planner")
         elif event == "play":
             self.post(lambda: self._set_playing(bool(value)))
         elif event == "time":
-            self.post(lambda: self._scrub(float(value)))
+            self.post(lambda: self._scrub(float(value)), key="time", replace=True)
         elif event == "visibility":
-            self.post(self._apply_visibility)
+            self.post(self._apply_visibility, key="visibility")
         elif event == "download":
-            self.post(self._download)
+            self.post(self._download, key="download")
 
     def close(self) -> None:
         """Stop the worker and save the session's recording (called when the client disconnects)."""
@@ -131,11 +172,9 @@ class Session:
             self._thread.join(timeout=10)
         if self._probe is not None:
             self._probe.close()
-        if self.sessions_dir is not None and self.recorder.plans:
+        if self.archive is not None and self.archive.enabled and self.recorder.plans:
             try:
-                self.sessions_dir.mkdir(parents=True, exist_ok=True)
-                with atomic_path(self.sessions_dir / f"{self.id}.rrd") as tmp:
-                    tmp.write_bytes(self.recorder.export())
+                self.archive.save(self.id, self.recorder.export())
             except Exception as exc:  # a full disk must not take the server down
                 print(f"mpcu scene: could not save session {self.id}: {exc}")
         self.recorder.close()
@@ -145,13 +184,14 @@ class Session:
         while True:
             with self._cond:
                 while not self._closed and not self._control and self._latest is None:
-                    wait = self._next_frame_at - time.perf_counter() if self._animating() else None
+                    due = self._next_timer()
+                    wait = None if due is None else due - time.perf_counter()
                     if wait is not None and wait <= 0:
                         break
                     self._cond.wait(timeout=wait)
                 if self._closed:
                     return
-                control = self._control.popleft() if self._control else None
+                control = self._control.popleft()[1] if self._control else None
                 latest = None
                 if control is None and self._latest is not None:
                     latest, self._latest = self._latest, None
@@ -161,10 +201,12 @@ class Session:
                 elif latest is not None:
                     self._plan(*latest)
                 else:
-                    self._advance()
+                    self.recorder.send_due_layout()
+                    if self._animating() and time.perf_counter() >= self._next_frame_at:
+                        self._advance()
             except ClientGone:
                 return
-            except (ModelLoadError, NonFiniteError, ValueError) as exc:
+            except (ModelLoadError, NonFiniteError, ValueError) as exc:  # InputError is a ValueError
                 self.panel.error(str(exc))
             except Exception as exc:  # one session's bug must not stop the others or the server
                 self.panel.error(f"{type(exc).__name__}: {exc}")
@@ -178,15 +220,27 @@ class Session:
     def _animating(self) -> bool:
         return self._playing and self._result is not None
 
+    def _next_timer(self) -> float | None:
+        """The next time (``perf_counter``) the thread has work without being asked: a frame, or the live layout."""
+        times = [t for t in (self._next_frame_at if self._animating() else None, self.recorder.layout_due_at())
+                 if t is not None]
+        return min(times) if times else None
+
+    def _refuse_drag(self) -> None:
+        self.drawing.set_force(self._force)  # the gizmo goes back to the last force
+        raise InputError("the dragged force is not finite: the gizmo went back to the last force")
+
     # -- scene, model and layout -----------------------------------------------------------------------
     def _refresh_models(self) -> None:
         options = [m for m, _ in self.catalog.models(self._env_name)]
         self.panel.set_models(options, self._model_id)
 
     def _load(self, *, env: str, model_id: str, new_layout: bool, reset: bool = False) -> None:
-        if env not in ENV_NAMES:
-            raise ValueError(f"unknown scene {env!r}")
+        checked_name("scene", env, ENV_NAMES)
         try:
+            known = [m for m, _ in self.catalog.models(env)] if len(model_id) <= MAX_NAME_LENGTH else []
+            if model_id not in known:
+                raise ModelLoadError(f"unknown model {shown(model_id)} for {env}")
             models = self.catalog.load(model_id, env)
         except ModelLoadError:
             # The old scene, model and plan stay; the dropdowns go back to saying so.
@@ -226,7 +280,9 @@ class Session:
         if probe is None:
             return
         env = probe.env
-        action = probe.clamp(world_to_action(world_force, env.action_dim))
+        if not np.all(np.isfinite(world_force)):
+            raise InputError("the dragged force is not finite")
+        action = probe.clamp(world_to_action(limit_force(world_force, env.max_force), env.action_dim))
         self._force = env.world_force(action[None])[0]
         config = self.panel.probe_config()
         plan = probe.plan(action, config)
