@@ -5,6 +5,7 @@ The core's CLI (``python -m mpcu``) never imports the web layer; this wrapper ad
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from collections.abc import Sequence
 
@@ -38,8 +39,25 @@ def serve(argv: Sequence[str]) -> int:
     except lock.DataDirBusyError as exc:
         sys.stderr.write(f"mpcu: error: {exc}; stop it first, or set MPCU_DATA_DIR to another directory\n")
         return core_cli.EXIT_USAGE
+    _tune_allocators()
     uvicorn.run("app.main:app", host=args.host, port=args.port, log_level="info", http="app.http:Protocol")
     return 0
+
+
+def _tune_allocators() -> None:
+    """Keep a long-lived, many-threaded server's memory near what it uses (measured by ``scripts/soak_scene.py``).
+
+    glibc gives each thread that allocates its own arena, up to 8 per core, and keeps their free pages: ten scene
+    sessions at once leave ten arenas' high-water marks behind. Two arenas serve this server's few busy threads.
+    rerun's mimalloc returns freed pages after a delay; with 0 it returns them at once. The environment still wins.
+    """
+    import ctypes
+    import os
+
+    os.environ.setdefault("MIMALLOC_PURGE_DELAY", "0")  # read when rerun's native library first allocates
+    if "MALLOC_ARENA_MAX" not in os.environ:
+        with contextlib.suppress(OSError, AttributeError):
+            ctypes.CDLL("libc.so.6").mallopt(-8, 2)  # M_ARENA_MAX
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -30,9 +30,9 @@ def server(data_dir: Path, *, log_dir: Path | None = None,
            "OMP_NUM_THREADS": "1", **env_overrides}
     log_path = (log_dir or data_dir) / f"server-{port}.log"
     log = open(log_path, "wb")  # noqa: SIM115
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "app.main:app", "--http", "app.http:Protocol",
-                             "--host", "127.0.0.1",
-                             "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
+    # The product's own start: `mpcu serve` (data-dir lock, header deadline, allocator settings, then uvicorn).
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "serve",
+                             "--host", "127.0.0.1", "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
     try:
         deadline = time.monotonic() + 60
