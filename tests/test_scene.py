@@ -5,12 +5,14 @@ from __future__ import annotations
 import collections
 import contextlib
 import copy
+import gc
 import math
 import os
 import re
 import shutil
 import subprocess
 import time
+import weakref
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -367,6 +369,19 @@ def test_sessions_without_the_live_viewer_leave_no_threads_behind(scene: SceneSe
         session = visit(scene, 1)
         session.recorder.export()
     assert settled(rerun_threads, baseline) <= baseline, thread_names()
+
+
+def test_a_closed_session_is_freed_at_once(scene: SceneServer) -> None:
+    # A session's objects hold reference cycles (viser handles and their callbacks); left to Python's rare
+    # generation-2 pass they kept ~0.4 MB a session resident (scripts/soak_scene.py). With automatic
+    # collection off, only the server's own collection after a close can free it.
+    wait_until(lambda: not scene.sessions)
+    gc.disable()
+    try:
+        ref = weakref.ref(visit(scene, 1))
+        wait_until(lambda: ref() is None, timeout_s=10)
+    finally:
+        gc.enable()
 
 
 def test_saved_sessions_are_pruned_oldest_first(tmp_path: Path) -> None:

@@ -104,9 +104,11 @@ def release_streams() -> None:
 
 class StreamReaper:
     """Runs :func:`release_streams` on its own thread whenever a stream is retired, so a session that closes
-    never waits on the flush of every other session's live stream."""
+    never waits on the flush of every other session's live stream; then, once retiring has been quiet for
+    ``settle_s``, runs ``after`` (the scene server frees a closed session's memory there)."""
 
-    def __init__(self) -> None:
+    def __init__(self, *, after: Callable[[], None] | None = None, settle_s: float = 0.5) -> None:
+        self._after, self._settle_s = after, settle_s
         self._cond = threading.Condition()
         self._pending = False
         self._closed = False
@@ -126,6 +128,13 @@ class StreamReaper:
                     self._cond.wait()
                 closed, self._pending = self._closed, False
             release_streams()
+            if self._after is not None:
+                with self._cond:  # a burst of closes gets one ``after``, once the last one's references are gone
+                    if not self._closed and not self._pending:
+                        self._cond.wait(self._settle_s)
+                    if self._pending and not self._closed:
+                        continue
+                self._after()
             if closed:
                 return
 

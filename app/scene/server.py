@@ -6,6 +6,7 @@ import concurrent.futures
 import contextlib
 import ctypes
 import functools
+import gc
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -68,7 +69,7 @@ class SceneServer:
     def start(self) -> SceneServer:
         # A plan is ~100 small tensor ops: one thread each beats a shared pool (and keeps the API responsive).
         torch.set_num_threads(1)
-        self._reaper = StreamReaper()
+        self._reaper = StreamReaper(after=release_free_memory)
         self._lifecycle = concurrent.futures.ThreadPoolExecutor(max_workers=LIFECYCLE_WORKERS,
                                                                 thread_name_prefix="scene-lifecycle")
         server = viser.ViserServer(host=self.host, port=self.requested_port, label="MPCu Lab", verbose=False)
@@ -76,6 +77,9 @@ class SceneServer:
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
         self._server = server
+        # What exists now (modules, models, the app) lives as long as the process: out of the collector's way,
+        # so the collection after each closed session costs ~1 ms instead of ~55 ms of the GIL.
+        gc.freeze()
         return self
 
     # Async on purpose: viser awaits these on its event loop, in order; the work goes to the fixed lifecycle pool.
@@ -116,7 +120,10 @@ class SceneServer:
                 self._gone.add(client.client_id)
         if session is not None:
             session.close()
-            release_free_memory()
+            # Its memory is freed on the reaper's thread a moment later (release_free_memory): viser drops its
+            # own references to the client only after this disconnect callback returns.
+            if self._reaper is not None:
+                self._reaper.retired()
 
     def stop(self) -> None:
         lifecycle, self._lifecycle = self._lifecycle, None
@@ -149,6 +156,11 @@ def release_free_memory() -> None:
     memory there stays resident until trimmed. Measured: 10 to 20 MB less RSS after ten sessions at once; what
     stays is allocator high-water (rerun's mimalloc, arrow's jemalloc) and code pages, not a per-session leak.
     """
+    # A closed session's objects hold reference cycles (viser handles and their callbacks): without a full
+    # collection they wait for Python's rare generation-2 pass, and RSS climbs ~0.4 MB a session until it runs
+    # (scripts/soak_scene.py). The lab's long-lived objects were frozen at start (gc.freeze), so this pass only
+    # walks what was made since.
+    gc.collect()
     trim = _malloc_trim()
     if trim is not None:
         trim(0)
