@@ -111,6 +111,13 @@ def drag_to(client: SceneClient, session: Session, world_force: np.ndarray) -> t
     return before, released
 
 
+def drag_and_plan(client: SceneClient, session: Session, world_force: np.ndarray) -> None:
+    """Drag to ``world_force`` and wait until the session has finished planning from it."""
+    plans = session.plans_done
+    drag_to(client, session, world_force)
+    wait_until(lambda: session.plans_done > plans)
+
+
 def arrow_tips(message: Received) -> np.ndarray:
     return np.asarray(message.body["props"]["points"], dtype=float).reshape(-1, 2, 3)[:, 1]
 
@@ -164,9 +171,7 @@ def test_a_drag_plans_from_the_dragged_force_and_moves_the_scene(scene: SceneSer
 def test_the_planar_drag_stays_in_plane_and_the_force_is_clamped(scene: SceneServer) -> None:
     client, session = connect(scene)
     with client:
-        plans = session.plans_done
-        drag_to(client, session, np.array([80.0, 40.0, 60.0]))  # off-plane and past max_force
-        wait_until(lambda: session.plans_done > plans)
+        drag_and_plan(client, session, np.array([80.0, 40.0, 60.0]))  # off-plane and past max_force
         record = session.recorder.plans[-1]
         assert record.dragged[1] == 0.0
         assert np.linalg.norm(record.dragged) == pytest.approx(30.0)
@@ -193,9 +198,7 @@ def test_a_model_that_fails_to_load_is_reported_and_others_keep_working(scene: S
     with client, other:
         choose_model(client, "broken-model", expect_error="broken-model")
         assert "could not be loaded" in session.panel.status.content
-        plans = other_session.plans_done
-        drag_to(other, other_session, np.array([12.0, 0.0, 12.0]))
-        wait_until(lambda: other_session.plans_done > plans)
+        drag_and_plan(other, other_session, np.array([12.0, 0.0, 12.0]))
 
 
 def test_a_non_finite_model_is_reported(scene: SceneServer) -> None:
@@ -212,9 +215,7 @@ def test_a_client_leaving_mid_plan_leaves_the_server_serving(scene: SceneServer)
     wait_until(lambda: session not in scene.sessions.values())
     again, fresh = connect(scene)
     with again:
-        plans = fresh.plans_done
-        drag_to(again, fresh, np.array([-25.0, 0.0, 5.0]))
-        wait_until(lambda: fresh.plans_done > plans)
+        drag_and_plan(again, fresh, np.array([-25.0, 0.0, 5.0]))
     # The departed session's plans were saved as a complete recording.
     saved = scene.sessions_dir / f"{session.id}.rrd" if scene.sessions_dir else None
     assert saved is not None
@@ -465,9 +466,7 @@ def test_out_of_range_gui_values_are_clamped_or_refused(scene: SceneServer) -> N
         time.sleep(1.0)
         assert sum(m.type == "FileTransferStartDownload" for m in client.messages[before:]) < 20
         # The session still plans as asked.
-        plans = session.plans_done
-        drag_to(client, session, np.array([10.0, 0.0, 10.0]))
-        wait_until(lambda: session.plans_done > plans)
+        drag_and_plan(client, session, np.array([10.0, 0.0, 10.0]))
 
 
 def test_a_non_finite_gizmo_position_is_refused_at_the_input(scene: SceneServer) -> None:
