@@ -71,7 +71,10 @@ def _env_cmd(args: argparse.Namespace) -> None:
     if args.env_command == "list":
         for name in ENV_NAMES:
             env = make_env(name)
-            print(f"{name}\tobjects={env.n_objects}\taction_dim={env.action_dim}\tmax_force={env.max_force:g} N")
+            space = env.action_space
+            bound = f"|a| <= {space.limit[0]:g}" if space.shape == "ball" else f"|a_i| <= {max(space.limit):g}"
+            print(f"{name}\trows={env.n_objects}\taction=[H={space.horizon}, A={space.dim}] ({space.size} numbers, "
+                  f"{bound} {space.unit})")
         return
     env = make_env(args.env)
     doc = env.export()
@@ -99,7 +102,7 @@ def _train_cmd(args: argparse.Namespace) -> None:
 
     from mpcu.data import GenerateConfig, generate
     from mpcu.storage import default_run_dir, load_dataset, save_run
-    from mpcu.train import TrainConfig, train
+    from mpcu.train import TrainConfig, default_preset, train
 
     if args.preset == "default":
         if args.env is None:
@@ -112,7 +115,7 @@ def _train_cmd(args: argparse.Namespace) -> None:
                 with progress_bar("generate", unit="scenario") as on_progress:
                     generate(GenerateConfig(env=args.env, n=50_000, seed=0), data_path, on_progress=on_progress)
             data = load_dataset(data_path)
-        config = TrainConfig()
+        config = default_preset(args.env)
     else:
         if args.data is None or args.out is None:
             raise CliError("train needs --data FILE and --out RUN_DIR (or --preset default --env ENV)")
@@ -161,9 +164,11 @@ def _evaluate_cmd(args: argparse.Namespace) -> None:
         print(json.dumps(result.summary, indent=2))
     else:
         s = result.summary
+        events = ", ".join(f"{k.removesuffix('_rate')} {v:.3f}" for k, v in s.items()
+                           if k.endswith("_rate") and not k.startswith("pre_") and "interaction" not in k)
         print(f"{s['planner']} on {s['cases']} {s['env']} cases: interaction {s['interaction_rate']:.3f} "
-              f"(pre-MPCu {s['pre_interaction_rate']:.3f}), multi {s['multi_interaction_rate']:.3f}, "
-              f"topple {s['topple_rate']:.3f}, {s['model_evaluations']:.0f} evals, "
+              f"(pre-MPCu {s['pre_interaction_rate']:.3f}), multi {s['multi_interaction_rate']:.3f}, {events}, "
+              f"objective {s['objective_mean']:.3f}, {s['model_evaluations']:.0f} evals, "
               f"{s['decision_ms_median']:.1f} ms/decision")
 
 
@@ -187,12 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     e = sub.add_parser("env", help="list scenes or export one for plain-MuJoCo replay")
     esub = e.add_subparsers(dest="env_command", required=True, parser_class=_Parser)
     esub.add_parser("list", help="registered scenes")
-    ex = esub.add_parser("export", help="the scene's MJCF and action semantics")
+    ex = esub.add_parser("export", help="the scene's MJCF and every constant a plain-MuJoCo replay needs")
     ex.add_argument("env", choices=ENV_NAMES)
     ex.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=_env_cmd)
 
-    g = sub.add_parser("generate", help="simulate random layouts x random forces")
+    g = sub.add_parser("generate", help="simulate random layouts x random actions")
     g.add_argument("--env", required=True, choices=ENV_NAMES)
     g.add_argument("--n", type=_positive, required=True, help="scenarios")
     g.add_argument("--seed", type=int, default=0)
@@ -212,21 +217,23 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=int)
     t.set_defaults(func=_train_cmd)
 
-    v = sub.add_parser("evaluate", help="plan forces and measure interaction in MuJoCo")
+    v = sub.add_parser("evaluate", help="plan actions and measure interaction in MuJoCo")
     v.add_argument("--env", required=True, choices=ENV_NAMES)
     v.add_argument("--planner", required=True, choices=sorted(PLANNERS))
     v.add_argument("--run", help="run directory (default: the shipped model)")
-    v.add_argument("--cases", help='JSON file {"env": ..., "cases": [{"ball", "tower", "force"}, ...]}')
+    v.add_argument("--cases", help='JSON file {"env": ..., "cases": [{<layout arrays>, "action": [H][A]}, ...]}; '
+                   "format with an example per scene in mpcu/evaluate.py's docstring")
     v.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--budget", type=_positive, default=256, help="model evaluations per decision")
     v.add_argument("--json", action="store_true", help="print the summary as JSON")
-    v.add_argument("--export", help="write per-case qpos, qvel, force, displacements to this JSON file")
+    v.add_argument("--export", help="write per-case qpos, qvel, actions, displacements, events to this JSON file")
     v.set_defaults(func=_evaluate_cmd)
 
     b = sub.add_parser("bench", help="the issue's figures, compared side by side")
-    b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "generate", "train"],
-                   help="repeatable; default: planners, budget, trap")
+    b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "calibration", "scenes",
+                                                         "generate", "train"],
+                   help="repeatable; default: planners, calibration, scenes, budget, trap")
     b.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: every scene")
     b.add_argument("--episodes", type=_positive, default=500)
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")

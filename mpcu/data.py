@@ -1,4 +1,4 @@
-"""Scenario generation: random layouts x random forces, simulated in MuJoCo batches."""
+"""Scenario generation: random layouts x random actions (the scene's sampler), simulated in MuJoCo batches."""
 
 from __future__ import annotations
 
@@ -7,14 +7,15 @@ import os
 from typing import Any
 
 import numpy as np
+import torch
 
 from mpcu.checks import check_seed
-from mpcu.envs import ENV_NAMES, make_env
+from mpcu.envs import check_env_name, make_env
 from mpcu.envs.base import Env
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.sim import Simulator, default_threads
 from mpcu.state import FloatArray
-from mpcu.storage import DATASET_FORMAT, DatasetWriter
+from mpcu.storage import DATASET_FORMAT, LAYOUT_PREFIX, DatasetWriter
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -26,13 +27,12 @@ class GenerateConfig:
     n: int = 2000
     """Number of scenarios."""
     seed: int = 0
-    """Seed of layouts and forces: the same seed gives the same file."""
+    """Seed of layouts and actions: the same seed gives the same file."""
     chunk: int = 2048
     """Scenarios simulated and written per chunk (bounds memory)."""
 
     def __post_init__(self) -> None:
-        if self.env not in ENV_NAMES:
-            raise ValueError(f"unknown scene {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        check_env_name(self.env)
         if self.n <= 0:
             raise ValueError(f"n must be positive, got {self.n}")
         if self.chunk <= 0:
@@ -40,12 +40,22 @@ class GenerateConfig:
         check_seed(self.seed)
 
 
-def sample_forces(n: int, env: Env, *, generator: np.random.Generator) -> FloatArray:
-    """Forces uniform in the ball ``|f| <= max_force``, ``[n, A]``."""
-    direction = generator.normal(size=(n, env.action_dim))
-    direction /= np.maximum(np.linalg.norm(direction, axis=-1, keepdims=True), 1e-12)
-    radius = env.max_force * generator.random((n, 1)) ** (1.0 / env.action_dim)
-    return np.asarray(direction * radius)
+def sample_actions(n: int, env: Env, *, generator: torch.Generator) -> FloatArray:
+    """``n`` random actions ``[n, H, A]`` from the scene's sampler, float64."""
+    return np.asarray(env.action_space.sample(n, generator=generator, dtype=torch.float64).numpy())
+
+
+def dataset_meta(env: Env) -> dict[str, Any]:
+    """What a dataset records about its scene (the contract's facts a reader needs)."""
+    return {
+        "format": DATASET_FORMAT,
+        "env": env.name,
+        "control_dt": env.control_dt,
+        "horizon": env.horizon,
+        "action_space": env.action_space.describe(),
+        "layout_fields": dict(env.layout_fields),
+        "rows": [dataclasses.asdict(r) for r in env.rows],
+    }
 
 
 def generate(
@@ -63,6 +73,7 @@ def generate(
     """
     env = make_env(config.env)
     rng = np.random.default_rng(config.seed)
+    actions = torch.Generator().manual_seed(config.seed)
     writer = DatasetWriter(out)
     done = 0
     try:
@@ -72,26 +83,17 @@ def generate(
                     raise InterruptedError("generation stopped")
                 k = min(config.chunk, config.n - done)
                 layout = env.sample_layouts(k, generator=rng)
-                action = sample_forces(k, env, generator=rng)
+                action = sample_actions(k, env, generator=actions)
                 qpos, qvel = env.initial_qpos_qvel(layout)
                 rollouts = sim.run(qpos, qvel, action)
                 writer.append("states", rollouts.states.astype(np.float32))
                 writer.append("action", action.astype(np.float32))
-                writer.append("ball", layout.ball)
-                writer.append("tower", layout.tower)
+                for field in env.layout_fields:
+                    writer.append(LAYOUT_PREFIX + field, layout[field])
                 done += k
                 if on_progress is not None:
                     on_progress(Progress(step=done, total=config.n, metrics={}))
-        meta = {
-            "format": DATASET_FORMAT,
-            "env": config.env,
-            "n": config.n,
-            "seed": config.seed,
-            "control_dt": env.control_dt,
-            "push_steps": env.push_control_steps,
-            "horizon": env.horizon,
-            "max_force": env.max_force,
-        }
+        meta = {**dataset_meta(env), "n": config.n, "seed": config.seed}
         writer.finish(meta)
     except BaseException:
         writer.abort()

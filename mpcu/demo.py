@@ -26,15 +26,15 @@ def run(*, env: str, scenarios: int, steps: int, episodes: int, out: Callable[[s
         s = result.summary
         out(f"      held-out dynamics loss {s['heldout_dynamics_loss']:.4f}, "
             f"curiosity loss {s['heldout_curiosity_loss']:.4f} ({s['train_seconds']:.0f} s)")
-        out(f"[3/3] choosing forces on {episodes} held-out layouts; MuJoCo judges the outcome")
+        out(f"[3/3] choosing actions on {episodes} held-out layouts; MuJoCo judges the outcome")
         rows = []
         for label, models in (("demo model", result.models), ("shipped model", load_run(default_run_dir(env)))):
             for planner in ("random", "gradient"):
                 summary = evaluate(EvalConfig(env=env, planner=planner, episodes=episodes, seed=1), models).summary
                 rows.append((label, planner, summary))
     out("")
-    out(f"{'model':<14} {'planner':<9} {'pre-MPCu':>9} {'post':>6} {'multi':>6} {'topple':>7}")
+    out(f"{'model':<14} {'planner':<9} {'pre-MPCu':>9} {'post':>6} {'multi':>6} {'contact':>8}")
     for label, planner, s in rows:
         out(f"{label:<14} {planner:<9} {s['pre_interaction_rate']:>9.3f} {s['interaction_rate']:>6.3f} "
-            f"{s['multi_interaction_rate']:>6.3f} {s['topple_rate']:>7.3f}")
-    out("(interaction rate: share of layouts where any box moved > 10% of its edge)")
+            f"{s['multi_interaction_rate']:>6.3f} {s['contact_rate']:>8.3f}")
+    out("(interaction rate: share of layouts where an object moved > 10% of its size)")

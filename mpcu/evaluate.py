@@ -1,8 +1,19 @@
-"""Evaluation: plan a force per case, simulate it in MuJoCo, measure interaction with the tower.
+"""Evaluation: plan an action per case, simulate it in MuJoCo, measure what it did with the scene's objects.
 
-Ground truth is MuJoCo's simulation of the chosen force. A box has *moved* when its centre
-moved more than 10% of the box edge; the tower has *toppled* when the top box's centre ends
-below half its starting height.
+Ground truth is MuJoCo's simulation of the chosen action; what counts as interaction is the
+scene's own measurement (:meth:`mpcu.envs.base.Env.measure`): an object has moved when its
+centre travelled more than 10% of its size.
+
+Cases file (``mpcu evaluate --cases FILE``): ``{"env": NAME, "cases": [CASE, ...]}`` where each
+case gives the scene's layout arrays by name plus the initial action ``[H, A]``::
+
+    tower2d: {"ball": [x], "tower": [x], "action": [[fx, fz]]}
+    tower3d: {"ball": [x, y], "tower": [x, y], "action": [[fx, fy, fz]]}
+    arm2d:   {"joints": [q0, q1], "sphere": [x, y], "action": [[t0, t1], ... 20 steps]}
+    arm3d:   {"joints": [5 angles], "sphere": [x, y], "tower": [x, y], "cylinder": [x, y],
+              "action": [[5 torques], ... 20 steps]}
+
+A one-step scene also takes ``"force": [..]`` for ``"action": [[..]]`` (the first cases format).
 """
 
 from __future__ import annotations
@@ -13,24 +24,21 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 import torch
 
 from mpcu.checks import NonFiniteError, check_seed
-from mpcu.data import sample_forces
-from mpcu.envs import ENV_NAMES, Layout, make_env
-from mpcu.envs.base import Env
+from mpcu.data import sample_actions
+from mpcu.envs import Layout, check_env_name, make_env
+from mpcu.envs.base import MOVED_FRACTION, Env, Outcome
 from mpcu.models import TrainedModels, to_model_state
 from mpcu.objectives import curiosity_objective
 from mpcu.planners import PLANNERS, make_planner
 from mpcu.progress import Progress, ProgressFn
-from mpcu.sim import Rollouts, Simulator
+from mpcu.sim import Simulator
 from mpcu.state import FloatArray
-
-MOVED_FRACTION = 0.1
-"""A box moved when its centre travelled more than this fraction of the box edge."""
 
 
 class CasesError(ValueError):
@@ -39,11 +47,11 @@ class CasesError(ValueError):
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Cases:
-    """Layouts plus the pre-MPCu initial force of each."""
+    """Layouts plus the pre-MPCu initial action of each."""
 
     layout: Layout
-    force: FloatArray
-    """``[B, A]`` initial forces (where ``gradient`` starts)."""
+    action: FloatArray
+    """``[B, H, A]`` initial actions (where ``gradient`` starts)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -62,8 +70,7 @@ class EvalConfig:
     """Seed of the held-out cases and of the planner."""
 
     def __post_init__(self) -> None:
-        if self.env not in ENV_NAMES:
-            raise ValueError(f"unknown scene {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        check_env_name(self.env)
         if self.planner not in PLANNERS:
             raise ValueError(f"unknown planner {self.planner!r}; choose one of {', '.join(PLANNERS)}")
         if self.budget <= 0:
@@ -82,14 +89,20 @@ class EvalJobConfig(EvalConfig):
 
 
 def held_out_cases(env: Env, n: int, *, seed: int) -> Cases:
-    """Random layouts and initial forces from a stream no ``generate`` seed produces."""
+    """Random layouts and initial actions from a stream no ``generate`` seed produces."""
     rng = np.random.default_rng([seed, 0x4E1D])
     layout = env.sample_layouts(n, generator=rng)
-    return Cases(layout=layout, force=sample_forces(n, env, generator=rng))
+    actions = torch.Generator().manual_seed(int(rng.integers(1 << 62)))
+    return Cases(layout=layout, action=sample_actions(n, env, generator=actions))
+
+
+def _numbers(value: Any, size: int) -> TypeGuard[list[float]]:
+    return (isinstance(value, list) and len(value) == size
+            and all(isinstance(v, int | float) and not isinstance(v, bool) for v in value))
 
 
 def parse_cases(obj: Any, env: Env) -> Cases:
-    """Validate a cases document (see ``mpcu evaluate --help``) for ``env``.
+    """Validate a cases document (the module docstring's format) for ``env``.
 
     Raises:
         CasesError: naming the first bad field.
@@ -101,35 +114,44 @@ def parse_cases(obj: Any, env: Env) -> Cases:
     cases = obj.get("cases")
     if not isinstance(cases, list) or not cases:
         raise CasesError("cases must be a non-empty list")
-    d = 1 if env.action_dim == 2 else 2
-    cols: dict[str, list[list[float]]] = {"ball": [], "tower": [], "force": []}
-    sizes = {"ball": d, "tower": d, "force": env.action_dim}
+    space = env.action_space
+    fields = dict(env.layout_fields)
+    cols: dict[str, list[list[float]]] = {k: [] for k in fields}
+    actions: list[list[list[float]]] = []
     for i, case in enumerate(cases):
         if not isinstance(case, dict):
             raise CasesError(f"cases[{i}] must be an object")
-        unknown = set(case) - set(sizes)
+        case = dict(case)
+        key_name = "action"
+        if "force" in case and "action" not in case and space.horizon == 1:
+            case["action"], key_name = [case.pop("force")], "force"
+        unknown = set(case) - set(fields) - {"action"}
         if unknown:
             raise CasesError(f"cases[{i}] has unknown field {sorted(unknown)[0]!r}")
-        for key, size in sizes.items():
+        for key, width in fields.items():
             value = case.get(key)
-            if (not isinstance(value, list) or len(value) != size
-                    or not all(isinstance(v, int | float) and not isinstance(v, bool) for v in value)):
-                raise CasesError(f"cases[{i}].{key} must be a list of {size} numbers")
+            if not _numbers(value, width):
+                raise CasesError(f"cases[{i}].{key} must be a list of {width} numbers")
             if not all(math.isfinite(v) for v in value):
                 raise CasesError(f"cases[{i}].{key} has a non-finite number")
             cols[key].append([float(v) for v in value])
-    force = np.array(cols["force"])
-    norms = np.linalg.norm(force, axis=-1)
-    over = np.nonzero(norms > env.max_force * (1 + 1e-9))[0]
-    if over.size:
-        i = int(over[0])
-        raise CasesError(f"cases[{i}].force has norm {norms[i]:.4g} N, past max_force {env.max_force:g} N")
-    layout = Layout(ball=np.array(cols["ball"]), tower=np.array(cols["tower"]))
+        action = case.get("action")
+        if key_name == "force" and not (isinstance(action, list) and _numbers(action[0], space.dim)):
+            raise CasesError(f"cases[{i}].force must be a list of {space.dim} numbers")
+        if not (isinstance(action, list) and len(action) == space.horizon
+                and all(_numbers(step, space.dim) for step in action)):
+            raise CasesError(f"cases[{i}].action must be [H, A] = {space.horizon} lists of {space.dim} numbers")
+        try:
+            space.check(np.asarray([action], dtype=float), field=f"cases[{i}].{key_name}")
+        except ValueError as exc:
+            raise CasesError(str(exc)) from exc
+        actions.append(action)
+    layout = Layout({k: np.array(v) for k, v in cols.items()})
     try:
         env.validate_layout(layout)
     except ValueError as exc:
         raise CasesError(str(exc)) from exc
-    return Cases(layout=layout, force=force)
+    return Cases(layout=layout, action=np.asarray(actions, dtype=float))
 
 
 def load_cases(path: str | os.PathLike[str], env: Env) -> Cases:
@@ -143,39 +165,10 @@ def load_cases(path: str | os.PathLike[str], env: Env) -> Cases:
     return parse_cases(obj, env)
 
 
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Outcome:
-    """Ground-truth interaction of simulated forces, per case."""
-
-    displacement: FloatArray
-    """``[B, n_boxes]`` how far each box centre moved, metres."""
-    moved: np.ndarray[Any, np.dtype[np.bool_]]
-    """``[B, n_boxes]`` displacement > 10% of the box edge."""
-    toppled: np.ndarray[Any, np.dtype[np.bool_]]
-    """``[B]`` the top box ended below half its starting height."""
-
-
 def measure(env: Env, sim: Simulator, qpos: FloatArray, qvel: FloatArray, action: FloatArray) -> Outcome:
-    """Simulate ``action [B, A]`` from ``qpos, qvel`` and measure the boxes."""
-    return outcome_of(env, sim.run(qpos, qvel, action))
-
-
-def outcome_of(env: Env, rollouts: Rollouts) -> Outcome:
-    """Measure the boxes of simulated scenarios (first against last state)."""
-    start, end = env.box_positions(rollouts.qpos[:, 0]), env.box_positions(rollouts.qpos[:, -1])
-    disp = np.linalg.norm(end - start, axis=-1)
-    return Outcome(displacement=disp, moved=disp > MOVED_FRACTION * env.box_edge,
-                   toppled=end[:, -1, 2] < 0.5 * start[:, -1, 2])
-
-
-def rates(outcome: Outcome, prefix: str = "") -> dict[str, float]:
-    """Interaction, multi-interaction and topple rates of an :class:`Outcome`."""
-    n_moved = outcome.moved.sum(-1)
-    return {
-        f"{prefix}interaction_rate": float((n_moved >= 1).mean()),
-        f"{prefix}multi_interaction_rate": float((n_moved >= 2).mean()),
-        f"{prefix}topple_rate": float(outcome.toppled.mean()),
-    }
+    """Simulate ``action [B, H, A]`` from ``qpos, qvel`` and measure it (the scene's :meth:`~Env.measure`)."""
+    rollouts = sim.run(qpos, qvel, action)
+    return env.measure(rollouts.states, rollouts.qpos)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -185,13 +178,14 @@ class EvalResult:
     summary: dict[str, Any]
     qpos: FloatArray
     qvel: FloatArray
-    initial_force: FloatArray
-    """``[B, A]`` pre-MPCu forces."""
+    initial_action: FloatArray
+    """``[B, H, A]`` pre-MPCu actions."""
     action: FloatArray
-    """``[B, A]`` the planner's forces."""
+    """``[B, H, A]`` the planner's actions."""
     outcome: Outcome
+    pre_outcome: Outcome
     scores: FloatArray
-    """``[B]`` the objective value the planner reported (NaN for ``random``)."""
+    """``[B]`` the objective value of each chosen action, on the model."""
 
 
 def evaluate(
@@ -201,18 +195,19 @@ def evaluate(
     *,
     on_progress: ProgressFn | None = None,
 ) -> EvalResult:
-    """Plan one force per case with ``config.planner`` and measure both it and the initial force."""
+    """Plan one action per case with ``config.planner`` and measure both it and the initial action."""
     env = make_env(config.env)
     if models.env != env.name:
         raise ValueError(f"model was trained on {models.env}, not {env.name}")
+    space = env.action_space
     planner = make_planner(config.planner)
     cases = cases or held_out_cases(env, config.episodes, seed=config.seed)
     qpos, qvel = env.initial_qpos_qvel(cases.layout)
     model_states = to_model_state(torch.from_numpy(env.object_states(qpos, qvel)).float())
     gen = torch.Generator().manual_seed(config.seed)
     n = len(cases.layout)
-    actions = np.zeros((n, env.action_dim))
-    scores = np.zeros(n)
+    actions = np.zeros((n, space.horizon, space.dim))
+    scores, pre_scores = np.zeros(n), np.zeros(n)
     times, evals = [], []
     # A decision is ~100 tiny tensor ops: one thread beats a pool's synchronisation by ~10x.
     threads = torch.get_num_threads()
@@ -220,56 +215,72 @@ def evaluate(
     try:
         for i in range(n):
             start = time.perf_counter()
-            objective = curiosity_objective(models, model_states[i])
-            initial = torch.from_numpy(cases.force[i : i + 1]).float()
-            plan = planner.plan(objective, initial, max_norm=env.max_force, budget=config.budget, generator=gen)
+            objective = curiosity_objective(models, space, model_states[i])
+            initial = torch.from_numpy(cases.action[i]).float()
+            plan = planner.plan(objective, initial, space=space, budget=config.budget, generator=gen)
             times.append(time.perf_counter() - start)
-            actions[i] = plan.action[0].detach().numpy()
-            scores[i] = plan.score
+            actions[i] = plan.action.detach().double().numpy()
+            with torch.no_grad():  # the objective reached, for every planner alike (not counted as evaluations)
+                pair = objective(torch.stack([plan.action.float(), initial]))
+            scores[i], pre_scores[i] = float(pair[0]), float(pair[1])
             if plan.evaluations > 0 and not (np.isfinite(scores[i]) and np.all(np.isfinite(actions[i]))):
-                # A diverged model scores every force NaN: its "choice" would be measured as a real result.
+                # A diverged model scores every action NaN: its "choice" would be measured as a real result.
                 raise NonFiniteError(f"the model's curiosity score is {scores[i]} on case {i}: it cannot be evaluated")
             evals.append(plan.evaluations)
             if on_progress is not None:
                 on_progress(Progress(step=i + 1, total=n, metrics={}, phase="plan"))
     finally:
         torch.set_num_threads(threads)
-    # Float32 planning can overshoot the ball by an ulp; the simulator gets exactly |f| <= max.
-    norms = np.linalg.norm(actions, axis=-1, keepdims=True)
-    actions = actions * np.minimum(1.0, env.max_force / np.maximum(norms, 1e-12))
+    # Float32 planning can overshoot a bound by an ulp; the simulator gets exactly feasible actions.
+    actions = space.project(torch.from_numpy(actions)).numpy()
     with Simulator(env) as sim:
         post = measure(env, sim, qpos, qvel, actions)
-        pre = measure(env, sim, qpos, qvel, cases.force)
+        pre = measure(env, sim, qpos, qvel, cases.action)
     summary: dict[str, Any] = {
         "env": env.name,
         "planner": planner.name,
         "cases": n,
         "budget": config.budget,
-        **rates(post),
-        **rates(pre, "pre_"),
+        **post.rates(),
+        **pre.rates("pre_"),
+        "objective_mean": float(np.mean(scores)),
+        "pre_objective_mean": float(np.mean(pre_scores)),
         "model_evaluations": float(np.mean(evals)),
         "decision_ms_median": float(np.median(times) * 1e3),
-        "force_fraction_mean": float(np.mean(np.linalg.norm(actions, axis=-1)) / env.max_force),
+        "action_fraction_mean": float(np.mean(space.fraction(actions))),
+        "action_dim": space.size,
     }
-    return EvalResult(summary=summary, qpos=qpos, qvel=qvel, initial_force=cases.force, action=actions,
-                      outcome=post, scores=scores)
+    return EvalResult(summary=summary, qpos=qpos, qvel=qvel, initial_action=cases.action, action=actions,
+                      outcome=post, pre_outcome=pre, scores=scores)
+
+
+def world_force(env: Env, action: FloatArray) -> FloatArray | None:
+    """The world-frame force ``[B, 3]`` of one-step force actions ``[B, 1, A]`` (the view's ``action_axes``)."""
+    axes = env.view.action_axes
+    if axes is None or env.action_space.horizon != 1:
+        return None
+    return np.asarray(np.asarray(action)[:, 0] @ np.asarray(axes))
 
 
 def export_records(result: EvalResult, env: Env) -> dict[str, Any]:
     """Per-case records for ``--export``: replayable with plain MuJoCo from ``mpcu env export``."""
-    world = env.world_force(result.action)
-    records = [
-        {
+    world, world_pre = world_force(env, result.action), world_force(env, result.initial_action)
+    records = []
+    for i in range(len(result.action)):
+        record: dict[str, Any] = {
             "qpos": result.qpos[i].tolist(),
             "qvel": result.qvel[i].tolist(),
             "action": result.action[i].tolist(),
-            "force": world[i].tolist(),
-            "initial_force": env.world_force(result.initial_force[i : i + 1])[0].tolist(),
-            "box_displacement": result.outcome.displacement[i].tolist(),
+            "initial_action": result.initial_action[i].tolist(),
+            "objective": float(result.scores[i]),
+            "displacement": dict(zip(result.outcome.targets, result.outcome.displacement[i].tolist(), strict=True)),
             "interaction": bool(result.outcome.moved[i].any()),
-            "toppled": bool(result.outcome.toppled[i]),
+            "objects_moved": int(result.outcome.moved[i].sum()),
+            **{name: bool(flag[i]) for name, flag in result.outcome.events.items()},
         }
-        for i in range(len(result.action))
-    ]
-    return {"env": env.name, "summary": result.summary, "moved_threshold": MOVED_FRACTION * env.box_edge,
-            "cases": records}
+        if world is not None and world_pre is not None:
+            record["force"], record["initial_force"] = world[i].tolist(), world_pre[i].tolist()
+        records.append(record)
+    sizes = {env.rows[i].name: env.rows[i].size for i in env.targets}
+    return {"env": env.name, "summary": result.summary,
+            "moved_threshold": {k: MOVED_FRACTION * v for k, v in sizes.items()}, "cases": records}

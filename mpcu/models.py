@@ -2,9 +2,11 @@
 
 Both are the paper's MLP baseline over the flattened object-centric state. Internally a
 scene's state is the *model state* ``[B, N, 15]``: ``pos(3) linvel(3) rot6d(6) angvel(3)``
-(:func:`mpcu.state.rpy_to_rot6d`), world frame. Inputs are made translation invariant by
-expressing horizontal positions relative to the first object (the ball): a flat floor has no
-preferred place, so the model need not learn the same physics at every tower position.
+(:func:`mpcu.state.rpy_to_rot6d`), world frame; a joint row keeps ``q`` and ``dq`` in the first
+position and velocity slots. Inputs are made translation invariant by expressing the scene's
+``translation_dims`` horizontal positions relative to row 0 (the tower scenes' ball): a flat floor
+has no preferred place, so the model need not learn the same physics at every tower position.
+Actions enter one control step at a time, ``[B, A]``, divided by the scene's action scale.
 """
 
 from __future__ import annotations
@@ -30,18 +32,23 @@ def to_model_state(states: torch.Tensor) -> torch.Tensor:
 
 
 def relative_inputs(model_state: torch.Tensor, horizontal_dims: int) -> torch.Tensor:
-    """Flattened inputs ``[B, N * 15]``: horizontal positions relative to object 0."""
+    """Flattened inputs ``[B, N * 15]``: the first ``horizontal_dims`` positions relative to row 0."""
+    if horizontal_dims == 0:
+        return model_state.flatten(start_dim=-2)
     ref = model_state[..., :1, :horizontal_dims]
     rel = torch.cat([model_state[..., :horizontal_dims] - ref, model_state[..., horizontal_dims:]], dim=-1)
     return rel.flatten(start_dim=-2)
 
 
-def pose_error(pred: torch.Tensor, true: torch.Tensor, *, length_scale: float) -> torch.Tensor:
+def pose_error(pred: torch.Tensor, true: torch.Tensor, *, length_scale: float | torch.Tensor) -> torch.Tensor:
     """The paper's L2 pose error per object, ``[..., N]``.
 
-    Position error is measured in units of ``length_scale`` (the box edge) so it adds to the
-    rotation error (Euclidean distance of the 6-D rotation features, ~ the angle in radians).
+    Position error is measured in units of ``length_scale`` (each row's size: ``[N]``, or one
+    number) so it adds to the rotation error (Euclidean distance of the 6-D rotation features,
+    ~ the angle in radians). A joint row's size is 1 rad: its error is the angle error.
     """
+    if isinstance(length_scale, torch.Tensor):
+        length_scale = length_scale.to(pred)[:, None]
     dpos = (pred[..., M_POS] - true[..., M_POS]) / length_scale
     drot = pred[..., M_ROT] - true[..., M_ROT]
     return torch.sqrt((dpos**2).sum(-1) + (drot**2).sum(-1) + 1e-12)
@@ -52,15 +59,15 @@ class ModelConfig:
     """Sizes of both networks; stored with every checkpoint."""
 
     n_objects: int = 4
-    """Objects per scene."""
+    """Rows of the object state, ``N``."""
     action_dim: int = 2
-    """Action dimensions (force components)."""
-    horizontal_dims: int = 1
-    """Horizontal position coordinates made relative (1 in 2-D scenes, 2 in 3-D)."""
-    max_force: float = 30.0
-    """Actions are divided by this before entering a network."""
-    length_scale: float = 0.1
-    """Length unit of the pose error (the box edge), metres."""
+    """Action dimensions per control step, ``A``."""
+    translation_dims: int = 1
+    """Horizontal position coordinates made relative to row 0 (the scene's ``translation_dims``)."""
+    action_scale: tuple[float, ...] = (30.0, 30.0)
+    """``[A]`` each action dimension is divided by this before entering a network (the scene's bounds)."""
+    length_scales: tuple[float, ...] = (0.1, 0.1, 0.1, 0.1)
+    """``[N]`` length unit of each row's pose error (the rows' sizes: metres, or 1 rad for a joint)."""
     hidden: int = 256
     """Width of every hidden layer."""
     layers: int = 3
@@ -122,11 +129,14 @@ class DynamicsModel(nn.Module):
         self.inputs = Normaliser(n_state)
         self.deltas = Normaliser(n_state)
         self.net = _mlp(n_state + config.action_dim, n_state, config.hidden, config.layers)
+        self.register_buffer("action_scale", torch.tensor(config.action_scale, dtype=torch.float32))
+
+    action_scale: torch.Tensor
 
     def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalised predicted change ``[B, N * 15]`` for states ``[B, N, 15]``, actions ``[B, A]``."""
-        x = self.inputs(relative_inputs(model_state, self.config.horizontal_dims))
-        return self.net(torch.cat([x, action / self.config.max_force], dim=-1))  # type: ignore[no-any-return]
+        x = self.inputs(relative_inputs(model_state, self.config.translation_dims))
+        return self.net(torch.cat([x, action / self.action_scale], dim=-1))  # type: ignore[no-any-return]
 
     def step(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Next model state ``[B, N, 15]``."""
@@ -150,11 +160,14 @@ class DynamicsModel(nn.Module):
 
 
 class CuriosityModel(nn.Module):
-    """Predicts ``log`` of the dynamics model's mean pose error over a scenario.
+    """Predicts ``log`` of the dynamics model's mean pose error over one action step's window.
 
-    Input: the scenario's initial model state ``[B, N, 15]`` and its force ``[B, A]``.
-    The log compresses the error's range (toppling towers err by orders of magnitude more
-    than a rolling ball), which keeps the regression and its gradients well scaled.
+    Input: the model state ``[B, N, 15]`` where action step ``k`` begins and that step's action
+    ``[B, A]``; the target is the dynamics model's mean one-step pose error over the control steps
+    the action step covers (the last one: until the scenario ends; so for a one-step action, the
+    tower's push, it is the whole scenario). The log compresses the error's range (toppling towers
+    err by orders of magnitude more than a rolling ball), which keeps the regression and its
+    gradients well scaled.
     """
 
     def __init__(self, config: ModelConfig) -> None:
@@ -164,15 +177,23 @@ class CuriosityModel(nn.Module):
         self.inputs = Normaliser(n_state)
         self.target = Normaliser(1)
         self.net = _mlp(n_state + config.action_dim, 1, config.curiosity_hidden, config.curiosity_layers)
+        self.register_buffer("action_scale", torch.tensor(config.action_scale, dtype=torch.float32))
+
+    action_scale: torch.Tensor
 
     def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalised prediction ``[B]``."""
-        x = self.inputs(relative_inputs(model_state, self.config.horizontal_dims))
-        return self.net(torch.cat([x, action / self.config.max_force], dim=-1)).squeeze(-1)  # type: ignore[no-any-return]
+        x = self.inputs(relative_inputs(model_state, self.config.translation_dims))
+        return self.net(torch.cat([x, action / self.action_scale], dim=-1)).squeeze(-1)  # type: ignore[no-any-return]
 
     def log_loss(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Predicted ``log(mean pose error)`` ``[B]``: the curiosity value MPCu ascends."""
         return self.target.inverse(self(model_state, action).unsqueeze(-1)).squeeze(-1)
+
+
+def row_scales(config: ModelConfig) -> torch.Tensor:
+    """``[N]`` the rows' pose-error length units as a tensor."""
+    return torch.tensor(config.length_scales, dtype=torch.float32)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

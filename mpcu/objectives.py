@@ -1,44 +1,70 @@
 """Differentiable objectives over actions ``[B, H, A] -> [B]`` (higher is better).
 
-* :func:`curiosity_objective`: MPCu (paper, Fig. 3a): the curiosity model's predicted log
-  error of the dynamics model, to be maximised.
+* :func:`curiosity_objective`: MPCu (paper, Fig. 3a), over the whole horizon: the curiosity
+  model's predicted loss of the dynamics model at every action step, along the dynamics
+  model's own rollout, to be maximised.
 * :func:`goal_objective`: ordinary model predictive control (paper, Fig. 3b): the negated
-  distance between the dynamics model's predicted final ball position and a desired one.
+  distance between the dynamics model's predicted final position of one row and a desired one.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
+from mpcu.envs.base import ActionSpace
 from mpcu.models import M_POS, TrainedModels
 from mpcu.planners import Objective
 
 
-def curiosity_objective(models: TrainedModels, model_state: torch.Tensor) -> Objective:
-    """MPCu's objective for one state ``[N, 15]``; actions are ``[B, 1, A]`` (one push)."""
+def predicted_log_error(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor,
+                        action: torch.Tensor) -> torch.Tensor:
+    """The curiosity over the horizon, ``[B]``, of states ``[B, N, 15]`` and actions ``[B, H, A]``.
+
+    The value is ``log`` of the dynamics model's expected mean pose error over the scenario:
+    ``log sum_k w_k exp(c(s_k, a_k))``, where ``s_k`` is the dynamics model's predicted state where
+    action step ``k`` begins (the model's own rollout under the earlier steps), ``c`` the curiosity
+    model and ``w_k`` the share of the scenario's control steps that step ``k`` accounts for. The
+    gradient reaches every action step through both models. With ``H = 1`` (the towers' push) it is
+    exactly ``c(s_0, a_0)``: no rollout, the one-step objective.
+    """
+    windows = space.windows()
+    log_w = torch.tensor([math.log((end - start) / space.steps) for start, end in windows])
+    starts = [start for start, _ in windows]
+    b, h = action.shape[:2]
+    if h == 1:
+        return models.curiosity.log_loss(model_state, action[:, 0])
+    # The rollout only needs to reach the start of the last action step.
+    traj = models.dynamics.rollout(model_state, space.per_step(action)[:, : starts[-1]])
+    at_starts = traj[:, starts]  # [B, H, N, 15]
+    scores = models.curiosity.log_loss(at_starts.flatten(0, 1), action.flatten(0, 1)).view(b, h)
+    return torch.logsumexp(scores + log_w, dim=1)
+
+
+def curiosity_objective(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor) -> Objective:
+    """MPCu's objective from one state ``[N, 15]`` for actions ``[B, H, A]``: :func:`predicted_log_error`."""
 
     def objective(action: torch.Tensor) -> torch.Tensor:
-        state = model_state.expand(action.shape[0], *model_state.shape)
-        return models.curiosity.log_loss(state, action[:, 0])
+        return predicted_log_error(models, space, model_state.expand(action.shape[0], *model_state.shape), action)
 
     return objective
 
 
 def goal_objective(
-    models: TrainedModels, model_state: torch.Tensor, goal: torch.Tensor, *, push_steps: int, steps: int
+    models: TrainedModels, space: ActionSpace, model_state: torch.Tensor, goal: torch.Tensor, *, row: int = 0
 ) -> Objective:
-    """Reach ``goal [3]`` with object 0 (the ball) after ``steps`` control steps.
+    """Reach ``goal [3]`` with row ``row``'s position at the scenario's end.
 
-    The push ``[B, 1, A]`` acts for ``push_steps`` control steps, then zero; the dynamics model
-    is rolled out by feeding its predictions back, and the gradient flows through every step.
+    The action ``[B, H, A]`` becomes every control step's action (the scene's ``per_step``), the
+    dynamics model is rolled out by feeding its predictions back, and the gradient flows through
+    every step.
     """
 
     def objective(action: torch.Tensor) -> torch.Tensor:
         b = action.shape[0]
-        per_step = torch.zeros(b, steps, action.shape[-1])
-        per_step = per_step + action[:, :1] * (torch.arange(steps) < push_steps).float()[None, :, None]
-        traj = models.dynamics.rollout(model_state.expand(b, *model_state.shape), per_step)
-        final = traj[:, -1, 0, M_POS]
+        traj = models.dynamics.rollout(model_state.expand(b, *model_state.shape), space.per_step(action))
+        final = traj[:, -1, row, M_POS]
         return -((final - goal) ** 2).sum(-1)
 
     return objective

@@ -1,8 +1,9 @@
 """Action selection: planners that search actions to maximise a differentiable objective.
 
-One contract for all: ``plan(objective, initial, budget=..., generator=...) -> Plan``.
+One contract for all: ``plan(objective, initial, space=..., budget=..., generator=...) -> Plan``.
 An objective maps actions ``[B, H, A]`` to scores ``[B]`` (higher is better; goal-reaching MPC
-passes the negated distance). Actions live in the ball ``|a| <= max_norm`` per step.
+passes the negated distance). Actions live in the scene's :class:`~mpcu.envs.base.ActionSpace`
+(a norm ball per step for a force, a box for torques), which also samples and projects them.
 
 * ``gradient``: MPCu, gradient ascent by backpropagation into the action, with restarts and
   projection (the paper's method).
@@ -20,6 +21,8 @@ from collections.abc import Callable
 from typing import Protocol
 
 import torch
+
+from mpcu.envs.base import ActionSpace
 
 Objective = Callable[[torch.Tensor], torch.Tensor]
 
@@ -51,28 +54,11 @@ class Planner(Protocol):
     def name(self) -> str: ...
 
     def plan(
-        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        self, objective: Objective, initial: torch.Tensor, *, space: ActionSpace, budget: int,
         generator: torch.Generator,
     ) -> Plan:
-        """Search ``[H, A]`` actions from ``initial [H, A]`` within ``budget`` evaluations."""
+        """Search ``[H, A]`` actions of ``space`` from ``initial [H, A]`` within ``budget`` evaluations."""
         ...
-
-
-def project(action: torch.Tensor, max_norm: float) -> torch.Tensor:
-    """Project every per-step action (last axis) onto ``|a| <= max_norm``."""
-    norm = action.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    projected: torch.Tensor = action * (max_norm / norm).clamp(max=1.0)
-    return projected
-
-
-def sample_ball(n: int, shape: tuple[int, ...], max_norm: float, *, generator: torch.Generator) -> torch.Tensor:
-    """``n`` actions ``[n, *shape]``, each step uniform in the ball ``|a| <= max_norm``."""
-    d = shape[-1]
-    direction = torch.randn((n, *shape), generator=generator)
-    direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    radius = torch.rand((n, *shape[:-1], 1), generator=generator) ** (1.0 / d)
-    sample: torch.Tensor = direction * radius * max_norm
-    return sample
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -80,18 +66,23 @@ class GradientPlanner:
     """MPCu: projected gradient ascent on the objective, from several starts.
 
     Each step moves every start along its normalised gradient by a step that decays
-    geometrically, then projects back onto the ball. Normalising makes the step independent
-    of the curiosity model's scale; the decay lets the last iterates settle on an optimum,
-    including one on the boundary ``|a| = max_norm`` (where Adam plus projection oscillates).
-    Restart 0 starts at ``initial`` (the pre-MPCu action); the others start uniformly in the
-    ball. The budget is split as ``restarts x iterations``; the best iterate seen wins.
+    geometrically, then projects back onto the action space. Normalising makes the step
+    independent of the curiosity model's scale; the decay lets the last iterates settle on an
+    optimum, including one on the boundary (where Adam plus projection oscillates). The ascent
+    works in the space's natural units (actions divided by ``space.scale``), and a step is a
+    fraction of the whole set's radius (``space.radius``: 1 for one push, ``sqrt(H * A)`` for a
+    torque box), so one step size means the same in every scene. Restart 0 starts at ``initial``
+    (the pre-MPCu action); the others are the space's random samples. The budget is split as
+    ``restarts x iterations``; the best iterate seen wins.
     """
 
     name: str = "gradient"
     step_size: float = 0.2
-    """First step, as a fraction of ``max_norm``."""
+    """First step, as a fraction of the action set's radius."""
     decay: float = 0.8
-    """Each step is this fraction of the one before."""
+    """Each step is this fraction of the one before in an 8-iteration ascent; a longer ascent decays
+    by the same total (``decay ** 7`` from first step to last) in smaller factors, so a larger budget
+    buys a longer path, not a shorter one."""
     max_restarts: int = 32
     """Most restarts; fewer when the budget is small. Many short ascents beat few long ones:
     in tower3d the tower subtends a narrow cone of directions, and a start outside it sees a
@@ -100,21 +91,21 @@ class GradientPlanner:
     """Fewest ascent iterations per restart: the budget buys restarts only past this."""
 
     def plan(
-        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        self, objective: Objective, initial: torch.Tensor, *, space: ActionSpace, budget: int,
         generator: torch.Generator,
     ) -> Plan:
         restarts = max(1, min(self.max_restarts, budget // self.min_iterations))
         iterations = max(1, budget // restarts)
-        starts = torch.cat([initial[None], sample_ball(restarts - 1, tuple(initial.shape), max_norm,
-                                                       generator=generator)])
-        # Ascend in units of max_norm so one step size fits every scene.
-        u = (project(starts, max_norm) / max_norm).clone().requires_grad_(True)
+        starts = torch.cat([initial[None].float(), space.sample(restarts - 1, generator=generator)])
+        scale = space.scale
+        u = (space.project(starts) / scale).clone().requires_grad_(True)
         path, scores = [], []
-        step = self.step_size
+        step = self.step_size * space.radius
+        factor = self.decay ** (7 / max(iterations - 1, 7))
         with torch.enable_grad():
             for k in range(iterations):
-                score = objective(u * max_norm)
-                path.append(u.detach() * max_norm)
+                score = objective(u * scale)
+                path.append(u.detach() * scale)
                 scores.append(score.detach())
                 if k + 1 == iterations:
                     break
@@ -122,8 +113,8 @@ class GradientPlanner:
                 with torch.no_grad():
                     norm = grad.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, *([1] * (grad.dim() - 1)))
                     u.add_(step * grad / norm)
-                    u.copy_(project(u, 1.0))
-                step *= self.decay
+                    u.copy_(space.project(u * scale) / scale)
+                step *= factor
         all_scores = torch.stack(scores)  # [K, R]
         flat = int(torch.argmax(all_scores))
         k_best, r_best = divmod(flat, restarts)
@@ -137,31 +128,30 @@ class GradientPlanner:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RandomPlanner:
-    """One action uniform in the ball; scores nothing (0 model evaluations)."""
+    """One random action from the space's sampler; scores nothing (0 model evaluations)."""
 
     name: str = "random"
 
     def plan(
-        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        self, objective: Objective, initial: torch.Tensor, *, space: ActionSpace, budget: int,
         generator: torch.Generator,
     ) -> Plan:
-        action = sample_ball(1, tuple(initial.shape), max_norm, generator=generator)
+        action = space.sample(1, generator=generator)
         return Plan(action=action[0], score=math.nan, iterates=action, iterate_scores=torch.full((1,), math.nan),
                     evaluations=0)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class SamplingPlanner:
-    """Best of ``budget`` uniform actions (the initial action among them)."""
+    """Best of ``budget`` random actions from the space's sampler (the initial action among them)."""
 
     name: str = "sampling"
 
     def plan(
-        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        self, objective: Objective, initial: torch.Tensor, *, space: ActionSpace, budget: int,
         generator: torch.Generator,
     ) -> Plan:
-        cands = project(torch.cat([initial[None], sample_ball(budget - 1, tuple(initial.shape), max_norm,
-                                                              generator=generator)]), max_norm)
+        cands = space.project(torch.cat([initial[None].float(), space.sample(budget - 1, generator=generator)]))
         with torch.no_grad():
             scores = objective(cands)
         best = int(torch.argmax(scores))
@@ -180,23 +170,25 @@ class CEMPlanner:
     """Share of each population that refits the distribution."""
 
     def plan(
-        self, objective: Objective, initial: torch.Tensor, *, max_norm: float, budget: int,
+        self, objective: Objective, initial: torch.Tensor, *, space: ActionSpace, budget: int,
         generator: torch.Generator,
     ) -> Plan:
         rounds = max(1, min(self.rounds, budget // 8))
         pop = max(1, budget // rounds)
         n_elite = max(1, round(pop * self.elite_fraction))
-        mean = project(initial, max_norm).clone()
-        std = torch.full_like(initial, max_norm / 2)
+        initial = initial.float()
+        mean = space.project(initial).clone()
+        scale = space.scale.expand_as(initial)
+        std = scale / 2
         best_a, best_s = mean.clone(), -math.inf
         path, path_scores = [], []
         with torch.no_grad():
             for _ in range(rounds):
                 noise = torch.randn((pop, *initial.shape), generator=generator)
-                cands = project(mean + std * noise, max_norm)
+                cands = space.project(mean + std * noise)
                 scores = objective(cands)
                 elite = cands[torch.topk(scores, n_elite).indices]
-                mean, std = elite.mean(0), elite.std(0, unbiased=False) + 1e-3 * max_norm
+                mean, std = elite.mean(0), elite.std(0, unbiased=False) + 1e-3 * scale
                 top = int(torch.argmax(scores))
                 if float(scores[top]) > best_s:
                     best_a, best_s = cands[top].clone(), float(scores[top])

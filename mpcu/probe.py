@@ -1,8 +1,9 @@
 """One layout under study: MPCu from a chosen force, then MuJoCo and the learned model side by side.
 
 This is the science behind the lab's interactive scene (paper, Figs. 3a and 5): a person picks
-an initial force, MPCu ascends the curiosity model from it, and both forces are judged twice:
-by MuJoCo (the truth) and by the dynamics model's free-running prediction (what it believes).
+an initial action (a force for the towers), MPCu ascends the curiosity model from it, and both
+actions are judged twice: by MuJoCo (the truth) and by the dynamics model's free-running
+prediction (what it believes). Any scene of the registry works here.
 """
 
 from __future__ import annotations
@@ -10,15 +11,15 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 import torch
 
 from mpcu.checks import NonFiniteError as NonFiniteError  # re-exported: the scene catches it from here
-from mpcu.envs import Layout, make_env, project_to_ball
-from mpcu.envs.base import Env
-from mpcu.evaluate import Outcome, outcome_of
+from mpcu.envs import Layout, make_env
+from mpcu.envs.base import Env, Outcome
 from mpcu.models import M_POS, M_ROT, TrainedModels, to_model_state
-from mpcu.objectives import curiosity_objective
+from mpcu.objectives import curiosity_objective, predicted_log_error
 from mpcu.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, make_planner
 from mpcu.sim import Simulator
 from mpcu.state import CATEGORY, LINVEL, N_FEATURES, POS, RPY, FloatArray, matrix_to_rpy, rot6d_to_matrix
@@ -34,9 +35,9 @@ class ProbeConfig:
     iterations: int = 8
     """Gradient steps per restart (``gradient``); rounds (``cem``). The budget is ``iterations * restarts``."""
     restarts: int = 32
-    """Starts of the gradient ascent: the first is the dragged force, the rest uniform in the ball."""
+    """Starts of the gradient ascent: the first is the dragged action, the rest the scene's random samples."""
     step_size: float = 0.2
-    """First gradient step, as a fraction of ``max_force``."""
+    """First gradient step, as a fraction of the action set's radius (``max_force`` for a push)."""
     seed: int = 0
     """Seed of the restarts and of the sampling planners."""
 
@@ -67,32 +68,33 @@ class ProbeConfig:
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class Trial:
-    """One force from the probe's layout, as MuJoCo and the dynamics model see it."""
+    """One action from the probe's layout, as MuJoCo and the dynamics model see it."""
 
-    force: FloatArray
-    """``[A]`` the force, newtons."""
+    action: FloatArray
+    """``[H, A]`` the action (for the towers, ``[1, A]``: the force in newtons)."""
     true_states: FloatArray
     """``[T + 1, N, 13]`` MuJoCo's object states (layout of :mod:`mpcu.state`)."""
     predicted_states: FloatArray
     """``[T + 1, N, 13]`` the dynamics model's free-running prediction from the same start."""
     predicted_log_error: float
-    """The curiosity model's value: predicted ``log`` mean one-step pose error."""
+    """The curiosity objective's value: predicted ``log`` mean one-step pose error over the scenario."""
     actual_log_error: float
     """``log`` of the dynamics model's actual mean one-step pose error on MuJoCo's trajectory."""
     outcome: Outcome
-    """Which boxes moved and whether the tower toppled (batch of one)."""
+    """What the scene measured: which objects moved, its events (batch of one)."""
 
     @property
     def interacted(self) -> bool:
         return bool(self.outcome.moved[0].any())
 
     @property
-    def boxes_moved(self) -> int:
+    def objects_moved(self) -> int:
         return int(self.outcome.moved[0].sum())
 
-    @property
-    def toppled(self) -> bool:
-        return bool(self.outcome.toppled[0])
+    def event(self, name: str) -> bool | None:
+        """A scene event (``toppled``, ``contact``), or ``None`` where the scene has no such event."""
+        flag = self.outcome.events.get(name)
+        return None if flag is None else bool(flag[0])
 
 
 def model_to_object_states(model_states: torch.Tensor, categories: tuple[int, ...]) -> FloatArray:
@@ -145,56 +147,64 @@ class Probe:
         self.close()
 
     @property
-    def ball_centre(self) -> FloatArray:
-        """``[3]`` where the force acts at t = 0."""
-        return np.asarray(self.initial_states[0, POS], dtype=float)
+    def actuated_position(self) -> FloatArray:
+        """``[3]`` where the scene's actuated body (the view hints') is at t = 0 (the ball's centre)."""
+        data = mujoco.MjData(self.env.model)
+        data.qpos[:] = self.qpos[0]
+        mujoco.mj_kinematics(self.env.model, data)
+        body = mujoco.mj_name2id(self.env.model, mujoco.mjtObj.mjOBJ_BODY, self.env.view.actuated_body)
+        return np.asarray(data.xpos[body], dtype=float).copy()
 
-    def clamp(self, force: FloatArray) -> FloatArray:
-        """``force [A]`` projected onto ``|f| <= max_force``."""
-        return np.asarray(project_to_ball(np.asarray(force, dtype=float)[None], self.env.max_force)[0])
+    def clamp(self, action: FloatArray) -> FloatArray:
+        """``action [H, A]`` projected onto the scene's action space."""
+        projected = self.env.action_space.project(torch.from_numpy(np.asarray(action, dtype=float)[None]))
+        return np.asarray(projected[0].numpy())
 
-    def plan(self, force: FloatArray, config: ProbeConfig) -> Plan:
-        """Search a force from ``force [A]`` with the curiosity objective (MPCu for ``gradient``).
+    def plan(self, action: FloatArray, config: ProbeConfig) -> Plan:
+        """Search an action from ``action [H, A]`` with the curiosity objective (MPCu for ``gradient``).
 
         Raises:
             NonFiniteError: the curiosity model returned a non-finite score.
         """
-        objective = curiosity_objective(self.models, self.model_state)
-        initial = torch.from_numpy(self.clamp(force)[None]).float()
+        space = self.env.action_space
+        objective = curiosity_objective(self.models, space, self.model_state)
+        initial = torch.from_numpy(self.clamp(action)).float()
         generator = torch.Generator().manual_seed(config.seed)
-        plan = config.make_planner().plan(objective, initial, max_norm=self.env.max_force, budget=config.budget,
-                                          generator=generator)
+        plan = config.make_planner().plan(objective, initial, space=space, budget=config.budget, generator=generator)
         scores = plan.iterate_scores
         if config.planner != "random" and not bool(torch.isfinite(scores).all()):
             raise NonFiniteError(f"the curiosity model returned a non-finite score ({float(scores[-1])})")
         if not bool(torch.isfinite(plan.action).all()):
-            raise NonFiniteError("the planner produced a non-finite force")
+            raise NonFiniteError("the planner produced a non-finite action")
         return plan
 
-    def curiosity(self, forces: FloatArray) -> FloatArray:
-        """Predicted log error ``[B]`` of forces ``[B, A]``."""
+    def curiosity(self, actions: FloatArray) -> FloatArray:
+        """The curiosity objective ``[B]`` (predicted log error) of actions ``[B, H, A]``."""
         with torch.no_grad():
-            state = self.model_state.expand(len(forces), *self.model_state.shape)
-            return self.models.curiosity.log_loss(state, torch.from_numpy(np.asarray(forces)).float()).double().numpy()
+            state = self.model_state.expand(len(actions), *self.model_state.shape)
+            value = predicted_log_error(self.models, self.env.action_space, state,
+                                        torch.from_numpy(np.asarray(actions)).float())
+            return np.asarray(value.double().numpy())
 
-    def trials(self, forces: FloatArray) -> list[Trial]:
-        """Simulate forces ``[B, A]`` in MuJoCo and predict them with the dynamics model.
+    def trials(self, actions: FloatArray) -> list[Trial]:
+        """Simulate actions ``[B, H, A]`` in MuJoCo and predict them with the dynamics model.
 
         Raises:
             NonFiniteError: a model returned a non-finite value.
         """
         env = self.env
-        forces = project_to_ball(np.asarray(forces, dtype=float), env.max_force)
-        b = len(forces)
-        rollouts = self._sim.run(np.repeat(self.qpos, b, 0), np.repeat(self.qvel, b, 0), forces)
-        outcome = outcome_of(env, rollouts)
-        action = torch.from_numpy(forces).float()
+        space = env.action_space
+        actions = space.project(torch.from_numpy(np.asarray(actions, dtype=float))).numpy()
+        b = len(actions)
+        rollouts = self._sim.run(np.repeat(self.qpos, b, 0), np.repeat(self.qvel, b, 0), actions)
+        outcome = env.measure(rollouts.states, rollouts.qpos)
+        action = torch.from_numpy(actions).float()
         true_model = to_model_state(torch.from_numpy(rollouts.states).float())  # [B, T+1, N, 15]
-        per_step = (torch.arange(env.n_control_steps) < env.push_control_steps).float()[None, :, None] * action[:, None]
         with torch.no_grad():
-            predicted = self.models.dynamics.rollout(self.model_state.expand(b, *self.model_state.shape), per_step)
-            actual = torch.log(scenario_errors(self.models.dynamics, true_model, action, env.push_control_steps))
-        curiosity = self.curiosity(forces)
+            predicted = self.models.dynamics.rollout(self.model_state.expand(b, *self.model_state.shape),
+                                                     space.per_step(action))
+            actual = torch.log(scenario_errors(self.models.dynamics, space, true_model, action))
+        curiosity = self.curiosity(actions)
         if not (bool(torch.isfinite(predicted).all()) and bool(torch.isfinite(actual).all())):
             raise NonFiniteError("the dynamics model returned a non-finite state")
         if not np.all(np.isfinite(curiosity)):
@@ -202,10 +212,9 @@ class Probe:
         predicted_states = model_to_object_states(predicted, env.categories)
         return [
             Trial(
-                force=forces[i], true_states=rollouts.states[i], predicted_states=predicted_states[i],
+                action=actions[i], true_states=rollouts.states[i], predicted_states=predicted_states[i],
                 predicted_log_error=float(curiosity[i]), actual_log_error=float(actual[i]),
-                outcome=Outcome(displacement=outcome.displacement[i : i + 1], moved=outcome.moved[i : i + 1],
-                                toppled=outcome.toppled[i : i + 1]),
+                outcome=outcome.take(i),
             )
             for i in range(b)
         ]

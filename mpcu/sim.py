@@ -63,14 +63,15 @@ class Simulator:
         Args:
             qpos: ``[B, nq]`` initial positions.
             qvel: ``[B, nv]`` initial velocities.
-            action: ``[B, A]`` forces; applied for ``push_duration``, then zero.
+            action: ``[B, H, A]`` actions (the scene's :class:`~mpcu.envs.base.ActionSpace`); the scene's
+                ``to_ctrl`` turns them into MuJoCo's controls over the whole scenario.
 
         Returns:
-            :class:`Rollouts` with ``T = horizon / control_dt`` transitions.
+            :class:`Rollouts` with the action space's ``T`` transitions.
         """
         env, m = self.env, self.env.model
         b = qpos.shape[0]
-        n_t, steps = env.n_control_steps, env.steps_per_control
+        n_t, steps = env.action_space.steps, env.steps_per_control
         qpos_t = np.empty((b, n_t + 1, m.nq))
         qvel_t = np.empty((b, n_t + 1, m.nv))
         qpos_t[:, 0], qvel_t[:, 0] = qpos, qvel
@@ -84,8 +85,7 @@ class Simulator:
             state = np.zeros((k, self._nstate))
             state[:, self._off_qpos : self._off_qpos + m.nq] = qpos[lo:hi]
             state[:, self._off_qvel : self._off_qvel + m.nv] = qvel[lo:hi]
-            ctrl[:k] = 0.0
-            ctrl[:k, : env.push_control_steps * steps] = env.action_to_ctrl(action[lo:hi])[:, None, :]
+            ctrl[:k] = env.to_ctrl(action[lo:hi])
             self._pool.rollout(m, self._datas, state, ctrl[:k], state=out[:k], chunk_size=4)
             sampled = out[:k, steps - 1 :: steps]
             qpos_t[lo:hi, 1:] = sampled[..., self._off_qpos : self._off_qpos + m.nq]

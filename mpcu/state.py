@@ -7,6 +7,10 @@ Each object's state is one row of ``F = 13`` features, object-major ``[..., N, F
 ``pos`` and ``linvel`` are world-frame, ``rpy`` is (roll, pitch, yaw) as in the paper
 (extrinsic x-y-z, i.e. ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``), ``angvel`` is the world-frame
 angular velocity and ``category`` is a :class:`Category` id stored as a float.
+
+A joint of a robot arm is a row too, as the paper states it, ``(q_i, dq_i)``: its angle (rad) in
+feature 0 (``x``), its angular velocity (rad/s) in feature 3 (``vx``), zeros elsewhere, category
+``JOINT``. A scene's ``rows`` say which row is which (:class:`mpcu.envs.base.Row`).
 """
 
 from __future__ import annotations
@@ -25,6 +29,10 @@ RPY = slice(6, 9)
 ANGVEL = slice(9, 12)
 CATEGORY = 12
 N_FEATURES = 13
+JOINT_Q = 0
+"""Feature of a joint row holding its angle ``q``, radians."""
+JOINT_DQ = 3
+"""Feature of a joint row holding its angular velocity ``dq``, rad/s."""
 FEATURE_NAMES = (
     "x", "y", "z", "vx", "vy", "vz", "roll", "pitch", "yaw", "wx", "wy", "wz", "category",
 )
@@ -35,6 +43,8 @@ class Category(enum.IntEnum):
 
     BALL = 0
     BOX = 1
+    JOINT = 2
+    CYLINDER = 3
 
 
 def quat_to_rpy(quat: FloatArray) -> FloatArray:

@@ -3,17 +3,21 @@
 A write goes to a temporary file beside its target and is renamed over it only when complete,
 so an interrupted or failed run never leaves a half-written file under the target's name.
 
-Dataset format (``.npz``, uncompressed, readable with plain ``numpy.load``):
+Dataset format 2 (``.npz``, uncompressed, readable with plain ``numpy.load``):
 
-============  ====================  ==========================================================
-key           shape, dtype          meaning
-============  ====================  ==========================================================
-``states``    [S, T+1, N, F] f4     object states at the control rate (:mod:`mpcu.state`)
-``action``    [S, A] f4             the force of each scenario (env action dims)
-``ball``      [S, D] f8             ball centre, horizontal coordinates (layout)
-``tower``     [S, D] f8             tower axis, horizontal coordinates (layout)
-``meta``      [] str                JSON: env, seed, n, control_dt, push_steps, format version
-============  ====================  ==========================================================
+=================  ====================  ===================================================
+key                shape, dtype          meaning
+=================  ====================  ===================================================
+``states``         [S, T+1, N, F] f4     object states at the control rate (:mod:`mpcu.state`)
+``action``         [S, H, A] f4          each scenario's action (the scene's action space)
+``layout.<name>``  [S, width] f8         the scene's layout arrays (``ball``, ``tower``;
+                                         ``joints``, ``sphere``...), one key per field
+``meta``           [] str                JSON: format, env, seed, n, control_dt, horizon,
+                                         ``action_space``, ``layout_fields``, ``rows``
+=================  ====================  ===================================================
+
+Format 1 (the towers' first release: ``action [S, A]``, ``ball``, ``tower``) is refused with a
+message saying to regenerate.
 """
 
 from __future__ import annotations
@@ -33,13 +37,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from mpcu.envs.base import Layout
 from mpcu.models import CuriosityModel, DynamicsModel, ModelConfig, TrainedModels
 
 if TYPE_CHECKING:
     from mpcu.train import TrainState
 from mpcu.state import FloatArray
 
-DATASET_FORMAT = 1
+DATASET_FORMAT = 2
+LAYOUT_PREFIX = "layout."
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)  # fixed timestamps: the same seed gives the same bytes
 
 
@@ -149,9 +155,11 @@ class Dataset:
     """A generated dataset in memory; see the module docstring for the fields."""
 
     states: FloatArray
+    """``[S, T + 1, N, F]``."""
     action: FloatArray
-    ball: FloatArray
-    tower: FloatArray
+    """``[S, H, A]``."""
+    layout: Layout
+    """The scene's named layout arrays, ``[S, width]`` each."""
     meta: dict[str, Any]
 
     def __len__(self) -> int:
@@ -169,26 +177,35 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
         raise DatasetError(f"dataset {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as npz:
-            missing = {"states", "action", "ball", "tower", "meta"} - set(npz.files)
+            missing = {"states", "action", "meta"} - set(npz.files)
             if missing:
                 raise DatasetError(f"dataset {path} lacks {', '.join(sorted(missing))}")
             meta = json.loads(str(npz["meta"]))
-            data = Dataset(
-                states=npz["states"], action=npz["action"], ball=npz["ball"], tower=npz["tower"], meta=meta
-            )
+            if not isinstance(meta, dict) or meta.get("format") != DATASET_FORMAT:
+                version = meta.get("format") if isinstance(meta, dict) else None
+                raise DatasetError(f"dataset {path} has format {version!r}; this version reads {DATASET_FORMAT} "
+                                   "(regenerate it with `mpcu generate`)")
+            fields = {k[len(LAYOUT_PREFIX):] for k in npz.files if k.startswith(LAYOUT_PREFIX)}
+            expected = set(meta.get("layout_fields", {}))
+            if fields != expected:
+                raise DatasetError(f"dataset {path} has layout arrays {sorted(fields)}, "
+                                   f"its meta says {sorted(expected)}")
+            data = Dataset(states=npz["states"], action=npz["action"],
+                           layout=Layout({f: npz[LAYOUT_PREFIX + f] for f in sorted(fields)}), meta=meta)
     except DatasetError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, json.JSONDecodeError, EOFError) as exc:
         raise DatasetError(f"dataset {path} is unreadable: {exc}") from exc
-    if meta.get("format") != DATASET_FORMAT:
-        raise DatasetError(f"dataset {path} has format {meta.get('format')!r}; this version reads {DATASET_FORMAT}")
     n = len(data)
-    if not (data.action.shape[0] == data.ball.shape[0] == data.tower.shape[0] == n) or data.states.ndim != 4:
+    space = meta.get("action_space", {})
+    if (data.states.ndim != 4 or data.action.ndim != 3 or data.action.shape[0] != n or len(data.layout) != n
+            or list(data.action.shape[1:]) != [space.get("horizon"), space.get("dim")]):
         raise DatasetError(f"dataset {path} has inconsistent array shapes")
     return data
 
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
+"""2: actions ``[B, H, A]`` scaled per dimension, per-row length units, per-window curiosity."""
 PRESET_DIR = Path(__file__).parent / "presets"
 
 
@@ -249,11 +266,14 @@ def load_run(run_dir: str | os.PathLike[str]) -> TrainedModels:
     if not isinstance(config, dict) or not isinstance(blob, dict):
         raise CheckpointError(f"checkpoint {run_dir} is not a run directory")
     if config.get("format") != CHECKPOINT_FORMAT or blob.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"checkpoint {run_dir} has an unknown format")
-    if blob.get("model_config") != config.get("model_config") or blob.get("env") != config.get("env"):
+        raise CheckpointError(f"checkpoint {run_dir} has format {config.get('format')!r}; this version reads "
+                              f"{CHECKPOINT_FORMAT} (retrain it with `mpcu train`)")
+    if (json.loads(json.dumps(blob.get("model_config"))) != config.get("model_config")
+            or blob.get("env") != config.get("env")):
         raise CheckpointError(f"checkpoint {run_dir}: model.pt does not match config.json")
     try:
-        model_cfg = ModelConfig(**config["model_config"])
+        fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in config["model_config"].items()}
+        model_cfg = ModelConfig(**fields)
         dyn, cur = DynamicsModel(model_cfg), CuriosityModel(model_cfg)
         dyn.load_state_dict(blob["dynamics"])
         cur.load_state_dict(blob["curiosity"])

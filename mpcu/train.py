@@ -2,8 +2,11 @@
 
 Paper, section 4: a dynamics model learns one control step of the objects' motion from
 50,000 scenarios; a curiosity model learns to predict that model's loss (L2 pose error).
-Here the curiosity model is fitted to the *trained* dynamics model's per-scenario error, so
-what MPCu ascends is where the shipped dynamics model is actually wrong.
+Here the curiosity model is fitted to the *trained* dynamics model's errors on scenarios it
+never trained on (a share of the data kept from it), so what MPCu ascends is where the shipped
+dynamics model is wrong on new data, not where it failed to fit its own training set. The
+curiosity target is per action step (the mean one-step error over the control steps the step
+covers, see :class:`mpcu.models.CuriosityModel`); its calibration is reported on held-out data.
 """
 
 from __future__ import annotations
@@ -18,7 +21,8 @@ import numpy as np
 import torch
 
 from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
-from mpcu.envs import ENV_NAMES, make_env
+from mpcu.envs import check_env_name, make_env
+from mpcu.envs.base import ActionSpace, Env, displacement_outcome
 from mpcu.models import (
     CuriosityModel,
     DynamicsModel,
@@ -26,8 +30,10 @@ from mpcu.models import (
     TrainedModels,
     pose_error,
     relative_inputs,
+    row_scales,
     to_model_state,
 )
+from mpcu.objectives import predicted_log_error
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.storage import Dataset
 
@@ -45,7 +51,9 @@ class TrainConfig:
     lr: float = 2e-3
     """Peak learning rate of Adam; cosine decay to 5% of it."""
     holdout: float = 0.1
-    """Fraction of scenarios held out for evaluation."""
+    """Fraction of scenarios held out from both models, for evaluation and calibration."""
+    curiosity_fraction: float = 0.2
+    """Fraction of scenarios kept from the dynamics model, on whose errors the curiosity model trains."""
     seed: int = 0
     """Seed of the split, initialisation and batches."""
     hidden: int = 256
@@ -61,9 +69,20 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not (0.0 < self.holdout < 1.0):
             raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
+        if not (0.0 < self.curiosity_fraction < 1.0 - self.holdout):
+            raise ValueError(f"curiosity_fraction must be in (0, 1 - holdout), got {self.curiosity_fraction}")
         if not (math.isfinite(self.lr) and 0 < self.lr <= LR_LIMIT):
             raise ValueError(f"lr must be in (0, {LR_LIMIT:g}], got {self.lr}")
         check_seed(self.seed)
+
+
+PRESET_OVERRIDES: dict[str, dict[str, Any]] = {}
+"""Per-scene changes to :class:`TrainConfig` for ``mpcu train --preset default`` (the shipped models)."""
+
+
+def default_preset(env: str) -> TrainConfig:
+    """The config the shipped model of scene ``env`` was trained with."""
+    return dataclasses.replace(TrainConfig(), **PRESET_OVERRIDES.get(env, {}))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -79,8 +98,7 @@ class TrainJobConfig(TrainConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.env not in ENV_NAMES:
-            raise ValueError(f"unknown scene {self.env!r}; choose one of {', '.join(ENV_NAMES)}")
+        check_env_name(self.env)
         if self.n <= 0:
             raise ValueError(f"n must be positive, got {self.n}")
 
@@ -128,11 +146,9 @@ class _Transitions:
     next_state: torch.Tensor  # [M, N, 15]
 
 
-def _transitions(model_states: torch.Tensor, action: torch.Tensor, push_steps: int) -> _Transitions:
-    """Every (s_t, a_t, s_t+1) of scenarios ``[S, T+1, N, 15]``; a_t is the force while it acts."""
+def _transitions(model_states: torch.Tensor, per_step: torch.Tensor) -> _Transitions:
+    """Every (s_t, a_t, s_t+1) of scenarios ``[S, T+1, N, 15]`` with control-step actions ``[S, T, A]``."""
     s, t1 = model_states.shape[:2]
-    steps = torch.arange(t1 - 1)
-    per_step = (steps < push_steps).float()[None, :, None] * action[:, None, :]
     return _Transitions(
         state=model_states[:, :-1].reshape(s * (t1 - 1), *model_states.shape[2:]),
         action=per_step.reshape(s * (t1 - 1), -1),
@@ -140,19 +156,89 @@ def _transitions(model_states: torch.Tensor, action: torch.Tensor, push_steps: i
     )
 
 
-def scenario_errors(
-    dynamics: DynamicsModel, model_states: torch.Tensor, action: torch.Tensor, push_steps: int, *, chunk: int = 4096
+def window_errors(
+    dynamics: DynamicsModel, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
+    chunk: int = 4096,
 ) -> torch.Tensor:
-    """Mean one-step pose error of ``dynamics`` over each scenario, ``[S]`` (the curiosity target)."""
+    """The dynamics model's mean one-step pose error over each action step's window, ``[S, H]``.
+
+    Args:
+        model_states: ``[S, T + 1, N, 15]`` true states (each step predicted from the true one before).
+        action: ``[S, H, A]``.
+
+    Returns:
+        ``[S, H]``: the curiosity model's targets (before the log).
+    """
     out = []
-    cfg = dynamics.config
+    scales = row_scales(dynamics.config)
+    windows = space.windows()
     with torch.no_grad():  # targets only; the planners' path never comes through here
         for lo in range(0, model_states.shape[0], chunk):
-            tr = _transitions(model_states[lo : lo + chunk], action[lo : lo + chunk], push_steps)
+            states = model_states[lo : lo + chunk]
+            tr = _transitions(states, space.per_step(action[lo : lo + chunk]))
             pred = dynamics.step(tr.state, tr.action)
-            err = pose_error(pred, tr.next_state, length_scale=cfg.length_scale).mean(-1)
-            out.append(err.reshape(-1, model_states.shape[1] - 1).mean(-1))
+            err = pose_error(pred, tr.next_state, length_scale=scales).mean(-1).reshape(states.shape[0], -1)
+            out.append(torch.stack([err[:, a:b].mean(-1) for a, b in windows], dim=-1))
     return torch.cat(out)
+
+
+def scenario_errors(
+    dynamics: DynamicsModel, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor
+) -> torch.Tensor:
+    """Mean one-step pose error of ``dynamics`` over each whole scenario, ``[S]``."""
+    weights = torch.tensor([(b - a) / space.steps for a, b in space.windows()])
+    return (window_errors(dynamics, space, model_states, action) * weights).sum(-1)
+
+
+def planning_inputs(dynamics: DynamicsModel, space: ActionSpace, model_states: torch.Tensor, per_step: torch.Tensor,
+                    *, chunk: int = 4096) -> torch.Tensor:
+    """The states the curiosity model sees where each action step begins, ``[S, H, N, 15]``.
+
+    At planning time MPCu feeds it the dynamics model's own open-loop prediction from the first
+    state (:func:`mpcu.objectives.predicted_log_error`), so it trains on the same: the rollout of
+    ``dynamics`` under the scenario's actions, not MuJoCo's true states. Trained on true states, it
+    would meet predicted ones only when planning, and gradient ascent finds where the two differ
+    (predicted states no true scenario reaches, scored as curious) rather than where the dynamics
+    model is wrong. For a one-step action (the towers) this is exactly the true first state.
+    """
+    starts = [a for a, _ in space.windows()]
+    if starts == [0]:
+        return model_states[:, :1]
+    out = []
+    with torch.no_grad():
+        for lo in range(0, model_states.shape[0], chunk):
+            traj = dynamics.rollout(model_states[lo : lo + chunk, 0], per_step[lo : lo + chunk, : starts[-1]])
+            out.append(traj[:, starts])
+    return torch.cat(out)
+
+
+def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
+    """Spearman rank correlation of two ``[M]`` samples (NaN below 3 points)."""
+    if len(x) < 3:
+        return math.nan
+    rx = torch.argsort(torch.argsort(x)).double()
+    ry = torch.argsort(torch.argsort(y)).double()
+    return float(torch.corrcoef(torch.stack([rx, ry]))[0, 1])
+
+
+def calibration(predicted: torch.Tensor, actual: torch.Tensor, hit: torch.Tensor) -> dict[str, float]:
+    """How well predicted log errors ``[M]`` match the actual ones: Spearman and bias (mean predicted - actual),
+    overall and on hits (an object moved) and misses apart."""
+    out: dict[str, float] = {}
+    for name, mask in (("", torch.ones_like(hit)), ("_hits", hit), ("_misses", ~hit)):
+        p, a = predicted[mask], actual[mask]
+        out[f"curiosity_spearman{name}"] = spearman(p, a)
+        out[f"curiosity_bias{name}"] = float((p - a).mean()) if len(p) else math.nan
+    return out
+
+
+def model_config_for(env: Env, *, hidden: int, layers: int) -> ModelConfig:
+    """The models' sizes and units for a scene (its rows, action scale, translation invariance)."""
+    return ModelConfig(
+        n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
+        action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
+        hidden=hidden, layers=layers,
+    )
 
 
 def _check_loss(loss: torch.Tensor, phase: str, step: int, config: TrainConfig) -> None:
@@ -186,29 +272,27 @@ def train(
         :class:`TrainResult`; metrics also leave through ``on_progress`` as they are measured.
     """
     env = make_env(str(data.meta["env"]))
+    space = env.action_space
+    if data.meta.get("action_space") != space.describe():
+        raise ValueError(f"dataset's action space {data.meta.get('action_space')} is not scene {env.name}'s "
+                         f"{space.describe()}: regenerate it")
     gen = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)  # layer initialisation; the one global seed, at the edge
-    model_cfg = ModelConfig(
-        n_objects=env.n_objects,
-        action_dim=env.action_dim,
-        horizontal_dims=1 if env.action_dim == 2 else 2,
-        max_force=env.max_force,
-        length_scale=env.box_edge,
-        hidden=config.hidden,
-        layers=config.layers,
-    )
-    push_steps = int(data.meta["push_steps"])
+    model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers)
+    scales = row_scales(model_cfg)
     states = to_model_state(torch.from_numpy(np.asarray(data.states, dtype=np.float32)))
     action = torch.from_numpy(np.asarray(data.action, dtype=np.float32))
+    per_step = space.per_step(action)
     perm = torch.randperm(len(data), generator=gen)
     n_hold = max(1, round(config.holdout * len(data)))
-    hold_idx, train_idx = perm[:n_hold], perm[n_hold:]
+    n_cur = max(1, round(config.curiosity_fraction * len(data)))
+    hold_idx, cur_idx, train_idx = perm[:n_hold], perm[n_hold : n_hold + n_cur], perm[n_hold + n_cur :]
     if len(train_idx) == 0:
         raise ValueError("dataset too small: no scenarios left for training after the holdout")
-    tr = _transitions(states[train_idx], action[train_idx], push_steps)
-    ho = _transitions(states[hold_idx], action[hold_idx], push_steps)
+    tr = _transitions(states[train_idx], per_step[train_idx])
+    ho = _transitions(states[hold_idx], per_step[hold_idx])
     dyn = DynamicsModel(model_cfg)
-    dyn.inputs.fit(relative_inputs(tr.state, model_cfg.horizontal_dims))
+    dyn.inputs.fit(relative_inputs(tr.state, model_cfg.translation_dims))
     dyn.deltas.fit((tr.next_state - tr.state).flatten(1))
     total = config.steps + config.curiosity_steps
     history: list[dict[str, float]] = []
@@ -227,7 +311,7 @@ def train(
 
     def dyn_pose(batch: _Transitions) -> float:
         pred = dyn.step(batch.state, batch.action)
-        return float(pose_error(pred, batch.next_state, length_scale=model_cfg.length_scale).mean())
+        return float(pose_error(pred, batch.next_state, length_scale=scales).mean())
 
     eval_n = min(len(ho.state), 50_000)
     ho_eval = _Transitions(ho.state[:eval_n], ho.action[:eval_n], ho.next_state[:eval_n])
@@ -267,36 +351,45 @@ def train(
                 on_checkpoint(TrainState(step=step + 1, dynamics=dyn.state_dict(), optimizer=opt.state_dict(),
                                          rng=gen.get_state(), history=list(history)))
 
-    # Curiosity: regress log(mean one-step pose error) of the trained dynamics model.
+    # Curiosity: regress log(mean one-step pose error per action step) of the trained dynamics model,
+    # on scenarios it never saw; inputs are the states planning will give it (see planning_inputs).
     dyn.eval()
-    log_err = torch.log(scenario_errors(dyn, states, action, push_steps))
+    log_err = torch.log(window_errors(dyn, space, states, action))  # [S, H]
     if not bool(torch.isfinite(log_err).all()):
         raise NonFiniteError("the trained dynamics model's errors are not finite: it cannot train a curiosity model")
+    s_k = planning_inputs(dyn, space, states, per_step)  # [S, H, N, 15]
     cur = CuriosityModel(model_cfg)
-    s0 = states[:, 0]
-    cur.inputs.fit(relative_inputs(s0[train_idx], model_cfg.horizontal_dims))
-    cur.target.fit(log_err[train_idx, None])
-    y = cur.target(log_err[:, None]).squeeze(-1)
+    cur.inputs.fit(relative_inputs(s_k[cur_idx].flatten(0, 1), model_cfg.translation_dims))
+    cur.target.fit(log_err[cur_idx].reshape(-1, 1))
+    y = cur.target(log_err.reshape(-1, 1)).reshape(log_err.shape)
+    h = space.horizon
+    cur_samples = (cur_idx[:, None] * h + torch.arange(h)).flatten()  # (scenario, step) pairs, flat
+    hold_samples = (hold_idx[:, None] * h + torch.arange(h)).flatten()
+    flat_s, flat_a, flat_y = s_k.flatten(0, 1), action.flatten(0, 1), y.flatten()
     opt_c = torch.optim.Adam(cur.parameters(), lr=config.lr)
     for step in range(config.curiosity_steps):
         if should_stop():
             raise InterruptedError("training stopped")
-        idx = train_idx[torch.randint(len(train_idx), (config.batch_size,), generator=gen)]
+        idx = cur_samples[torch.randint(len(cur_samples), (config.batch_size,), generator=gen)]
         for group in opt_c.param_groups:
             group["lr"] = _lr_at(step, config.curiosity_steps, config.lr)
-        loss = ((cur(s0[idx], action[idx]) - y[idx]) ** 2).mean()
+        loss = ((cur(flat_s[idx], flat_a[idx]) - flat_y[idx]) ** 2).mean()
         _check_loss(loss, "curiosity", step, config)
         opt_c.zero_grad(set_to_none=True)
         loss.backward()
         opt_c.step()
         if (step + 1) % config.eval_every == 0 or step + 1 == config.curiosity_steps:
             with torch.no_grad():
-                ho_loss = ((cur(s0[hold_idx], action[hold_idx]) - y[hold_idx]) ** 2).mean()
+                ev = hold_samples[:50_000]
+                ho_loss = ((cur(flat_s[ev], flat_a[ev]) - flat_y[ev]) ** 2).mean()
             report(config.steps + step + 1, "curiosity", {
                 "curiosity_loss": float(loss.detach()), "heldout_curiosity_loss": float(ho_loss),
                 "lr": opt_c.param_groups[0]["lr"],
             })
     cur.eval()
+    models = TrainedModels(dynamics=dyn, curiosity=cur, env=env.name, meta={})
+    calib = heldout_calibration(models, env, states[hold_idx[:5000]], action[hold_idx[:5000]],
+                                np.asarray(data.states)[hold_idx[:5000].numpy()])
     last_dyn = next(r for r in reversed(history) if "heldout_dynamics_loss" in r)
     summary = {
         "train_seconds": time.perf_counter() - t0,
@@ -304,8 +397,26 @@ def train(
         "heldout_dynamics_pose_error": last_dyn["heldout_dynamics_pose_error"],
         "heldout_curiosity_loss": history[-1]["heldout_curiosity_loss"],
         "train_scenarios": float(len(train_idx)),
+        "curiosity_scenarios": float(len(cur_idx)),
         "heldout_scenarios": float(len(hold_idx)),
+        **{f"heldout_{k}": v for k, v in calib.items()},
     }
     meta: dict[str, Any] = {"env": env.name, "dataset": dict(data.meta), "train": dataclasses.asdict(config)}
-    return TrainResult(models=TrainedModels(dynamics=dyn, curiosity=cur, env=env.name, meta=meta),
-                       history=history, summary=summary)
+    return TrainResult(models=dataclasses.replace(models, meta=meta), history=history, summary=summary)
+
+
+def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
+                        object_states: Any) -> dict[str, float]:
+    """Calibration of what MPCu ascends on scenarios neither model trained on.
+
+    Predicted: the objective over the horizon (:func:`mpcu.objectives.predicted_log_error`, along the
+    dynamics model's own rollout); actual: ``log`` of the dynamics model's mean one-step error on
+    MuJoCo's trajectory; hits: an object moved (``object_states [S, T + 1, N, F]``).
+    """
+    with torch.no_grad():
+        predicted = torch.cat([predicted_log_error(models, env.action_space, model_states[lo : lo + 1024, 0],
+                                                   action[lo : lo + 1024])
+                               for lo in range(0, len(action), 1024)])
+        actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
+    hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
+    return calibration(predicted, actual, hit)

@@ -64,11 +64,12 @@ class TinyRuns:
         return self._runs[env]
 
 
-def plain_replay(export: dict[str, Any], qpos: Array, qvel: Array, ctrl: Array) -> Array:
+def plain_replay(export: dict[str, Any], qpos: Array, qvel: Array, action: Array) -> Array:
     """Re-simulate one scenario from ``mpcu env export`` JSON with nothing but MuJoCo.
 
-    Follows the export's documented recipe: ``ctrl`` for round(push_duration / timestep) steps,
-    then zero, round(horizon / timestep) ``mj_step`` calls in all.
+    Follows the export's documented mapping: action step ``k`` of ``action [H, A]`` is the control
+    over physics steps ``[k * hold * spc, (k + 1) * hold * spc)`` (``spc = control_dt / timestep``),
+    zero after the last step, ``steps * spc`` ``mj_step`` calls in all.
 
     Returns:
         ``[T + 1, nq]`` qpos at t = 0 and after every ``control_dt`` (the last row is the horizon).
@@ -77,12 +78,13 @@ def plain_replay(export: dict[str, Any], qpos: Array, qvel: Array, ctrl: Array) 
     data = mujoco.MjData(model)
     data.qpos[:] = qpos
     data.qvel[:] = qvel
-    n_push = round(export["push_duration"] / export["timestep"])
-    n_total = round(export["horizon"] / export["timestep"])
+    space = export["action_space"]
     every = round(export["control_dt"] / export["timestep"])
+    per_action = space["hold"] * every
     out = [data.qpos.copy()]
-    for k in range(n_total):
-        data.ctrl[:] = ctrl if k < n_push else 0.0
+    for k in range(space["steps"] * every):
+        step = k // per_action
+        data.ctrl[:] = action[step] if step < space["horizon"] else 0.0
         mujoco.mj_step(model, data)
         if (k + 1) % every == 0:
             out.append(data.qpos.copy())

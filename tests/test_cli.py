@@ -7,7 +7,9 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 from mpcu.data import GenerateConfig, generate
 from mpcu.envs import ENV_NAMES, make_env
@@ -15,21 +17,37 @@ from mpcu.storage import load_dataset, load_run
 from tests.support import TinyRuns, run_cli
 
 SUMMARY_KEYS = {
-    "planner", "interaction_rate", "multi_interaction_rate", "topple_rate", "pre_interaction_rate",
-    "model_evaluations", "decision_ms_median",
+    "planner", "interaction_rate", "multi_interaction_rate", "contact_rate", "pre_interaction_rate",
+    "objective_mean", "model_evaluations", "decision_ms_median",
 }
 
 
-def _cases_doc(env_name: str, force_x: float | str = 10.0) -> str:
-    """A tower2d/tower3d cases file with two cases; ``force_x`` is written verbatim (e.g. ``NaN``)."""
+def _cases_doc(env_name: str, first: float | str = 0.5, *, step: int = 0) -> str:
+    """A two-case cases file for any scene, in the documented format (layout arrays + ``action [H, A]``).
+
+    ``first`` scales action step ``step``'s first number of the first case, as a fraction of its bound;
+    it is written verbatim when a string (e.g. ``NaN``).
+    """
     env = make_env(env_name)
-    gap = env.config.box_edge / 2 + env.config.ball_radius + 0.01
-    if env.action_dim == 2:
-        return (f'{{"env": "{env_name}", "cases": [{{"ball": [{-gap}], "tower": [0.0], "force": [{force_x}, 0.0]}},'
-                f' {{"ball": [0.7], "tower": [0.0], "force": [-5.0, 2.0]}}]}}')
-    return (f'{{"env": "{env_name}", "cases": [{{"ball": [{-gap}, 0.0], "tower": [0.0, 0.0], '
-            f'"force": [{force_x}, 0.0, 0.0]}}, '
-            f'{{"ball": [0.3, 0.6], "tower": [0.0, 0.0], "force": [-5.0, 2.0, 1.0]}}]}}')
+    space = env.action_space
+    layout = env.sample_layouts(2, generator=np.random.default_rng(3))
+    action = np.zeros((2, space.horizon, space.dim))
+    action[1] = 0.3 * space.bound(torch.float64).numpy()
+    cases = [{**{k: v[i].tolist() for k, v in layout.items()}, "action": action[i].tolist()} for i in range(2)]
+    text = json.dumps({"env": env_name, "cases": cases})
+    bound = space.limit[0]
+    value = first if isinstance(first, str) else repr(float(first) * bound)
+    marker = json.dumps(cases[0]["action"])
+    steps = [[0.0] * space.dim for _ in range(space.horizon)]
+    steps[step][0] = 1234.5
+    return text.replace(marker, json.dumps(steps).replace("1234.5", value), 1)
+
+
+def _short_action_doc(env_name: str) -> str:
+    """A valid cases file but for an action one step short of ``[H, A]``."""
+    doc = json.loads(_cases_doc(env_name))
+    doc["cases"][0]["action"] = doc["cases"][0]["action"][:-1]
+    return json.dumps(doc)
 
 
 def test_env_list() -> None:
@@ -44,8 +62,7 @@ def test_env_export_json(env_name: str) -> None:
     proc = run_cli("env", "export", env_name, "--json")
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
-    assert {"mjcf", "ball_body", "box_bodies", "box_edge", "push_duration", "horizon", "max_force",
-            "timestep"} <= set(doc)
+    assert {"mjcf", "rows", "action_space", "timestep", "control_dt", "layout_fields", "replay"} <= set(doc)
     assert doc == json.loads(json.dumps(make_env(env_name).export()))
 
 
@@ -97,10 +114,23 @@ def test_evaluate_cases_and_export(env_name: str, tiny: TinyRuns, tmp_path: Path
     doc = json.loads(export.read_text())
     assert doc["summary"] == summary
     assert len(doc["cases"]) == 2
+    env = make_env(env_name)
     for record in doc["cases"]:
-        assert {"qpos", "qvel", "force", "box_displacement", "interaction"} <= set(record)
-        assert len(record["force"]) == 3
+        assert {"qpos", "qvel", "action", "initial_action", "displacement", "interaction", "contact"} <= set(record)
+        assert np.asarray(record["action"]).shape == (env.action_space.horizon, env.action_space.dim)
+        assert set(record["displacement"]) == {env.rows[i].name for i in env.targets}
+        if env.view.initial_action == "force":
+            assert len(record["force"]) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cases.json", "export.json"]
+
+
+def test_evaluate_takes_the_first_releases_tower_cases(tiny: TinyRuns, tmp_path: Path) -> None:
+    cases = tmp_path / "cases.json"
+    cases.write_text('{"env": "tower2d", "cases": [{"ball": [-0.2], "tower": [0.0], "force": [10.0, 0.0]}]}')
+    proc = run_cli("evaluate", "--env", "tower2d", "--planner", "sampling", "--run", tiny.run("tower2d").run_dir,
+                   "--cases", cases, "--budget", "16", "--json")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["cases"] == 1
 
 
 BadArgs = Callable[[dict[str, Path]], list[str | Path]]
@@ -122,6 +152,10 @@ BAD_INPUTS: dict[str, BadArgs] = {
                                        "--export", p["out"] / "e.json"),
     "force-past-max": lambda p: _eval("tower2d", "--run", p["run"], "--cases", p["over"],
                                       "--export", p["out"] / "e.json"),
+    "torque-past-limit": lambda p: _eval("arm2d", "--cases", p["arm_over"], "--export", p["out"] / "e.json"),
+    "non-finite-torque": lambda p: _eval("arm2d", "--cases", p["arm_nan"], "--export", p["out"] / "e.json"),
+    "wrong-action-shape": lambda p: _eval("arm2d", "--cases", p["arm_short"], "--export", p["out"] / "e.json"),
+    "case-for-another-scene": lambda p: _eval("arm3d", "--cases", p["arm_over"], "--export", p["out"] / "e.json"),
     "missing-cases-file": lambda p: _eval("tower2d", "--run", p["run"], "--cases", p["out"] / "none.json",
                                           "--export", p["out"] / "e.json"),
     "missing-checkpoint": lambda p: _eval("tower2d", "--run", p["out"] / "no-run", "--episodes", "2",
@@ -152,8 +186,11 @@ def bad_files(tiny: TinyRuns, tmp_path: Path) -> dict[str, Path]:
     for name, text in {
         "malformed": '{"env": "tower2d", "cases": [{"ball": [0.5], ',
         "nan": _cases_doc("tower2d", "NaN"),
-        "over": _cases_doc("tower2d", 30.5),
+        "over": _cases_doc("tower2d", 1.02),
         "good": _cases_doc("tower2d"),
+        "arm_over": _cases_doc("arm2d", 1.1, step=7),
+        "arm_nan": _cases_doc("arm2d", "NaN", step=19),
+        "arm_short": _short_action_doc("arm2d"),
     }.items():
         files[name] = tmp_path / f"{name}.json"
         files[name].write_text(text)

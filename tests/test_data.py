@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+import torch
 
-from mpcu.data import GenerateConfig, generate, sample_forces
-from mpcu.envs import ENV_NAMES, Layout, make_env
+from mpcu.data import GenerateConfig, generate, sample_actions
+from mpcu.envs import ENV_NAMES, make_env
 from mpcu.progress import Progress
 from mpcu.state import CATEGORY, N_FEATURES
 from mpcu.storage import DATASET_FORMAT, DatasetError, load_dataset
@@ -41,20 +43,22 @@ def test_dataset_has_documented_shapes_and_meta(env_name: str, tiny: TinyRuns) -
     env = make_env(env_name)
     path = tiny.dataset_path(env_name)
     data = load_dataset(path)
-    s, d = len(data), 1 if env.action_dim == 2 else 2
-    assert data.states.shape == (s, env.n_control_steps + 1, env.n_objects, N_FEATURES)
+    space = env.action_space
+    s = len(data)
+    assert data.states.shape == (s, space.steps + 1, env.n_objects, N_FEATURES)
     assert data.states.dtype == np.float32
-    assert data.action.shape == (s, env.action_dim)
-    assert data.ball.shape == data.tower.shape == (s, d)
-    assert data.meta["format"] == DATASET_FORMAT
+    assert data.action.shape == (s, space.horizon, space.dim)
+    assert {k: v.shape for k, v in data.layout.items()} == {k: (s, w) for k, w in env.layout_fields.items()}
+    assert data.meta["format"] == DATASET_FORMAT == 2
     assert data.meta["env"] == env_name and data.meta["n"] == s and data.meta["seed"] == 0
-    assert data.meta["push_steps"] == env.push_control_steps
-    assert data.meta["max_force"] == env.max_force
+    assert data.meta["action_space"] == space.describe()
+    assert data.meta["layout_fields"] == env.layout_fields
+    assert [r["name"] for r in data.meta["rows"]] == [r.name for r in env.rows]
     assert np.isfinite(data.states).all()
     np.testing.assert_array_equal(data.states[..., CATEGORY], np.broadcast_to(env.categories, data.states.shape[:-1]))
     # Readable with plain numpy, as documented.
     with np.load(path, allow_pickle=False) as npz:
-        assert {"states", "action", "ball", "tower", "meta"} <= set(npz.files)
+        assert {"states", "action", "meta", *(f"layout.{k}" for k in env.layout_fields)} <= set(npz.files)
         assert json.loads(str(npz["meta"]))["env"] == env_name
 
 
@@ -62,30 +66,32 @@ def test_dataset_has_documented_shapes_and_meta(env_name: str, tiny: TinyRuns) -
 def test_stored_layouts_reproduce_initial_states(env_name: str, tiny: TinyRuns) -> None:
     env = make_env(env_name)
     data = load_dataset(tiny.dataset_path(env_name))
-    env.validate_layout(Layout(ball=data.ball, tower=data.tower))
-    qpos, qvel = env.initial_qpos_qvel(Layout(ball=data.ball, tower=data.tower))
+    env.validate_layout(data.layout)
+    qpos, qvel = env.initial_qpos_qvel(data.layout)
     np.testing.assert_allclose(data.states[:, 0], env.object_states(qpos, qvel), atol=1e-6)
 
 
 @pytest.mark.parametrize("env_name", ENV_NAMES)
-def test_forces_within_max_force_and_spread(env_name: str, tiny: TinyRuns) -> None:
+def test_actions_are_feasible_and_spread(env_name: str, tiny: TinyRuns) -> None:
     env = make_env(env_name)
+    space = env.action_space
     data = load_dataset(tiny.dataset_path(env_name))
-    norms = np.linalg.norm(data.action.astype(np.float64), axis=-1)
-    assert norms.max() <= env.max_force * (1 + 1e-6)
-    assert norms.max() > 0.9 * env.max_force and norms.min() < 0.5 * env.max_force
-    assert (data.action > 0).any(axis=0).all() and (data.action < 0).any(axis=0).all()  # every direction
+    action = data.action.astype(np.float64)
+    space.check(action * (1 - 1e-6))  # float32 storage may round past a bound by an ulp
+    assert space.fraction(action).max() > 0.4 and space.fraction(action).min() < 0.5
+    assert (action > 0).any(axis=(0, 1)).all() and (action < 0).any(axis=(0, 1)).all()  # every direction
 
 
-@pytest.mark.parametrize("env_name", ENV_NAMES)
-def test_sample_forces_uniform_in_ball(env_name: str) -> None:
+@pytest.mark.parametrize("env_name", [n for n in ENV_NAMES if make_env(n).action_space.shape == "ball"])
+def test_sampled_forces_uniform_in_ball(env_name: str) -> None:
     env = make_env(env_name)
-    forces = sample_forces(20000, env, generator=np.random.default_rng(0))
-    radius = np.linalg.norm(forces, axis=-1) / env.max_force
+    forces = sample_actions(20000, env, generator=torch.Generator().manual_seed(0))[:, 0]
+    max_force = env.action_space.limit[0]
+    radius = np.linalg.norm(forces, axis=-1) / max_force
     assert radius.max() <= 1.0
     # Uniform in a d-ball: P(r <= 1/2) = 2^-d.
-    assert np.mean(radius <= 0.5) == pytest.approx(0.5**env.action_dim, abs=0.01)
-    np.testing.assert_allclose(forces.mean(0), 0.0, atol=0.02 * env.max_force)
+    assert np.mean(radius <= 0.5) == pytest.approx(0.5**env.action_space.dim, abs=0.01)
+    np.testing.assert_allclose(forces.mean(0), 0.0, atol=0.02 * max_force)
 
 
 def test_progress_reports_every_chunk(tmp_path: Path) -> None:
@@ -155,8 +161,22 @@ def test_truncated_dataset_raises(tmp_path: Path) -> None:
 
 def test_dataset_missing_key_raises(tmp_path: Path) -> None:
     path = tmp_path / "partial.npz"
-    np.savez(path, states=np.zeros((2, 21, 4, 13), np.float32), action=np.zeros((2, 2), np.float32))
+    np.savez(path, states=np.zeros((2, 21, 4, 13), np.float32), action=np.zeros((2, 1, 2), np.float32))
     with pytest.raises(DatasetError, match="lacks"):
+        load_dataset(path)
+
+
+def _layout_arrays(data: object) -> dict[str, Any]:
+    layout = data.layout  # type: ignore[attr-defined]
+    return {f"layout.{k}": v for k, v in layout.items()}
+
+
+def test_first_release_dataset_is_refused_with_a_way_out(tmp_path: Path) -> None:
+    path = tmp_path / "v1.npz"
+    meta = {"format": 1, "env": "tower2d", "n": 2, "push_steps": 2}
+    np.savez(path, states=np.zeros((2, 21, 4, 13), np.float32), action=np.zeros((2, 2), np.float32),
+             ball=np.zeros((2, 1)), tower=np.zeros((2, 1)), meta=np.array(json.dumps(meta)))
+    with pytest.raises(DatasetError, match=r"format 1.*regenerate"):
         load_dataset(path)
 
 
@@ -164,8 +184,8 @@ def test_dataset_wrong_format_version_raises(tmp_path: Path) -> None:
     good = load_dataset(_generate(tmp_path, "good.npz", "tower2d", seed=0))
     path = tmp_path / "future.npz"
     meta = {**good.meta, "format": DATASET_FORMAT + 1}
-    np.savez(path, states=good.states, action=good.action, ball=good.ball, tower=good.tower,
-             meta=np.array(json.dumps(meta)))
+    np.savez(path, **{"states": good.states, "action": good.action, **_layout_arrays(good),
+                      "meta": np.array(json.dumps(meta))})
     with pytest.raises(DatasetError, match="format"):
         load_dataset(path)
 
@@ -173,8 +193,8 @@ def test_dataset_wrong_format_version_raises(tmp_path: Path) -> None:
 def test_dataset_inconsistent_shapes_raise(tmp_path: Path) -> None:
     good = load_dataset(_generate(tmp_path, "good.npz", "tower2d", seed=0))
     path = tmp_path / "short.npz"
-    np.savez(path, states=good.states, action=good.action[:-1], ball=good.ball, tower=good.tower,
-             meta=np.array(json.dumps(good.meta)))
+    np.savez(path, **{"states": good.states, "action": good.action[:-1], **_layout_arrays(good),
+                      "meta": np.array(json.dumps(good.meta))})
     with pytest.raises(DatasetError, match="inconsistent"):
         load_dataset(path)
 

@@ -13,17 +13,20 @@ import torch
 
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.models import MODEL_FEATURES, TrainedModels, pose_error, relative_inputs, to_model_state
+from mpcu.objectives import curiosity_objective
 from mpcu.state import N_FEATURES
 from mpcu.storage import default_run_dir, load_run
+from mpcu.train import model_config_for
 from tests.support import TinyRuns
 
 
 def _states(tiny: TinyRuns, env_name: str, n: int = 16) -> tuple[TrainedModels, torch.Tensor, torch.Tensor]:
-    """The tiny run's models plus ``n`` model states ``[n, N, 15]`` (at rest and mid-motion) and forces."""
+    """The tiny run's models plus ``n`` model states ``[n, N, 15]`` (at rest and mid-motion) and the first
+    action step of their scenarios ``[n, A]``."""
     run = tiny.run(env_name)
     data = run.dataset
     raw = torch.from_numpy(np.concatenate([data.states[: n // 2, 0], data.states[: n - n // 2, 3]]))
-    action = torch.from_numpy(np.concatenate([data.action[: n // 2], data.action[: n - n // 2]]))
+    action = torch.from_numpy(np.concatenate([data.action[: n // 2, 0], data.action[: n - n // 2, 0]]))
     return run.result.models, to_model_state(raw.float()), action.float()
 
 
@@ -99,9 +102,28 @@ def test_rollout_shapes_and_gradient_to_first_action(env_name: str, tiny: TinyRu
 
 
 @pytest.mark.parametrize("env_name", ENV_NAMES)
+def test_curiosity_objective_reaches_every_action_step(env_name: str, tiny: TinyRuns) -> None:
+    # MPCu over a torque sequence: the gradient must reach every step of it, through the dynamics
+    # rollout and the curiosity model (the paper's "action selection over trajectories").
+    run = tiny.run(env_name)
+    env = make_env(env_name)
+    state = to_model_state(torch.from_numpy(run.dataset.states[:3, 0]).float())
+    action = torch.from_numpy(run.dataset.action[:3]).float().requires_grad_(True)
+    score = torch.stack([curiosity_objective(run.result.models, env.action_space, state[i])(action[i : i + 1])[0]
+                         for i in range(3)])
+    assert torch.isfinite(score).all()
+    score.sum().backward()  # type: ignore[no-untyped-call]
+    assert action.grad is not None and torch.isfinite(action.grad).all()
+    per_step = action.grad.norm(dim=-1)  # [3, H]
+    assert (per_step > 0).all(), per_step
+
+
+@pytest.mark.parametrize("env_name", ENV_NAMES)
 def test_dynamics_is_translation_invariant(env_name: str, tiny: TinyRuns) -> None:
     models, state, action = _states(tiny, env_name, n=4)
-    d = models.config.horizontal_dims
+    d = models.config.translation_dims
+    if d == 0:
+        pytest.skip(f"{env_name} has a fixed base: positions are absolute")
     shift = torch.zeros(MODEL_FEATURES)
     shift[:d] = torch.tensor([0.37, -0.21][:d])
     with torch.no_grad():
@@ -139,19 +161,18 @@ def test_shipped_default_model_loads_and_matches_code(env_name: str) -> None:
     run_dir = default_run_dir(env_name)
     models = load_run(run_dir)  # must exist: the lab starts without training
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["model_config"] == dataclasses.asdict(models.config)
+    assert config["model_config"] == json.loads(json.dumps(dataclasses.asdict(models.config)))
     assert set(config["model_config"]) == {f.name for f in dataclasses.fields(models.config)}
     assert config["env"] == models.env == env_name
     cfg = models.config
-    assert (cfg.n_objects, cfg.action_dim, cfg.max_force) == (env.n_objects, env.action_dim, env.max_force)
-    assert cfg.length_scale == env.box_edge
-    assert cfg.horizontal_dims == (1 if env.action_dim == 2 else 2)
+    expected = model_config_for(env, hidden=cfg.hidden, layers=cfg.layers)
+    assert cfg == expected  # the scene's rows, action scale and translation invariance, as the code derives them
     size = sum(p.stat().st_size for p in run_dir.iterdir() if p.is_file())
     assert size < 8 * 2**20  # "a few MB at most"
     # It runs on a real scene state.
     qpos, qvel = env.initial_qpos_qvel(env.sample_layouts(4, generator=np.random.default_rng(0)))
     state = to_model_state(torch.from_numpy(env.object_states(qpos, qvel)).float())
-    action = torch.zeros(4, env.action_dim)
+    action = torch.zeros(4, env.action_space.dim)
     with torch.no_grad():
         assert torch.isfinite(models.dynamics.step(state, action)).all()
         assert torch.isfinite(models.curiosity.log_loss(state, action)).all()

@@ -1,4 +1,4 @@
-"""Planners (mpcu.planners) on closed-form objectives, for every registered planner."""
+"""Planners (mpcu.planners) on closed-form objectives, for every registered planner, in ball and box action spaces."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import math
 import pytest
 import torch
 
-from mpcu.envs import ENV_NAMES, make_env
-from mpcu.planners import PLANNERS, Objective, Plan, make_planner, project, sample_ball
+from mpcu.envs import ENV_NAMES, ActionSpace, make_env
+from mpcu.planners import PLANNERS, Objective, Plan, make_planner
 
 SEARCHING = sorted(name for name in PLANNERS if name != "random")
-ACTION_DIMS = sorted({make_env(name).action_dim for name in ENV_NAMES})
+ACTION_DIMS = sorted({make_env(n).action_space.dim for n in ENV_NAMES if make_env(n).action_space.shape == "ball"})
 MAX_NORM = 30.0
 BUDGET = 1024
 TARGETS = 6
@@ -46,8 +46,22 @@ def _targets(action_dim: int, radius: float) -> torch.Tensor:
     return targets
 
 
-def _plan(name: str, objective: Objective, initial: torch.Tensor, *, budget: int = BUDGET, seed: int = 0) -> Plan:
-    return make_planner(name).plan(objective, initial, max_norm=MAX_NORM, budget=budget,
+def ball(horizon: int, dim: int) -> ActionSpace:
+    """``horizon`` steps, each in the ball of radius ``MAX_NORM``."""
+    return ActionSpace(horizon=horizon, dim=dim, hold=1, steps=horizon, shape="ball", limit=(MAX_NORM,),
+                       names=tuple(f"f{i}" for i in range(dim)), unit="N")
+
+
+def box(horizon: int, limits: tuple[float, ...]) -> ActionSpace:
+    """``horizon`` steps of torques within ``limits``."""
+    return ActionSpace(horizon=horizon, dim=len(limits), hold=1, steps=horizon, shape="box", limit=limits,
+                       names=tuple(f"j{i}" for i in range(len(limits))), unit="N m", noise_beta=2.0, noise_scale=0.5)
+
+
+def _plan(name: str, objective: Objective, initial: torch.Tensor, *, budget: int = BUDGET, seed: int = 0,
+          space: ActionSpace | None = None) -> Plan:
+    space = space or ball(initial.shape[0], initial.shape[1])
+    return make_planner(name).plan(objective, initial, space=space, budget=budget,
                                    generator=torch.Generator().manual_seed(seed))
 
 
@@ -186,14 +200,44 @@ def test_random_planner_uses_no_evaluations_and_stays_in_ball() -> None:
     assert len({tuple((a > 0).tolist()) for a in actions}) == 8
 
 
-def test_project_and_sample_ball() -> None:
-    a = torch.tensor([[[30.0, 40.0]], [[0.3, 0.4]]])
-    torch.testing.assert_close(project(a, 5.0), torch.tensor([[[3.0, 4.0]], [[0.3, 0.4]]]))
-    samples = sample_ball(1000, (2, 3), 2.0, generator=torch.Generator().manual_seed(0))
+def test_ball_space_projects_and_samples() -> None:
+    space = ball(2, 3)
+    a = torch.tensor([[[30.0, 40.0, 0.0]], [[0.3, 0.4, 0.0]]])
+    torch.testing.assert_close(ball(1, 3).project(a), torch.tensor([[[18.0, 24.0, 0.0]], [[0.3, 0.4, 0.0]]]))
+    samples = space.sample(1000, generator=torch.Generator().manual_seed(0))
     assert samples.shape == (1000, 2, 3)
-    assert samples.norm(dim=-1).max() <= 2.0 * (1 + 1e-6)
-    again = sample_ball(1000, (2, 3), 2.0, generator=torch.Generator().manual_seed(0))
-    assert torch.equal(samples, again)
+    assert samples.norm(dim=-1).max() <= MAX_NORM * (1 + 1e-6)
+    assert torch.equal(samples, space.sample(1000, generator=torch.Generator().manual_seed(0)))
+
+
+def test_box_space_projects_and_samples_smooth_coloured_noise() -> None:
+    space = box(20, (2.0, 1.0))
+    a = torch.tensor([[[3.0, -0.5]] * 20])
+    torch.testing.assert_close(space.project(a), torch.tensor([[[2.0, -0.5]] * 20]))
+    samples = space.sample(2000, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert (samples.abs() <= torch.tensor([2.0, 1.0], dtype=torch.float64)).all()
+    # Coloured (1/f^2) noise: neighbouring steps are strongly correlated; white noise would give ~0.
+    lag1 = (samples[:, 1:] * samples[:, :-1]).mean() / (samples**2).mean()
+    assert float(lag1) > 0.6
+    # Spread: the torques use a real share of their range, both signs, every joint.
+    assert float(samples.abs().mean(dim=(0, 1)).min() / 1.0) > 0.15
+    assert (samples > 0).any() and (samples < 0).any()
+
+
+@pytest.mark.parametrize("name", SEARCHING)
+def test_finds_clipped_optimum_in_a_high_dimensional_box(name: str) -> None:
+    # 20 steps x 2 torques = 40 numbers; the optimum clips every coordinate past its bound.
+    space = box(20, (2.0, 1.0))
+    target = torch.linspace(-3.0, 3.0, 40).reshape(20, 2)
+    optimum = space.project(target[None])[0]
+    objective = CountingObjective(target)
+    plan = _plan(name, objective, torch.zeros(20, 2), budget=4096, space=space)
+    assert plan.action.shape == (20, 2)
+    assert (plan.action.abs() <= torch.tensor([2.0, 1.0]) * (1 + 1e-6)).all()
+    error = float((plan.action - optimum).norm() / optimum.norm())
+    # Gradient ascent reaches the corner (measured 2e-4); sampling and CEM stay ~0.5-0.6 away in 40 dimensions.
+    limit = {"gradient": 0.01, "cem": 0.6, "sampling": 0.7}[name]
+    assert error < limit, error
 
 
 def test_gradient_path_has_no_no_grad() -> None:

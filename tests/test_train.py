@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 from pathlib import Path
 
@@ -12,21 +13,26 @@ import pytest
 import torch
 
 from mpcu.checks import NonFiniteError
-from mpcu.envs import ENV_NAMES
-from mpcu.models import to_model_state
+from mpcu.envs import ENV_NAMES, TowerEnv, make_env
+from mpcu.models import Normaliser, pose_error, relative_inputs, to_model_state
+from mpcu.objectives import predicted_log_error
 from mpcu.progress import Progress
 from mpcu.storage import CheckpointError, load_dataset, load_run, save_run
-from mpcu.train import TrainConfig, scenario_errors, train
+from mpcu.train import TrainConfig, planning_inputs, scenario_errors, train, window_errors
 from tests.support import TINY_TRAIN, TinyRuns, state_dicts_equal
+
+TOWERS = ("tower2d", "tower3d")
 
 QUICK = TrainConfig(steps=30, curiosity_steps=20, eval_every=10, hidden=32, batch_size=256, seed=0)
 """A few hundred milliseconds of training, for properties that need no learning."""
 
-# Measured on the tiny run (600 scenarios, 1000 steps, hidden 64; seeds 0-3): held-out pose error
-# fell to 0.11-0.17x (tower2d) and 0.35-0.42x (tower3d) of the first evaluation, the held-out
-# loss (normalised MSE) to 0.29-0.32x and 0.61-0.70x. The thresholds leave margin over the worst.
+# Measured on the tiny run (600 scenarios, 1000 steps, hidden 64; seeds 0-3), held-out pose error fell to
+# 0.10-0.20x (tower2d), 0.28-0.43x (tower3d), 0.08-0.17x (arm2d) and 0.23-0.29x (arm3d) of the first
+# evaluation; the held-out loss (normalised MSE) to 0.30-0.36x, 0.59-0.76x, 0.32-0.35x and 0.67-0.86x.
+# The thresholds leave margin over the worst; arm3d's loss (20 torque steps into five joints and five
+# free objects, most of them at rest) falls least, so it has its own.
 POSE_ERROR_RATIO = 0.6
-LOSS_RATIO = 0.85
+LOSS_RATIO = {"tower2d": 0.85, "tower3d": 0.85, "arm2d": 0.85, "arm3d": 0.95}
 
 
 @pytest.mark.parametrize("env_name", ENV_NAMES)
@@ -36,7 +42,7 @@ def test_learning_reaches_threshold_on_tiny_budget(env_name: str, tiny: TinyRuns
     first, last = dyn[0], dyn[-1]
     assert first["step"] == TINY_TRAIN.eval_every and last["step"] == TINY_TRAIN.steps
     assert last["heldout_dynamics_pose_error"] < POSE_ERROR_RATIO * first["heldout_dynamics_pose_error"]
-    assert last["heldout_dynamics_loss"] < LOSS_RATIO * first["heldout_dynamics_loss"]
+    assert last["heldout_dynamics_loss"] < LOSS_RATIO[env_name] * first["heldout_dynamics_loss"]
     assert last["dynamics_loss"] < first["dynamics_loss"]
 
 
@@ -44,15 +50,116 @@ def test_learning_reaches_threshold_on_tiny_budget(env_name: str, tiny: TinyRuns
 def test_curiosity_fits_trained_dynamics_errors(env_name: str, tiny: TinyRuns) -> None:
     run = tiny.run(env_name)
     models, data = run.result.models, run.dataset
+    space = make_env(env_name).action_space
     states = to_model_state(torch.from_numpy(data.states))
     action = torch.from_numpy(data.action)
-    log_err = torch.log(scenario_errors(models.dynamics, states, action, int(data.meta["push_steps"])))
-    with torch.no_grad():
-        predicted = models.curiosity.log_loss(states[:, 0], action)
+    log_err = torch.log(scenario_errors(models.dynamics, space, states, action))
+    with torch.no_grad():  # what MPCu ascends: the curiosity over the horizon (one step for a tower)
+        predicted = predicted_log_error(models, space, states[:, 0], action)
     # The curiosity model tracks the dynamics model's per-scenario error. Measured correlation on the
-    # tiny run (seeds 0-3): 0.51-0.56 (tower2d), 0.35-0.39 (tower3d); an untrained net gives ~0.
+    # tiny run (seeds 0-3): 0.52-0.56 (tower2d), 0.31-0.38 (tower3d), 0.28-0.51 (arm2d), 0.34-0.45 (arm3d);
+    # an untrained net gives ~0.
     corr = float(torch.corrcoef(torch.stack([predicted, log_err]))[0, 1])
     assert corr > 0.25
+
+
+def _model_data(tiny: TinyRuns, env_name: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """The tiny dataset's model states ``[S, T + 1, N, 15]`` and actions ``[S, H, A]``, float32 as training has them."""
+    data = tiny.run(env_name).dataset
+    states = to_model_state(torch.from_numpy(np.asarray(data.states, dtype=np.float32)))
+    return states, torch.from_numpy(np.asarray(data.action, dtype=np.float32))
+
+
+@pytest.mark.parametrize("env_name", ENV_NAMES)
+def test_curiosity_set_is_apart_from_the_dynamics_training_set(env_name: str, tiny: TinyRuns) -> None:
+    run = tiny.run(env_name)
+    space = make_env(env_name).action_space
+    models, summary, n = run.result.models, run.result.summary, len(run.dataset)
+    n_hold, n_cur, n_train = (int(summary[k]) for k in ("heldout_scenarios", "curiosity_scenarios", "train_scenarios"))
+    assert (n_hold, n_cur) == (round(TINY_TRAIN.holdout * n), round(TINY_TRAIN.curiosity_fraction * n))
+    assert n_hold + n_cur + n_train == n and min(n_hold, n_cur, n_train) > 0
+    for name in ("", "_hits", "_misses"):  # calibration on the held-out scenarios, apart from both
+        for key in (f"heldout_curiosity_spearman{name}", f"heldout_curiosity_bias{name}"):
+            assert math.isfinite(summary[key]), key
+    assert -1.0 <= summary["heldout_curiosity_spearman"] <= 1.0
+    # The split is the seed's permutation of the scenarios: held out, curiosity, then dynamics training.
+    # Each model's fitted normalisers are the statistics of its own set alone.
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(TINY_TRAIN.seed))
+    cur, train_set = perm[n_hold : n_hold + n_cur], perm[n_hold + n_cur :]
+    assert not set(cur.tolist()) & set(train_set.tolist())
+    states, action = _model_data(tiny, env_name)
+    dims = models.config.translation_dims
+
+    def fitted(x: torch.Tensor) -> Normaliser:
+        norm = Normaliser(x.shape[-1])
+        norm.fit(x)
+        return norm
+
+    dyn_inputs = fitted(relative_inputs(states[train_set, :-1].flatten(0, 1), dims))
+    torch.testing.assert_close(models.dynamics.inputs.mean, dyn_inputs.mean)
+    torch.testing.assert_close(models.dynamics.inputs.std, dyn_inputs.std)
+
+    def curiosity_inputs(idx: torch.Tensor) -> Normaliser:
+        s_k = planning_inputs(models.dynamics, space, states[idx], space.per_step(action[idx]))
+        return fitted(relative_inputs(s_k.flatten(0, 1), dims))
+
+    cur_inputs = curiosity_inputs(cur)
+    torch.testing.assert_close(models.curiosity.inputs.mean, cur_inputs.mean)
+    torch.testing.assert_close(models.curiosity.inputs.std, cur_inputs.std)
+    target = fitted(torch.log(window_errors(models.dynamics, space, states[cur], action[cur])).reshape(-1, 1))
+    torch.testing.assert_close(models.curiosity.target.mean, target.mean)
+    torch.testing.assert_close(models.curiosity.target.std, target.std)
+    # The check tells the sets apart: the training set's statistics are not the curiosity model's.
+    assert not torch.allclose(models.curiosity.inputs.mean, curiosity_inputs(train_set).mean)
+
+
+@pytest.mark.parametrize("env_name", TOWERS)
+def test_one_step_scenario_errors_are_the_first_releases_mean_one_step_error(env_name: str, tiny: TinyRuns) -> None:
+    env = make_env(env_name)
+    assert isinstance(env, TowerEnv) and env.action_space.horizon == 1
+    dynamics = tiny.run(env_name).result.models.dynamics
+    states, action = _model_data(tiny, env_name)
+    states, force = states[:64], action[:64, 0]  # [S, T + 1, N, 15], [S, A]
+    # Written out as the first release had it: the force while the push lasts, then none; the error of
+    # each one-step prediction from the true state in box edges; the mean over the scenario's steps.
+    push_steps = round(env.push_duration / env.control_dt)
+    errors = []
+    with torch.no_grad():
+        for t in range(states.shape[1] - 1):
+            a_t = force if t < push_steps else torch.zeros_like(force)
+            pred = dynamics.step(states[:, t], a_t)
+            errors.append(pose_error(pred, states[:, t + 1], length_scale=env.box_edge).mean(-1))
+    expected = torch.stack(errors, dim=1).mean(1)
+    torch.testing.assert_close(scenario_errors(dynamics, env.action_space, states, force[:, None]), expected,
+                               rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(window_errors(dynamics, env.action_space, states, force[:, None]), expected[:, None],
+                               rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("env_name", ENV_NAMES)
+def test_window_errors_are_each_action_steps_mean_one_step_error(env_name: str, tiny: TinyRuns) -> None:
+    env = make_env(env_name)
+    space = env.action_space
+    dynamics = tiny.run(env_name).result.models.dynamics
+    states, action = _model_data(tiny, env_name)
+    states, action = states[:32], action[:32]
+    sizes = torch.tensor([r.size for r in env.rows])
+    steps = states.shape[1] - 1
+    assert steps == space.steps
+    errors = []
+    with torch.no_grad():
+        for t in range(steps):  # zero-order hold of each action step over `hold` control steps, then nothing
+            k = t // space.hold
+            a_t = action[:, k] if k < space.horizon else torch.zeros_like(action[:, 0])
+            pred = dynamics.step(states[:, t], a_t)
+            errors.append(pose_error(pred, states[:, t + 1], length_scale=sizes).mean(-1))
+    err = torch.stack(errors, dim=1)  # [S, T]
+    # Step k accounts for control steps [k * hold, (k + 1) * hold); the last one until the scenario ends.
+    bounds = [(k * space.hold, (k + 1) * space.hold if k < space.horizon - 1 else steps) for k in range(space.horizon)]
+    expected = torch.stack([err[:, a:b].mean(1) for a, b in bounds], dim=1)
+    torch.testing.assert_close(window_errors(dynamics, space, states, action), expected, rtol=1e-5, atol=1e-7)
+    # The scenario's error is the mean over all its control steps.
+    torch.testing.assert_close(scenario_errors(dynamics, space, states, action), err.mean(1), rtol=1e-5, atol=1e-7)
 
 
 def test_training_is_deterministic(tiny: TinyRuns) -> None:
@@ -106,12 +213,12 @@ def test_save_load_round_trip_gives_identical_predictions(env_name: str, tiny: T
     assert state_dicts_equal(loaded.dynamics, original.dynamics)
     assert state_dicts_equal(loaded.curiosity, original.curiosity)
     state = to_model_state(torch.from_numpy(run.dataset.states[:32, 2]))
-    action = torch.from_numpy(run.dataset.action[:32])
+    action = torch.from_numpy(run.dataset.action[:32, 0])  # one control step's action [B, A]
     with torch.no_grad():
         assert torch.equal(loaded.dynamics.step(state, action), original.dynamics.step(state, action))
         assert torch.equal(loaded.curiosity.log_loss(state, action), original.curiosity.log_loss(state, action))
     config = json.loads((run.run_dir / "config.json").read_text())
-    assert config["model_config"] == dataclasses.asdict(loaded.config)
+    assert config["model_config"] == json.loads(json.dumps(dataclasses.asdict(loaded.config)))  # tuples as lists
     metrics = json.loads((run.run_dir / "metrics.json").read_text())
     assert len(metrics["history"]) == len(run.result.history)
 

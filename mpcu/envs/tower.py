@@ -7,13 +7,25 @@ plane, the action is ``(fx, fz)``); ``tower3d`` is the same objects in 3-D with 
 from __future__ import annotations
 
 import dataclasses
-import functools
 from typing import Any
 
 import mujoco
 import numpy as np
 
-from mpcu.envs.base import ACTION_SEMANTICS, Layout
+from mpcu.envs.base import (
+    ActionSpace,
+    Camera,
+    Layout,
+    Outcome,
+    Row,
+    SceneFacts,
+    ViewHints,
+    check_layout_fields,
+    contact_between,
+    displacement_outcome,
+    geoms_of,
+    held_ctrl,
+)
 from mpcu.state import (
     ANGVEL,
     CATEGORY,
@@ -25,6 +37,13 @@ from mpcu.state import (
     FloatArray,
     quat_to_matrix,
     quat_to_rpy,
+)
+
+ACTION_SEMANTICS = (
+    "The action [H=1, A] is a force vector on the ball's centre of mass, in newtons, world frame. "
+    "It acts for `push_duration` seconds from t=0, then the scene runs freely until "
+    "`horizon` seconds. Its Euclidean norm is at most `max_force`. In tower2d the action is "
+    "(fx, fz) and every body moves only in the vertical x-z plane; in tower3d it is (fx, fy, fz)."
 )
 
 
@@ -66,8 +85,8 @@ class TowerConfig:
     """Largest ball-to-tower surface gap, metres (eight box edges)."""
 
 
-class TowerEnv:
-    """A ball beside a tower of boxes; see :data:`mpcu.envs.base.ACTION_SEMANTICS`."""
+class TowerEnv(SceneFacts):
+    """A ball beside a tower of boxes; see :data:`ACTION_SEMANTICS`."""
 
     def __init__(self, name: str, config: TowerConfig) -> None:
         if config.dims not in (2, 3):
@@ -75,12 +94,8 @@ class TowerEnv:
         self.name = name
         self.config = config
         self.dims = config.dims
-        self.action_dim = 2 if config.dims == 2 else 3
-        self.n_objects = 1 + config.n_boxes
-        self.categories = (int(Category.BALL),) + (int(Category.BOX),) * config.n_boxes
         self.max_force = config.max_force
         self.push_duration = config.push_duration
-        self.horizon = config.horizon
         self.control_dt = config.control_dt
         self.box_edge = config.box_edge
         self.timestep = config.timestep
@@ -88,23 +103,35 @@ class TowerEnv:
         self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.ball_body = "ball"
         self.box_bodies = tuple(f"box{i}" for i in range(config.n_boxes))
+        planar = self.dims == 2
+        self.action_space = ActionSpace(
+            horizon=1, dim=2 if planar else 3, hold=round(config.push_duration / config.control_dt),
+            steps=round(config.horizon / config.control_dt), shape="ball", limit=(config.max_force,),
+            names=("fx", "fz") if planar else ("fx", "fy", "fz"), unit="N",
+        )
+        # The ball's length unit is the box edge too: one unit for every pose error, as the towers always had.
+        self.rows = (Row(name="ball", kind="body", category=int(Category.BALL), size=config.box_edge, body="ball"),
+                     *(Row(name=b, kind="body", category=int(Category.BOX), size=config.box_edge, body=b)
+                       for b in self.box_bodies))
+        self.targets = tuple(range(1, 1 + config.n_boxes))
+        d = 1 if planar else 2
+        self.layout_fields = {"ball": d, "tower": d}
+        self.translation_dims = d
+        axes = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)) if planar else ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+        self.view = ViewHints(
+            planar=planar, plane_normal=(0.0, 1.0, 0.0) if planar else None, actuated_body="ball",
+            focus=(self.box_bodies[0],), initial_action="force", action_axes=axes,
+            cameras=(Camera(name="side" if planar else "oblique",
+                            direction=(0.0, -0.985, 0.174) if planar else (0.45, -0.75, 0.48), distance=2.2),
+                     Camera(name="top", direction=(0.0, -0.05, 1.0), distance=2.5)),
+            interactive=True,
+        )
         # Per-body coordinate counts: planar bodies have (x, z, theta); free bodies pos+quat.
         self._nq_body = 3 if self.dims == 2 else 7
         self._nv_body = 3 if self.dims == 2 else 6
+        self._ball_geoms = geoms_of(self.model, ["ball"])
+        self._box_geoms = geoms_of(self.model, list(self.box_bodies))
         self._rest_qpos = self._settle()
-
-    # -- timing --------------------------------------------------------------------------
-    @property
-    def steps_per_control(self) -> int:
-        return round(self.control_dt / self.timestep)
-
-    @property
-    def n_control_steps(self) -> int:
-        return round(self.horizon / self.control_dt)
-
-    @property
-    def push_control_steps(self) -> int:
-        return round(self.push_duration / self.control_dt)
 
     # -- layouts -------------------------------------------------------------------------
     def sample_layouts(self, n: int, *, generator: np.random.Generator) -> Layout:
@@ -120,19 +147,11 @@ class TowerEnv:
             bearing = generator.uniform(-np.pi, np.pi, size=n)
             direction = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)
             offset = direction * _distance_for_gap(direction, c.box_edge / 2, c.ball_radius + gap)[:, None]
-        return Layout(ball=tower + offset, tower=tower)
+        return Layout({"ball": tower + offset, "tower": tower})
 
     def validate_layout(self, layout: Layout) -> None:
-        d = 1 if self.dims == 2 else 2
-        for field in ("ball", "tower"):
-            value = getattr(layout, field)
-            if value.ndim != 2 or value.shape[1] != d:
-                raise ValueError(f"{field} must have {d} horizontal coordinate(s), got shape {value.shape[1:]}")
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"{field} has non-finite coordinates")
-            if np.any(np.abs(value) > 100.0):
-                raise ValueError(f"{field} is more than 100 m from the origin")
-        delta = np.abs(layout.ball - layout.tower) - self.config.box_edge / 2
+        check_layout_fields(layout, self.layout_fields)
+        delta = np.abs(layout["ball"] - layout["tower"]) - self.config.box_edge / 2
         clearance = np.linalg.norm(np.maximum(delta, 0.0), axis=-1)
         bad = np.nonzero(clearance < self.config.ball_radius - 1e-9)[0]
         if bad.size:
@@ -143,14 +162,14 @@ class TowerEnv:
         qpos = np.tile(self._rest_qpos, (b, 1))
         nqb = self._nq_body
         if self.dims == 2:
-            qpos[:, 0] += layout.ball[:, 0]
+            qpos[:, 0] += layout["ball"][:, 0]
             for i in range(self.config.n_boxes):
-                qpos[:, nqb * (i + 1)] += layout.tower[:, 0]
+                qpos[:, nqb * (i + 1)] += layout["tower"][:, 0]
         else:
-            qpos[:, 0:2] += layout.ball
+            qpos[:, 0:2] += layout["ball"]
             for i in range(self.config.n_boxes):
                 start = nqb * (i + 1)
-                qpos[:, start : start + 2] += layout.tower
+                qpos[:, start : start + 2] += layout["tower"]
         return qpos, np.zeros((b, self.model.nv))
 
     # -- state ---------------------------------------------------------------------------
@@ -175,24 +194,28 @@ class TowerEnv:
         return out
 
     def box_positions(self, qpos: FloatArray) -> FloatArray:
+        """Box centres ``[B, n_boxes, 3]``, bottom to top."""
         q = qpos.reshape(qpos.shape[0], self.n_objects, self._nq_body)[:, 1:]
         if self.dims == 2:
             return np.stack([q[..., 0], np.zeros_like(q[..., 0]), q[..., 1]], axis=-1)
         return np.asarray(q[..., 0:3])
 
-    def world_force(self, action: FloatArray) -> FloatArray:
-        action = np.asarray(action, dtype=float)
-        if self.dims == 2:
-            return np.stack([action[:, 0], np.zeros(len(action)), action[:, 1]], axis=-1)
-        return action.copy()
+    def to_ctrl(self, action: FloatArray) -> FloatArray:
+        # The actuators are the force's components along x (, y), z: the action is the control.
+        return held_ctrl(self.action_space, action, self.steps_per_control)
 
-    def action_to_ctrl(self, action: FloatArray) -> FloatArray:
-        return np.asarray(action, dtype=float).copy()
+    def measure(self, states: FloatArray, qpos: FloatArray) -> Outcome:
+        """Boxes moved; ``toppled``: the top box ended below half its starting height; ``contact``: ball on a box."""
+        top_z = states[:, :, self.n_objects - 1, 2]
+        events = {"toppled": top_z[:, -1] < 0.5 * top_z[:, 0],
+                  "contact": contact_between(self.model, qpos, self._ball_geoms, self._box_geoms)}
+        return displacement_outcome(self.rows, self.targets, states, events)
 
     def export(self) -> dict[str, Any]:
         return {
             "name": self.name,
             "mjcf": self.mjcf,
+            "rows": [dataclasses.asdict(r) for r in self.rows],
             "ball_body": self.ball_body,
             "box_bodies": list(self.box_bodies),
             "box_edge": self.box_edge,
@@ -202,9 +225,10 @@ class TowerEnv:
             "max_force": self.max_force,
             "timestep": self.timestep,
             "control_dt": self.control_dt,
-            "action_dim": self.action_dim,
+            "action_space": self.action_space.describe(),
             "actuators": [mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, i) for i in range(self.model.nu)],
             "action_semantics": ACTION_SEMANTICS,
+            "layout_fields": self.layout_fields,
             "replay": (
                 "Load `mjcf`, set qpos/qvel from a case, set data.ctrl to the case's action "
                 "(the force's components along the actuators) for round(push_duration/timestep) "
@@ -305,11 +329,11 @@ def _build_mjcf(name: str, c: TowerConfig) -> str:
 """
 
 
-@functools.cache
-def make_tower_env(name: str) -> TowerEnv:
-    """The registered tower scenes (cached: building one settles the tower)."""
-    if name == "tower2d":
-        return TowerEnv(name, TowerConfig(dims=2))
-    if name == "tower3d":
-        return TowerEnv(name, TowerConfig(dims=3))
-    raise KeyError(name)
+def make_tower2d() -> TowerEnv:
+    """The paper's planar scene."""
+    return TowerEnv("tower2d", TowerConfig(dims=2))
+
+
+def make_tower3d() -> TowerEnv:
+    """The same objects in 3-D."""
+    return TowerEnv("tower3d", TowerConfig(dims=3))

@@ -1,0 +1,281 @@
+"""Shared machinery of the torque-driven arm scenes: joint and object rows, layouts, overlap checks, export."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from mpcu.envs.base import (
+    ActionSpace,
+    BoolArray,
+    Layout,
+    Outcome,
+    Row,
+    SceneFacts,
+    ViewHints,
+    check_layout_fields,
+    contact_between,
+    displacement_outcome,
+    geoms_of,
+    held_ctrl,
+)
+from mpcu.state import (
+    ANGVEL,
+    CATEGORY,
+    JOINT_DQ,
+    JOINT_Q,
+    LINVEL,
+    N_FEATURES,
+    POS,
+    RPY,
+    Category,
+    FloatArray,
+    quat_to_matrix,
+    quat_to_rpy,
+)
+
+TABLE, ARM = 0, 1
+"""Overlap groups of geoms: the table (and every fixed geom), the arm, then one per object layout field."""
+SETTLE_SECONDS = 1.0
+"""Seconds the canonical scene is simulated with zero torques before its resting pose is recorded."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ArmConfig:
+    """Timing, random torques and layout clearance shared by the arm scenes."""
+
+    timestep: float = 0.002
+    """MuJoCo's physics step, seconds (``implicitfast`` integrator)."""
+    control_dt: float = 0.05
+    """Seconds per control step; action step ``k`` holds its torques over control step ``k``."""
+    action_steps: int = 20
+    """``H = T``: action steps per scenario (hold 1): one second at the default ``control_dt``."""
+    noise_beta: float = 2.0
+    """Colour of random torques along ``H`` (power ``~ 1/f^beta``): smooth sweeps, not jitter."""
+    noise_scale: float = 0.5
+    """Standard deviation of random torques, as a fraction of each joint's limit (then clipped)."""
+    gap: float = 0.01
+    """Smallest clearance, metres, between the arm, the objects and (3-D) the table in sampled layouts."""
+    max_tries: int = 200
+    """Rejection-sampling rounds before :meth:`ArmEnv.sample_layouts` gives up."""
+
+
+class ArmEnv(SceneFacts):
+    """A fixed-base arm driven by joint torques, on a table with objects to push.
+
+    Subclasses write the MJCF (motors in joint order, objects at far-away canonical places) and
+    propose layouts; this class derives rows, the action space, resting poses, overlap checks,
+    measurement and the export from the compiled model. Rows: the joints (actuator order), then
+    ``objects``. ``fields`` maps each object layout field (an ``(x, y)`` on the table) to its bodies.
+    """
+
+    translation_dims = 0
+
+    def __init__(self, name: str, config: ArmConfig, mjcf: str, *, objects: tuple[Row, ...],
+                 fields: dict[str, tuple[str, ...]], view: ViewHints) -> None:
+        self.name, self.config, self.mjcf, self.view = name, config, mjcf, view
+        self.model = m = mujoco.MjModel.from_xml_string(mjcf)
+        self.timestep = float(m.opt.timestep)
+        self.control_dt = config.control_dt
+        jids = [int(m.actuator_trnid[i, 0]) for i in range(m.nu)]
+        self.joint_names = tuple(str(m.joint(j).name) for j in jids)
+        self.actuator_names = tuple(str(m.actuator(i).name) for i in range(m.nu))
+        self.torque_limits = tuple(float(m.actuator_ctrlrange[i, 1]) for i in range(m.nu))
+        self.joint_ranges = tuple((float(m.jnt_range[j, 0]), float(m.jnt_range[j, 1])) for j in jids)
+        self.action_space = ActionSpace(
+            horizon=config.action_steps, dim=m.nu, hold=1, steps=config.action_steps, shape="box",
+            limit=self.torque_limits, names=self.joint_names, unit="N m",
+            noise_beta=config.noise_beta, noise_scale=config.noise_scale,
+        )
+        self.arm_bodies = tuple(str(m.body(int(m.jnt_bodyid[j])).name) for j in jids)
+        joints = tuple(Row(name=n, kind="joint", category=int(Category.JOINT), size=1.0, body=b)
+                       for n, b in zip(self.joint_names, self.arm_bodies, strict=True))
+        self.rows: tuple[Row, ...] = joints + objects
+        self.targets = tuple(range(len(joints), len(self.rows)))
+        self.object_bodies = tuple(r.body for r in objects)
+        self.fields = fields
+        self.layout_fields = {"joints": m.nu, **{f: 2 for f in fields}}
+        self._jq = np.asarray([m.jnt_qposadr[j] for j in jids])
+        self._jv = np.asarray([m.jnt_dofadr[j] for j in jids])
+        # Per object: (qpos address, dof address, free joint?, body position in its parent).
+        self._objects: list[tuple[int, int, bool, FloatArray]] = []
+        for body in self.object_bodies:
+            b = m.body(body).id
+            j = int(m.body_jntadr[b])
+            free = int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE)
+            if not free and np.any(m.body_pos[b][:2] != 0):
+                raise ValueError(f"puck {body!r} must sit at x = y = 0 in the MJCF (its slides are world x, y)")
+            self._objects.append((int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j]), free, np.array(m.body_pos[b])))
+        self._arm_geoms = geoms_of(m, self.arm_bodies)
+        self._object_geoms = geoms_of(m, self.object_bodies)
+        self._group = np.full(m.ngeom, TABLE)
+        self._group[list(self._arm_geoms)] = ARM
+        for k, bodies in enumerate(fields.values()):
+            self._group[list(geoms_of(m, bodies))] = ARM + 1 + k
+        self._group_names = ("table", "joints", *fields)
+        # A copy whose geoms report contacts within `gap`: what sampled layouts must keep clear of.
+        self._gap_model = mujoco.MjModel.from_xml_string(mjcf)
+        self._gap_model.geom_margin[:] = config.gap
+        self._rest = self._settle()
+
+    # -- layouts -------------------------------------------------------------------------
+    def propose_layouts(self, n: int, generator: np.random.Generator) -> dict[str, FloatArray]:
+        """Candidate layouts, each field ``[n, width]``, before the overlap test (a subclass's ranges)."""
+        raise NotImplementedError
+
+    def sample_layouts(self, n: int, *, generator: np.random.Generator) -> Layout:
+        """Random layouts from :meth:`propose_layouts`, redrawn until nothing is within ``gap`` of another thing."""
+        arrays = self.propose_layouts(n, generator)
+        todo = np.arange(n)
+        for _ in range(self.config.max_tries):
+            clash = self._clashes(Layout({k: v[todo] for k, v in arrays.items()}), self._gap_model, self.config.gap)
+            todo = todo[[c is not None for c in clash]]
+            if todo.size == 0:
+                return Layout(arrays)
+            for k, v in self.propose_layouts(todo.size, generator).items():
+                arrays[k][todo] = v
+        raise RuntimeError(f"{self.name}: no free layout for {todo.size} case(s) in {self.config.max_tries} tries")
+
+    def validate_layout(self, layout: Layout) -> None:
+        """Raise ``ValueError`` naming the field: malformed, a joint past its range, or overlapping things."""
+        check_layout_fields(layout, self.layout_fields)
+        q = layout["joints"]
+        lo, hi = np.asarray(self.joint_ranges).T
+        bad = np.argwhere((q < lo - 1e-12) | (q > hi + 1e-12))
+        if bad.size:
+            i, j = (int(x) for x in bad[0])
+            raise ValueError(f"case {i}: joints[{j}] ({self.joint_names[j]}) is {q[i, j]:.4g} rad, "
+                             f"past the joint range [{lo[j]:.4g}, {hi[j]:.4g}]")
+        for i, clash in enumerate(self._clashes(layout, self.model, -1e-9)):
+            if clash is not None:
+                raise ValueError(f"case {i}: {clash}")
+
+    def initial_qpos_qvel(self, layout: Layout) -> tuple[FloatArray, FloatArray]:
+        """Resting ``qpos [B, nq]``, zero ``qvel [B, nv]``: the settled objects moved to the layout's places."""
+        b = len(layout)
+        qpos = np.tile(self._rest, (b, 1))
+        qpos[:, self._jq] = layout["joints"]
+        for field, bodies in self.fields.items():
+            for body in bodies:
+                adr = self._objects[self.object_bodies.index(body)][0]
+                qpos[:, adr : adr + 2] += layout[field]
+        return qpos, np.zeros((b, self.model.nv))
+
+    # -- state, actions, outcomes ----------------------------------------------------------
+    def object_states(self, qpos: FloatArray, qvel: FloatArray) -> FloatArray:
+        """Rows ``[B, N, 13]``: joints ``(q, dq)``; pucks ``(x, y, z0, yaw)``; free bodies as in ``tower3d``."""
+        b, nj = qpos.shape[0], len(self.joint_names)
+        out = np.zeros((b, self.n_objects, N_FEATURES))
+        out[:, :nj, JOINT_Q] = qpos[:, self._jq]
+        out[:, :nj, JOINT_DQ] = qvel[:, self._jv]
+        for i, (qa, va, free, pos0) in enumerate(self._objects, start=nj):
+            if free:
+                q, v = qpos[:, qa : qa + 7], qvel[:, va : va + 6]
+                out[:, i, POS], out[:, i, LINVEL], out[:, i, RPY] = q[:, :3], v[:, :3], quat_to_rpy(q[:, 3:])
+                # Free-joint angular velocity is in the body frame; the state is world-frame.
+                out[:, i, ANGVEL] = np.einsum("bij,bj->bi", quat_to_matrix(q[:, 3:]), v[:, 3:])
+            else:  # a puck: slide x, slide y, hinge z
+                out[:, i, 0:2] = pos0[:2] + qpos[:, qa : qa + 2]
+                out[:, i, 2] = pos0[2]
+                out[:, i, 3:5] = qvel[:, va : va + 2]
+                out[:, i, 8] = np.mod(qpos[:, qa + 2] + np.pi, 2 * np.pi) - np.pi
+                out[:, i, 11] = qvel[:, va + 2]
+        out[..., CATEGORY] = np.asarray(self.categories, dtype=float)
+        return out
+
+    def to_ctrl(self, action: FloatArray) -> FloatArray:
+        """Torques ``[B, T * steps_per_control, nu]``: action step ``k`` held over control step ``k``."""
+        return held_ctrl(self.action_space, action, self.steps_per_control)
+
+    def extra_events(self, states: FloatArray) -> dict[str, BoolArray]:
+        """Scene events besides ``contact``, each ``[B]``, from states ``[B, T + 1, N, F]``."""
+        return {}
+
+    def measure(self, states: FloatArray, qpos: FloatArray) -> Outcome:
+        """Objects moved; ``contact``: an arm geom touched an object geom at a recorded instant."""
+        events = {"contact": contact_between(self.model, qpos, self._arm_geoms, self._object_geoms),
+                  **self.extra_events(states)}
+        return displacement_outcome(self.rows, self.targets, states, events)
+
+    def export(self) -> dict[str, Any]:
+        """The MJCF, rows, joint/actuator order, limits, timing, layout fields and the replay recipe (JSON)."""
+        spc = self.steps_per_control
+        return {
+            "name": self.name,
+            "mjcf": self.mjcf,
+            "rows": [dataclasses.asdict(r) for r in self.rows],
+            "joints": list(self.joint_names),
+            "actuators": list(self.actuator_names),
+            "torque_limits": list(self.torque_limits),
+            "joint_ranges": [list(r) for r in self.joint_ranges],
+            "timestep": self.timestep,
+            "control_dt": self.control_dt,
+            "steps_per_control": spc,
+            "horizon": self.horizon,
+            "physics_steps": self.action_space.steps * spc,
+            "ctrl_schedule": (f"action step k (k = 0..{self.action_space.horizon - 1}, hold 1) sets data.ctrl to "
+                              f"action[k] (N m, actuator order) for physics steps [k*{spc}, (k+1)*{spc})"),
+            "action_space": self.action_space.describe(),
+            "action_semantics": (
+                f"The action [H={self.action_space.horizon}, A={self.model.nu}] is each joint's motor torque in N m "
+                "(actuator order, |a_i| <= torque_limits[i]); a positive torque turns its joint's angle up."),
+            "added_to_actions": ("nothing: gravity compensation is MuJoCo's gravcomp=\"1\" on every arm body, "
+                                 "in the MJCF; ctrl is exactly the action's joint torques"),
+            "object_bodies": list(self.object_bodies),
+            "object_sizes": {r.body: r.size for r in self.rows[len(self.joint_names):]},
+            "layout_fields": self.layout_fields,
+            "replay": (
+                "Load `mjcf`, set qpos/qvel from a case, then for each action step k set data.ctrl = action[k] "
+                "and call mj_step `steps_per_control` times; the state after action step k is the recorded "
+                "state k + 1 (horizon / timestep mj_step calls in all)."
+            ),
+        }
+
+    # -- internals -----------------------------------------------------------------------
+    def _clashes(self, layout: Layout, model: mujoco.MjModel, limit: float) -> list[str | None]:
+        """Per case, the first pair of things nearer than ``limit`` metres (``model``'s margins must reach it)."""
+        qpos, _ = self.initial_qpos_qvel(layout)
+        data = mujoco.MjData(model)
+        out: list[str | None] = []
+        for q in qpos:
+            data.qpos[:] = q
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_collision(model, data)
+            n = data.ncon
+            ga, gb = self._group[data.contact.geom[:n, 0]], self._group[data.contact.geom[:n, 1]]
+            lo, hi = np.minimum(ga, gb), np.maximum(ga, gb)
+            bad = np.nonzero((lo != hi) & ((lo != TABLE) | (hi == ARM)) & (data.contact.dist[:n] < limit))[0]
+            if not bad.size:
+                out.append(None)
+            elif lo[bad[0]] == TABLE:
+                out.append("joints put the arm into the table")
+            else:
+                out.append(f"{self._group_names[hi[bad[0]]]} overlaps the "
+                           f"{'arm' if lo[bad[0]] == ARM else self._group_names[lo[bad[0]]]}")
+        return out
+
+    def _settle(self) -> FloatArray:
+        """Rest the objects at their MJCF places with zero torques, the arm not colliding meanwhile.
+
+        Returns ``qpos [nq]`` with the joint angles zero and each field's objects relative to the
+        field's first body, whose ``(x, y)`` is exactly 0: layouts add their ``(x, y)``.
+        """
+        model = mujoco.MjModel.from_xml_string(self.mjcf)
+        arm = list(self._arm_geoms)
+        model.geom_contype[arm] = 0
+        model.geom_conaffinity[arm] = 0
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        for _ in range(round(SETTLE_SECONDS / self.timestep)):
+            mujoco.mj_step(model, data)
+        rest = np.array(data.qpos, dtype=float)
+        rest[self._jq] = 0.0
+        for bodies in self.fields.values():
+            adrs = [self._objects[self.object_bodies.index(b)][0] for b in bodies]
+            origin = rest[adrs[0] : adrs[0] + 2].copy()
+            for a in adrs:
+                rest[a : a + 2] -= origin
+        return rest
