@@ -53,13 +53,21 @@ KINDS: dict[str, TypeAdapter[Any]] = {
 }
 
 
+def has_shipped_model(env: str) -> bool:
+    """Whether the core ships a model of scene ``env`` (a run directory is complete once it has ``config.json``,
+    :func:`mpcu.storage.save_run`)."""
+    from mpcu.storage import default_run_dir
+
+    return (default_run_dir(env) / "config.json").is_file()
+
+
 def shipped_models() -> list[dict[str, Any]]:
-    """The models shipped with the core."""
+    """The models shipped with the core: one per registered scene that has one (a new scene may ship none)."""
     from mpcu.envs import ENV_NAMES
     from mpcu.storage import default_run_dir
 
     return [{"id": f"default-{env}", "env": env, "source": "shipped", "job_id": None,
-             "path": str(default_run_dir(env))} for env in ENV_NAMES]
+             "path": str(default_run_dir(env))} for env in ENV_NAMES if has_shipped_model(env)]
 
 
 def resolve_model(run: str | None, env: str, store: JobStore, jobs_dir: Path) -> Path:
@@ -67,6 +75,8 @@ def resolve_model(run: str | None, env: str, store: JobStore, jobs_dir: Path) ->
     from mpcu.storage import default_run_dir
 
     if run is None or run == f"default-{env}":
+        if not has_shipped_model(env):
+            raise ValueError(f"scene {env} ships no model: name a succeeded train job of it as the run")
         return default_run_dir(env)
     job = store.get(run)
     if job is None or job["kind"] != "train" or job["status"] != Status.SUCCEEDED:
@@ -305,8 +315,7 @@ def _run_train(
         if resume is not None:
             for row in resume.history:
                 recorder.log_metrics(int(row["step"]), {k: v for k, v in row.items() if k not in ("step",)})
-        recorder.log_trajectories(data.states[:3], box_edge=env.box_edge, ball_radius=env.config.ball_radius,
-                                  control_dt=env.control_dt, categories=env.categories)
+        recorder.log_trajectories(data.states[:3], env)
         result = train(data, cfg.train_config(), on_progress=staged(n_gen), should_stop=rep.should_stop,
                        on_checkpoint=lambda s: save_train_state(state_path, s), resume=resume)
         save_run(job_dir, result.models, history=result.history, summary=result.summary)

@@ -60,13 +60,17 @@ class Lab:
         self.supervisor.start()
 
     def _start_scene(self, rerun_grpc: str | None) -> None:
-        from app.jobs import resolve_model
+        from app.jobs import has_shipped_model, resolve_model
         from app.scene import ModelCatalog, SceneServer
+        from app.scene.draw import scene_envs
 
         def models(env: str) -> list[tuple[str, str]]:
+            """The models of a scene the 3-D scene shows (none of any other): shipped first, then trained."""
+            if env not in scene_envs():
+                return []
             trained = [(j["id"], f"train job {j['id']}") for j in self.trained_models()
                        if j["config"].get("env") == env]
-            return [(f"default-{env}", "shipped"), *trained]
+            return [*([(f"default-{env}", "shipped")] if has_shipped_model(env) else []), *trained]
 
         def resolve(model_id: str, env: str) -> Path:
             return resolve_model(model_id, env, self.store, self.settings.jobs_dir)

@@ -3,30 +3,38 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import re
 import subprocess
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from types import TracebackType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
+import mujoco
 import numpy as np
 import numpy.typing as npt
 import rerun as rr
 import rerun.blueprint as rrb
 
 from app.viewer import RecordingError, port_open, rerun_cli
-from mpcu.state import rpy_to_quat
+from mpcu.state import JOINT_Q, POS, RPY, quat_to_matrix, rpy_to_quat
+
+if TYPE_CHECKING:
+    from mpcu.envs import Env
 
 __all__ = [
+    "GeomShape",
     "RecordingError",
+    "SceneShapes",
     "TrainRecorder",
     "metric_entity_path",
     "rpy_to_quaternion",
+    "scene_shapes",
     "send_trajectory",
     "verify_rrd",
 ]
@@ -38,10 +46,6 @@ STEP_TIMELINE = "step"
 TIME_TIMELINE = "time"
 """Duration timeline of the scenario trajectories, in seconds of simulated time."""
 
-_BALL_RGBA = (230, 90, 40, 255)
-_BOX_RGBA = ((60, 120, 220, 255), (70, 170, 110, 255), (200, 170, 50, 255), (150, 90, 190, 255))
-_FLOOR_RGBA = (200, 200, 200, 255)
-_BALL_CATEGORY = 0
 _ENTITY_PART = re.compile(r"[^A-Za-z0-9_.\-]+")
 _log = logging.getLogger(__name__)
 
@@ -67,12 +71,18 @@ def rpy_to_quaternion(rpy: FloatArray) -> FloatArray:
     return np.roll(rpy_to_quat(rpy), -1, axis=-1)
 
 
-def _blueprint(n_scenarios: int) -> rrb.Blueprint:
-    """Default layout: metric plots on the left, one 3-D view per scenario and the evaluation text on the right."""
+def _blueprint(n_scenarios: int, *, joints: bool = False) -> rrb.Blueprint:
+    """Default layout: metric plots on the left, one 3-D view per scenario (with a plot of its joint angles when
+    the scene has joint rows) and the evaluation text on the right."""
     if n_scenarios > 0:
-        scenes: rrb.Container | rrb.Spatial3DView = rrb.Tabs(
-            *(rrb.Spatial3DView(origin=f"scenarios/{k}", name=f"scenario {k}") for k in range(n_scenarios))
-        )
+        def tab(k: int) -> rrb.Container | rrb.Spatial3DView:
+            view = rrb.Spatial3DView(origin=f"scenarios/{k}", name=f"scenario {k}")
+            if not joints:
+                return view
+            return rrb.Vertical(view, rrb.TimeSeriesView(origin=f"scenarios/{k}/joints", name="joint angles (rad)"),
+                                row_shares=[3, 1], name=f"scenario {k}")
+
+        scenes: rrb.Container | rrb.Spatial3DView = rrb.Tabs(*(tab(k) for k in range(n_scenarios)))
     else:
         scenes = rrb.Spatial3DView(origin="scenarios", name="scenarios")
     return rrb.Blueprint(
@@ -214,41 +224,29 @@ class TrainRecorder:
                 "evaluation/summary", rr.TextDocument("\n".join(rows), media_type=rr.MediaType.MARKDOWN), static=True
             )
 
-    def log_trajectories(
-        self,
-        states: FloatArray,
-        *,
-        box_edge: float,
-        ball_radius: float,
-        control_dt: float,
-        categories: Sequence[int],
-    ) -> None:
-        """Record scenario trajectories in 3-D over the ``time`` timeline (seconds of simulated time).
+    def log_trajectories(self, states: FloatArray, env: Env) -> None:
+        """Record scenario trajectories of scene ``env`` in 3-D over the ``time`` timeline (simulated seconds).
 
-        Per scenario ``k``: ``scenarios/{k}/ball`` (ellipsoid of radius ``ball_radius``), ``scenarios/{k}/box{i}``
-        (cubes of edge ``box_edge``), ``scenarios/{k}/ball_path`` and a floor ``scenarios/{k}/floor`` at z = 0.
+        Per scenario ``k`` under ``scenarios/{k}`` as :func:`send_trajectory` draws them: every body row
+        from the scene's MjModel geoms, the arm's links posed from its joint rows, the joint angles as
+        plots, each body's path and the world's static geoms (the floor).
 
         Args:
-            states: object states ``[K, T+1, N, 13]`` (layout of ``mpcu/state.py``).
-            box_edge: box edge length in metres.
-            ball_radius: ball radius in metres.
-            control_dt: seconds between consecutive states.
-            categories: ``[N]`` category ids (0 ball, 1 box).
+            states: object states ``[K, T+1, N, 13]`` (layout of ``mpcu/state.py``; ``N`` the scene's rows).
+            env: the scene the states are of.
 
         Raises:
-            ValueError: the shapes disagree.
+            ValueError: the shapes disagree with each other or with the scene.
         """
         arr = np.asarray(states, dtype=np.float64)
         if arr.ndim != 4 or arr.shape[-1] != 13:
             raise ValueError(f"states must be [K, T+1, N, 13], got shape {arr.shape}")
-        if len(categories) != arr.shape[2]:
-            raise ValueError(f"categories has {len(categories)} entries for {arr.shape[2]} objects")
+        shapes = scene_shapes(env)
         with self._lock:
             self._check_open()
             for k in range(arr.shape[0]):
-                send_trajectory(self._stream, f"scenarios/{k}", arr[k], box_edge=box_edge, ball_radius=ball_radius,
-                                control_dt=control_dt, categories=categories)
-            self._stream.send_blueprint(_blueprint(arr.shape[0]))
+                send_trajectory(self._stream, f"scenarios/{k}", arr[k], shapes=shapes, control_dt=env.control_dt)
+            self._stream.send_blueprint(_blueprint(arr.shape[0], joints=bool(shapes.joints)))
 
     def close(self) -> None:
         """Flush the buffer and close the sinks, leaving a complete ``.rrd`` (idempotent).
@@ -294,68 +292,223 @@ class TrainRecorder:
         self._last_flush = time.monotonic()
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class GeomShape:
+    """One MuJoCo geom as a recording draws it, in its body's frame."""
+
+    name: str
+    kind: str
+    """``sphere``, ``ellipsoid``, ``box``, ``capsule``, ``cylinder``, ``plane`` (any other is drawn as a point)."""
+    size: tuple[float, float, float]
+    """MuJoCo's ``geom_size``: radius; half sizes; radius and half length along local z."""
+    pos: tuple[float, float, float]
+    quat: tuple[float, float, float, float]
+    """``(w, x, y, z)`` in the body's frame."""
+    rgba: tuple[int, int, int, int]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SceneShapes:
+    """What a recording draws of a scene, asked of its rows and its MjModel once (:func:`scene_shapes`)."""
+
+    row_names: tuple[str, ...]
+    """``[N]`` each state row's name (the entity it is drawn under)."""
+    bodies: tuple[tuple[int, tuple[GeomShape, ...]], ...]
+    """``(row, geoms)`` of every body row, posed by its state (position and roll-pitch-yaw)."""
+    joints: tuple[tuple[int, int], ...]
+    """``(row, qpos address)`` of every joint row."""
+    links: tuple[tuple[str, tuple[GeomShape, ...]], ...]
+    """``(body, geoms)`` of the bodies no row poses (an arm's links), posed from the joint rows by kinematics."""
+    world: tuple[GeomShape, ...]
+    """The world body's geoms (floor, table, a fixed base), static."""
+    size: float
+    """The largest body row's size, metres (how far the floor reaches past what moves)."""
+    model: mujoco.MjModel
+
+
+_GEOM_KINDS = {int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere", int(mujoco.mjtGeom.mjGEOM_ELLIPSOID): "ellipsoid",
+               int(mujoco.mjtGeom.mjGEOM_BOX): "box", int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule",
+               int(mujoco.mjtGeom.mjGEOM_CYLINDER): "cylinder", int(mujoco.mjtGeom.mjGEOM_PLANE): "plane"}
+
+
+def _geoms(model: mujoco.MjModel, body: int) -> tuple[GeomShape, ...]:
+    out = []
+    for g in range(model.ngeom):
+        if int(model.geom_bodyid[g]) != body:
+            continue
+        rgba = np.clip(np.round(np.asarray(model.geom_rgba[g], dtype=float) * 255), 0, 255).astype(int)
+        out.append(GeomShape(
+            name=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}",
+            kind=_GEOM_KINDS.get(int(model.geom_type[g]), "other"),
+            size=tuple(float(v) for v in model.geom_size[g]),  # type: ignore[arg-type]
+            pos=tuple(float(v) for v in model.geom_pos[g]),  # type: ignore[arg-type]
+            quat=tuple(float(v) for v in model.geom_quat[g]),  # type: ignore[arg-type]
+            rgba=(int(rgba[0]), int(rgba[1]), int(rgba[2]), int(rgba[3]))))
+    return tuple(out)
+
+
+_SHAPES: dict[int, tuple[Env, SceneShapes]] = {}
+_SHAPES_LOCK = threading.Lock()
+
+
+def scene_shapes(env: Env) -> SceneShapes:
+    """The scene's drawing (built once per scene object): body rows with their geoms, joint rows and the links
+    they pose, the world's geoms.
+
+    Everything comes from ``env.rows`` (which row is a body, which a joint, and of which MuJoCo body) and
+    ``env.model`` (each body's geoms and their sizes, the joints' qpos addresses).
+    """
+    with _SHAPES_LOCK:
+        cached = _SHAPES.get(id(env))
+        if cached is not None and cached[0] is env:
+            return cached[1]
+    shapes = _build_shapes(env)
+    with _SHAPES_LOCK:
+        _SHAPES[id(env)] = (env, shapes)
+    return shapes
+
+
+def _build_shapes(env: Env) -> SceneShapes:
+    model = env.model
+    body_id = {r.body: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, r.body) for r in env.rows}
+    bodies = tuple((i, _geoms(model, body_id[r.body])) for i, r in enumerate(env.rows) if r.kind == "body")
+    joints: list[tuple[int, int]] = []
+    for i, r in enumerate(env.rows):
+        if r.kind != "joint":
+            continue
+        b = body_id[r.body]
+        # The row's joint: the one of that name, else the body's only joint.
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, r.name)
+        if j < 0 or int(model.jnt_bodyid[j]) != b:
+            if int(model.body_jntnum[b]) != 1:
+                raise ValueError(f"joint row {r.name!r}: body {r.body!r} has {int(model.body_jntnum[b])} joints")
+            j = int(model.body_jntadr[b])
+        joints.append((i, int(model.jnt_qposadr[j])))
+    posed = {body_id[r.body] for r in env.rows if r.kind == "body"}
+    links = tuple((mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}", geoms)
+                  for b in range(1, model.nbody) if b not in posed and (geoms := _geoms(model, b)))
+    sizes = [r.size for r in env.rows if r.kind == "body"]
+    return SceneShapes(row_names=tuple(r.name for r in env.rows), bodies=bodies, joints=tuple(joints),
+                       links=links if joints else (), world=_geoms(model, 0), size=max(sizes, default=0.1),
+                       model=model)
+
+
+def _xyzw(wxyz: FloatArray) -> FloatArray:
+    return np.roll(np.asarray(wxyz, dtype=float), -1, axis=-1)
+
+
+def _shape(shape: GeomShape, alpha: int) -> Any:
+    """A static rerun archetype of one geom in its body's frame (``None`` for a plane: see :func:`_log_world`)."""
+    rgba = [(*shape.rgba[:3], round(shape.rgba[3] * alpha / 255))]
+    pos, quat, (a, b, c) = np.asarray(shape.pos), _xyzw(np.asarray(shape.quat)), shape.size
+    if shape.kind in ("sphere", "ellipsoid"):
+        half = [a, a, a] if shape.kind == "sphere" else [a, b, c]
+        return rr.Ellipsoids3D(centers=[pos], half_sizes=[half], quaternions=[quat], colors=rgba,
+                               fill_mode=rr.components.FillMode.Solid)
+    if shape.kind == "box":
+        return rr.Boxes3D(centers=[pos], half_sizes=[[a, b, c]], quaternions=[quat], colors=rgba,
+                          fill_mode=rr.components.FillMode.TransparentFillMajorWireframe)
+    axis = quat_to_matrix(np.asarray(shape.quat, dtype=float))[:, 2]
+    if shape.kind == "capsule":  # rerun's capsule starts at its translation and runs along +z
+        return rr.Capsules3D(lengths=[2 * b], radii=[a], translations=[pos - b * axis], quaternions=[quat],
+                             colors=rgba, fill_mode=rr.components.FillMode.Solid)
+    if shape.kind == "cylinder":
+        return rr.Cylinders3D(lengths=[2 * b], radii=[a], centers=[pos], quaternions=[quat], colors=rgba,
+                              fill_mode=rr.components.FillMode.Solid)
+    return rr.Points3D([pos], colors=rgba, radii=[max(a, 0.005)])
+
+
+def _send_posed(stream: rr.RecordingStream, path: str, times: rr.TimeColumn, pos: FloatArray, wxyz: FloatArray,
+                geoms: tuple[GeomShape, ...], alpha: int) -> None:
+    """A body's pose over time at ``path`` and its geoms, static, under it."""
+    stream.send_columns(path, indexes=[times],
+                        columns=rr.Transform3D.columns(translation=pos, quaternion=_xyzw(wxyz)))
+    for shape in geoms:
+        if shape.kind != "plane":
+            stream.log(f"{path}/{shape.name}", _shape(shape, alpha), static=True)
+
+
+def _link_poses(shapes: SceneShapes, states: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """World positions ``[L, T+1, 3]`` and quaternions ``[L, T+1, 4]`` of the links, by MuJoCo's kinematics."""
+    model = shapes.model
+    data = mujoco.MjData(model)
+    ids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name, _ in shapes.links]
+    n = states.shape[0]
+    pos, quat = np.zeros((len(ids), n, 3)), np.zeros((len(ids), n, 4))
+    for t in range(n):
+        data.qpos[:] = model.qpos0
+        for row, adr in shapes.joints:
+            data.qpos[adr] = states[t, row, JOINT_Q]
+        mujoco.mj_kinematics(model, data)
+        pos[:, t] = data.xpos[ids]
+        quat[:, t] = data.xquat[ids]
+    return pos, quat
+
+
 def send_trajectory(
     stream: rr.RecordingStream,
     root: str,
     states: FloatArray,
     *,
-    box_edge: float,
-    ball_radius: float,
+    shapes: SceneShapes,
     control_dt: float,
-    categories: Sequence[int],
-    floor: bool = True,
+    world: bool = True,
     alpha: int = 255,
 ) -> None:
-    """Send one trajectory under ``root`` over the ``time`` timeline: ``root/ball`` (an ellipsoid),
-    ``root/box{i}`` (cubes), ``root/ball_path`` and, with ``floor``, a slab ``root/floor`` at z = 0.
+    """Send one trajectory under ``root`` over the ``time`` timeline.
+
+    ``root/<row name>``: each body row's pose with its geoms (MuJoCo's shapes, sizes and colours) under it, and
+    ``root/<row name>_path``; ``root/links/<body>``: an arm's links posed from its joint rows;
+    ``root/joints/<row name>``: each joint's angle (rad); with ``world``, ``root/world/<geom>``: the world's
+    geoms, a plane as a slab under everything the scenario visits.
 
     Args:
         states: object states ``[T+1, N, 13]`` (layout of ``mpcu/state.py``).
+        shapes: the scene's drawing (:func:`scene_shapes`).
         alpha: opacity of every body's colour (a model's prediction is drawn translucent).
+
+    Raises:
+        ValueError: ``states`` has another number of rows than the scene.
     """
+    if states.ndim != 3 or states.shape[1] != len(shapes.row_names):
+        raise ValueError(f"states has {states.shape[1] if states.ndim == 3 else '?'} rows; the scene has "
+                         f"{len(shapes.row_names)} rows ({', '.join(shapes.row_names)})")
     n_times = states.shape[0]
     times = rr.TimeColumn(TIME_TIMELINE, duration=np.arange(n_times, dtype=np.float64) * control_dt)
-    if floor:
-        _log_floor(stream, root, states[:, :, 0:3], margin=4 * max(box_edge, ball_radius))
-    n_balls = n_boxes = 0
-    for i, category in enumerate(categories):
-        pos, quat = states[:, i, 0:3], rpy_to_quaternion(states[:, i, 6:9])
-        if int(category) == _BALL_CATEGORY:
-            name = "ball" if n_balls == 0 else f"ball{n_balls}"
-            n_balls += 1
-            rgba = (*_BALL_RGBA[:3], alpha)
-            columns = rr.Ellipsoids3D.columns(
-                centers=pos, half_sizes=np.full((n_times, 3), ball_radius), quaternions=quat,
-                colors=np.tile(rgba, (n_times, 1)).astype(np.uint8),
-            )
-            stream.log(f"{root}/{name}_path", rr.LineStrips3D([pos], colors=[rgba], radii=[ball_radius / 10]),
-                       static=True)
-        else:
-            name = f"box{n_boxes}"
-            rgba = (*_BOX_RGBA[n_boxes % len(_BOX_RGBA)][:3], alpha)
-            n_boxes += 1
-            stream.log(f"{root}/{name}",
-                       rr.Boxes3D.from_fields(fill_mode=rr.components.FillMode.TransparentFillMajorWireframe),
-                       static=True)
-            columns = rr.Boxes3D.columns(
-                centers=pos, half_sizes=np.full((n_times, 3), box_edge / 2), quaternions=quat,
-                colors=np.tile(rgba, (n_times, 1)).astype(np.uint8),
-            )
-        stream.send_columns(f"{root}/{name}", indexes=[times], columns=columns)
+    moving = [states[:, i, POS] for i, _ in shapes.bodies]
+    for (i, geoms), pos in zip(shapes.bodies, moving, strict=True):
+        name = shapes.row_names[i]
+        _send_posed(stream, f"{root}/{name}", times, pos, rpy_to_quat(states[:, i, RPY]), geoms, alpha)
+        rgba = (*(geoms[0].rgba[:3] if geoms else (150, 150, 150)), alpha)
+        stream.log(f"{root}/{name}_path", rr.LineStrips3D([pos], colors=[rgba], radii=[shapes.size / 20]),
+                   static=True)
+    if shapes.joints:
+        for row, _ in shapes.joints:
+            stream.send_columns(f"{root}/joints/{shapes.row_names[row]}", indexes=[times],
+                                columns=rr.Scalars.columns(scalars=states[:, row, JOINT_Q]))
+        link_pos, link_quat = _link_poses(shapes, states)
+        for k, (body, geoms) in enumerate(shapes.links):
+            _send_posed(stream, f"{root}/links/{body}", times, link_pos[k], link_quat[k], geoms, alpha)
+        moving.extend(link_pos)
+    if world:
+        _log_world(stream, root, shapes, np.concatenate(moving) if moving else np.zeros((1, 3)))
 
 
-def _log_floor(stream: rr.RecordingStream, root: str, positions: FloatArray, *, margin: float) -> None:
-    """A thin slab under every position the scenario visits (``positions`` ``[T+1, N, 3]``)."""
-    low = positions[..., :2].reshape(-1, 2).min(axis=0) - margin
-    high = positions[..., :2].reshape(-1, 2).max(axis=0) + margin
-    thickness = 0.002
-    centre = [(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, -thickness / 2]
-    half = [(high[0] - low[0]) / 2, (high[1] - low[1]) / 2, thickness / 2]
-    stream.log(
-        f"{root}/floor",
-        rr.Boxes3D(centers=[centre], half_sizes=[half], colors=[_FLOOR_RGBA], fill_mode=rr.components.FillMode.Solid),
-        static=True,
-    )
+def _log_world(stream: rr.RecordingStream, root: str, shapes: SceneShapes, positions: FloatArray) -> None:
+    """The world's geoms: a plane becomes a thin slab under every position visited (``positions [P, 3]``)."""
+    margin = 4 * shapes.size
+    for shape in shapes.world:
+        if shape.kind != "plane":
+            stream.log(f"{root}/world/{shape.name}", _shape(shape, 255), static=True)
+            continue
+        low = positions[:, :2].min(axis=0) - margin
+        high = positions[:, :2].max(axis=0) + margin
+        thickness = 0.002
+        centre = [(low[0] + high[0]) / 2, (low[1] + high[1]) / 2, shape.pos[2] - thickness / 2]
+        half = [(high[0] - low[0]) / 2, (high[1] - low[1]) / 2, thickness / 2]
+        stream.log(f"{root}/world/{shape.name}", rr.Boxes3D(centers=[centre], half_sizes=[half],
+                                                           colors=[shape.rgba],
+                                                           fill_mode=rr.components.FillMode.Solid), static=True)
 
 
 def verify_rrd(path: Path, *, timeout_s: float = 120.0) -> None:

@@ -39,7 +39,8 @@ from tests.servers import free_port, server
 
 TIMEOUT_S = 180.0
 ARROW_SCALE = 0.5 / 30.0
-"""Metres of gizmo offset per newton (``app.scene.draw.ARROW_LENGTH`` over the scenes' ``max_force``)."""
+"""Metres of gizmo offset per newton (``app.scene.draw.ARROW_LENGTH`` over tower2d's largest force, its action
+space's ``limit[0]``)."""
 
 
 @dataclasses.dataclass(frozen=True)

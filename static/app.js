@@ -10,6 +10,7 @@ const HISTORY_CAP = 600;
 
 const state = {
   info: null,
+  models: [], // the latest /api/models list
   jobs: new Map(), // id -> latest Job JSON
   rows: new Map(), // id -> <tr>
   streams: new Map(), // id -> EventSource
@@ -133,7 +134,9 @@ function formatSize(bytes) {
 
 // ---------------------------------------------------------------- the form
 
-const FIELD_BY_CONFIG_KEY = { kind: "kind", env: "env", n: "n", episodes: "n", steps: "steps", planner: "planner", seed: "seed" };
+const FIELD_BY_CONFIG_KEY = {
+  kind: "kind", env: "env", n: "n", episodes: "n", steps: "steps", planner: "planner", run: "run", seed: "seed",
+};
 
 /** The form field a FastAPI error location points at (["body", "config", "n"] -> "n"), or null. */
 function fieldOf(loc) {
@@ -220,6 +223,7 @@ function buildJobRequest() {
   const seed = numberOrText(form.seed.value);
   if (kind === "evaluate") {
     config.planner = form.planner.value;
+    if (form.run.value) config.run = form.run.value;
     if (n !== null) config.episodes = n;
   } else if (n !== null) {
     config.n = n;
@@ -258,11 +262,51 @@ function fillSelect(select, values) {
   if (values.includes(previous)) select.value = previous;
 }
 
+/** One line on a scene from its contract facts (/api/info `scenes`): its action, its rows, the 3-D scene. */
+function sceneFacts(name) {
+  const facts = state.info && state.info.scenes ? state.info.scenes[name] : null;
+  if (!facts) return "";
+  const space = facts.action_space || {};
+  const names = (space.names || []).join(", ");
+  const limit = space.limit || [];
+  const bound = space.shape === "ball" ? `norm ≤ ${formatNumber(limit[0])} per step`
+    : (space.names || []).map((n, i) => `|${n}| ≤ ${formatNumber(limit[i])}`).join(", ");
+  const rows = (facts.rows || []).map((r) => r.name).join(", ");
+  const parts = [
+    `action ${space.horizon} × ${space.dim} (${names}; ${space.unit}), ${bound}`,
+    `rows ${rows}`,
+    `targets ${(facts.targets || []).join(", ")}`,
+    facts.interactive ? "in the 3-D scene" : "not in the 3-D scene yet",
+  ];
+  if (!facts.shipped_model) parts.push("no shipped model: train one to evaluate");
+  return parts.join(" · ");
+}
+
+/** The evaluate form's models: those of the chosen scene (shipped first, then train jobs). */
+function fillRuns() {
+  const env = document.getElementById("f-env").value;
+  const select = document.getElementById("f-run");
+  const previous = select.value;
+  const models = state.models.filter((m) => m.env === env);
+  if (!models.length) {
+    fill(select, el("option", { value: "" }, "no model of this scene yet: train one"));
+    return;
+  }
+  fill(select, ...models.map((m) => el("option", { value: m.id }, m.source === "shipped" ? `${m.id} (shipped)` : m.id)));
+  if (models.some((m) => m.id === previous)) select.value = previous;
+}
+
+function applyEnv() {
+  document.getElementById("f-env-facts").textContent = sceneFacts(document.getElementById("f-env").value);
+  fillRuns();
+}
+
 async function loadInfo() {
   try {
     const info = await api("GET", "/api/info");
     state.info = info;
     fillSelect(document.getElementById("f-env"), info.envs || []);
+    applyEnv();
     fillSelect(document.getElementById("f-planner"), info.planners || []);
     const kinds = new Set(info.kinds || []);
     document.querySelectorAll("#f-kind option").forEach((option) => {
@@ -285,13 +329,16 @@ async function loadModels() {
   const list = document.getElementById("models");
   try {
     const { models } = await api("GET", "/api/models");
+    state.models = models;
+    fillRuns();
     if (!models.length) {
       fill(list, el("li", { class: "muted" }, "no models yet"));
       return;
     }
     fill(list, ...models.map((m) => el("li", { title: m.job_id ? `from job ${m.job_id}` : "shipped with the lab" },
       el("span", { class: "model-id" }, m.id),
-      el("span", {}, el("span", { class: "tag" }, m.env), " ", el("span", { class: "tag" }, m.source)))));
+      el("span", {}, el("span", { class: "tag" }, m.env), " ", el("span", { class: "tag" }, m.source),
+        m.interactive ? [" ", el("span", { class: "tag", title: "shown in the interactive 3-D scene" }, "3-D")] : null))));
   } catch (error) {
     fill(list, el("li", { class: "muted" }, `could not load models (${describeError(error)})`));
   }
@@ -389,6 +436,7 @@ function jobSummary(job) {
   if (c.episodes !== undefined) parts.push(`episodes=${c.episodes}`);
   if (c.steps !== undefined) parts.push(`steps=${c.steps}`);
   if (c.planner !== undefined) parts.push(c.planner);
+  if (typeof c.run === "string" && c.run) parts.push(`model ${c.run}`);
   if (c.seed !== undefined) parts.push(`seed=${c.seed}`);
   if (job.attempt > 1) parts.push(`attempt ${job.attempt}`);
   return parts.join(" · ");
@@ -614,6 +662,7 @@ async function start() {
   const form = document.getElementById("job-form");
   form.addEventListener("submit", submitJob);
   form.kind.addEventListener("change", () => applyKind(form.kind.value));
+  form.env.addEventListener("change", applyEnv);
   form.addEventListener("input", (event) => {
     const field = event.target.closest(".field");
     if (field) {

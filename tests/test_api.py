@@ -12,8 +12,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.db import JobStore, Status, TransitionError
+from app.jobs import has_shipped_model
 from app.main import create_app
 from app.settings import Settings
+from mpcu.envs import ENV_NAMES, make_env
 from mpcu.storage import load_dataset, load_run
 
 TINY_TRAIN = {"env": "tower2d", "n": 120, "steps": 40, "curiosity_steps": 20, "eval_every": 20, "hidden": 32,
@@ -48,7 +50,21 @@ def test_health_info_and_openapi(client: TestClient) -> None:
     head = client.head("/healthz")
     assert head.status_code == 200 and head.content == b""
     info = client.get("/api/info").json()
-    assert info["envs"] == ["tower2d", "tower3d"] and "gradient" in info["planners"]
+    assert info["envs"] == list(ENV_NAMES) and info["envs"][:2] == ["tower2d", "tower3d"]
+    assert "gradient" in info["planners"]
+    # Each scene's contract facts, as the scene states them.
+    assert list(info["scenes"]) == list(ENV_NAMES)
+    for name, facts in info["scenes"].items():
+        env = make_env(name)
+        assert facts["action_space"] == env.action_space.describe()
+        assert facts["layout_fields"] == env.layout_fields
+        assert [r["name"] for r in facts["rows"]] == [r.name for r in env.rows]
+        assert [r["kind"] for r in facts["rows"]] == [r.kind for r in env.rows]
+        assert facts["targets"] == [env.rows[i].name for i in env.targets]
+        assert facts["interactive"] is env.view.interactive
+    tower = info["scenes"]["tower2d"]
+    assert tower["action_space"]["names"] == ["fx", "fz"] and tower["action_space"]["limit"] == [30.0]
+    assert tower["targets"] == ["box0", "box1", "box2"] and tower["interactive"] and tower["shipped_model"]
     spec = client.get("/openapi.json").json()
     assert "/api/jobs" in spec["paths"] and client.get("/docs").status_code == 200
 
@@ -92,6 +108,7 @@ def test_train_job_streams_events_and_becomes_a_model(client: TestClient) -> Non
     assert "heldout_dynamics_loss" in events[-1]["result"] and "heldout_curiosity_loss" in events[-1]["result"]
     models = client.get("/api/models").json()["models"]
     assert {"default-tower2d", "default-tower3d", job["id"]} <= {m["id"] for m in models}
+    assert all(m["interactive"] for m in models if m["env"] in ("tower2d", "tower3d"))
     names = {a["name"] for a in client.get(f"/api/jobs/{job['id']}/artifacts").json()["artifacts"]}
     assert {"model.pt", "config.json", "recording.rrd", "dataset.npz", "log.txt"} <= names
     # The trained run is first-class: evaluate with it.
@@ -283,8 +300,61 @@ def test_the_lab_serves_the_3d_scene_and_links_it(tmp_path: Path) -> None:
         assert scene_url.startswith("http://127.0.0.1:") and not scene_url.endswith(":0/"), scene_url
         page = httpx.get(scene_url, timeout=30)
         assert page.status_code == 200 and "<html" in page.text.lower()  # viser's client, from its wheel
+        # The scene's catalog offers models of the scenes the 3-D scene shows only (their shipped ones first).
+        catalog = c.app.state.lab.scene.catalog  # type: ignore[attr-defined]
+        for name in ENV_NAMES:
+            offered = catalog.models(name)
+            assert bool(offered) is make_env(name).view.interactive, (name, offered)
+        assert catalog.models("tower2d")[0] == ("default-tower2d", "shipped")
         job = c.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
         assert job["links"]["scene"] is None  # linked once the job has a model to show
         done = wait_for(c, job["id"], {"succeeded", "failed"})
         assert done["status"] == "succeeded", done["error"]
         assert c.get(f"/api/jobs/{job['id']}").json()["links"]["scene"] == scene_url
+
+
+TINY_ARM = {"n": 64, "steps": 20, "curiosity_steps": 10, "eval_every": 10, "hidden": 32, "batch_size": 32}
+
+
+@pytest.mark.skipif("arm2d" not in ENV_NAMES, reason="the arm2d scene is not registered in mpcu.envs.REGISTRY yet")
+def test_an_arm2d_train_job_and_an_evaluate_job_of_its_model_run(client: TestClient, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every registered scene works through the API: the arm (torque actions [20, 2]) too."""
+    shipped = [m for m in client.get("/api/models").json()["models"] if m["source"] == "shipped"]
+    assert ("default-arm2d" in {m["id"] for m in shipped}) is has_shipped_model("arm2d")  # offered iff it exists
+    assert all(m["interactive"] is False for m in shipped if m["env"] == "arm2d")
+    assert not make_env("arm2d").view.interactive
+    # A scene without a shipped model: evaluating "the shipped model" is refused up front, naming the run.
+    monkeypatch.setattr("app.routes.jobs.has_shipped_model", lambda env: env != "arm2d")
+    r = client.post("/api/jobs", json={"kind": "evaluate", "config": {"env": "arm2d", "episodes": 4, "budget": 16}})
+    assert r.status_code == 422 and "run" in r.text and "ships no model" in r.text, r.text
+    monkeypatch.undo()
+    job = client.post("/api/jobs", json={"kind": "train", "config": {"env": "arm2d", **TINY_ARM}})
+    assert job.status_code == 201, job.text
+    done = wait_for(client, job.json()["id"], {"succeeded", "failed"}, timeout=240)
+    assert done["status"] == "succeeded", done["error"]
+    assert "heldout_dynamics_loss" in done["result"] and 0.0 <= done["result"]["interaction_rate"] <= 1.0
+    run = load_run(tmp_path / "jobs" / done["id"])
+    assert run.env == "arm2d" and run.dynamics.config.action_dim == 2
+    names = {a["name"] for a in client.get(f"/api/jobs/{done['id']}/artifacts").json()["artifacts"]}
+    assert {"model.pt", "config.json", "recording.rrd", "dataset.npz", "evaluation.json"} <= names
+    from app.recording import verify_rrd
+
+    verify_rrd(tmp_path / "jobs" / done["id"] / "recording.rrd")
+    listed = {m["id"]: m for m in client.get("/api/models").json()["models"]}
+    assert listed[done["id"]]["env"] == "arm2d" and listed[done["id"]]["interactive"] is False
+    # Its model evaluates, from the scene's own random layouts and torque actions.
+    ev = client.post("/api/jobs", json={"kind": "evaluate", "config": {
+        "env": "arm2d", "planner": "gradient", "episodes": 4, "budget": 16, "run": done["id"]}})
+    assert ev.status_code == 201, ev.text
+    evaluated = wait_for(client, ev.json()["id"], {"succeeded", "failed"}, timeout=240)
+    assert evaluated["status"] == "succeeded", evaluated["error"]
+    result = evaluated["result"]
+    assert result["action_dim"] == 40 and 0.0 <= result["action_fraction_mean"] <= 1.0
+    assert 0.0 <= result["interaction_rate"] <= 1.0 and 0.0 <= result["contact_rate"] <= 1.0
+    assert "topple_rate" not in result  # the arm has no tower to topple
+    export = client.get(f"/api/jobs/{evaluated['id']}/artifacts/export.json")
+    assert export.status_code == 200
+    # A tower model is not an arm model.
+    r = client.post("/api/jobs", json={"kind": "evaluate", "config": {"env": "tower2d", "run": done["id"]}})
+    assert r.status_code == 422 and "arm2d" in r.text

@@ -175,6 +175,25 @@ def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Br
     expect(page.locator("#job-form")).to_be_visible()
     expect(page.locator("header a[href='/docs']")).to_be_visible()
     expect(page.locator("#f-env option[value='tower2d']")).to_have_count(1)  # scenes come from /api/info
+    info = page.request.get(f"{lab_server.url}/api/info").json()
+    expect(page.locator("#f-env option")).to_have_count(len(info["envs"]))
+    # The chosen scene's contract, as the server reports it: its action and its rows.
+    page.select_option("#f-env", "tower2d")
+    expect(page.locator("#f-env-facts")).to_contain_text("action 1 × 2 (fx, fz; N)")
+    expect(page.locator("#f-env-facts")).to_contain_text("rows ball, box0, box1, box2")
+    expect(page.locator("#f-env-facts")).to_contain_text("in the 3-D scene")
+    # An evaluation picks one of the scene's models: the shipped one of a tower; an arm ships none.
+    page.select_option("#f-kind", "evaluate")
+    expect(page.locator("#f-run option[value='default-tower2d']")).to_have_count(1)
+    for name, facts in info["scenes"].items():  # the arms, once registered: shown, but not in the 3-D scene yet
+        if facts["interactive"]:
+            continue
+        page.select_option("#f-env", name)
+        expect(page.locator("#f-env-facts")).to_contain_text("not in the 3-D scene yet")
+        if facts["shipped_model"]:
+            expect(page.locator(f"#f-run option[value='default-{name}']")).to_have_count(1)
+        else:
+            expect(page.locator("#f-run")).to_contain_text("no model of this scene yet")
 
     page.select_option("#f-kind", "train")
     page.select_option("#f-env", "tower2d")

@@ -15,18 +15,24 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import mujoco
 import numpy as np
 import numpy.typing as npt
 import pytest
+import torch
 
 from app.recording import (
     RecordingError,
     TrainRecorder,
+    _link_poses,
     metric_entity_path,
     rpy_to_quaternion,
+    scene_shapes,
     verify_rrd,
 )
 from app.viewer import LiveViewer, rerun_cli
+from mpcu.envs import make_env
+from mpcu.sim import Simulator
 from mpcu.state import quat_to_matrix, quat_to_rpy
 from tests.servers import stop
 
@@ -101,9 +107,7 @@ def write_recording(path: Path, *, live_url: str | None = None, reports: int = 5
             metrics["grad_norm"] = 0.5
             recorder.log_metrics(step, metrics)
         recorder.log_evaluation({"env": "tower3d", "cases": 20, "interaction_rate": 0.95, "topple_rate": 0.4})
-        recorder.log_trajectories(
-            tower_states(), box_edge=BOX_EDGE, ball_radius=BALL_RADIUS, control_dt=CONTROL_DT, categories=CATEGORIES
-        )
+        recorder.log_trajectories(tower_states(), make_env("tower3d"))
 
 
 def rrd_print(path: Path, *extra: str) -> str:
@@ -150,9 +154,54 @@ def test_recording_passes_verify_and_lists_every_entity(recording: Path) -> None
         "/loss/dynamics", "/loss/heldout_dynamics", "/loss/curiosity", "/loss/heldout_curiosity",
         "/pose_error/dynamics", "/pose_error/heldout_dynamics", "/lr", "/metrics/grad_norm",
         "/evaluation/interaction_rate", "/evaluation/summary",
-        "/scenarios/0/ball", "/scenarios/0/box0", "/scenarios/1/box2", "/scenarios/1/floor",
+        "/scenarios/0/ball", "/scenarios/0/ball/ball", "/scenarios/0/ball_path", "/scenarios/0/box0/box0",
+        "/scenarios/1/box2", "/scenarios/1/world/floor",
     ):  # fmt: skip
-        assert entity in listing, f"{entity} missing from rrd print:\n{listing}"
+        assert entity + " " in listing, f"{entity} missing from rrd print:\n{listing}"
+    assert "/scenarios/0/joints" not in listing and "/scenarios/0/links" not in listing  # a tower has no arm
+
+
+def test_bodies_are_drawn_from_the_scenes_rows_and_mjmodel() -> None:
+    shapes = scene_shapes(make_env("tower3d"))
+    assert shapes.row_names == ("ball", "box0", "box1", "box2") and shapes.joints == () and shapes.links == ()
+    ball, box = shapes.bodies[0][1][0], shapes.bodies[1][1][0]
+    assert ball.kind == "sphere" and ball.size[0] == pytest.approx(BALL_RADIUS)
+    assert box.kind == "box" and box.size == pytest.approx((BOX_EDGE / 2,) * 3)
+    assert [g.kind for g in shapes.world] == ["plane"]
+    arm = scene_shapes(make_env("arm2d"))
+    assert [shapes_of[0] for shapes_of in arm.bodies] == [2]  # the sphere row; the joints are not bodies
+    assert [r for r, _ in arm.joints] == [0, 1]
+    assert {name: [g.kind for g in geoms] for name, geoms in arm.links} == {"link1": ["capsule"], "link2": ["capsule"]}
+    assert sorted(g.kind for g in arm.world) == ["cylinder", "plane"]
+
+
+def test_an_arm_trajectory_draws_its_links_where_mujoco_had_them(tmp_path: Path) -> None:
+    env = make_env("arm2d")
+    layout = env.sample_layouts(2, generator=np.random.default_rng(0))
+    qpos, qvel = env.initial_qpos_qvel(layout)
+    action = env.action_space.sample(2, generator=torch.Generator().manual_seed(0), dtype=torch.float64).numpy()
+    with Simulator(env, nthread=1) as sim:
+        rollouts = sim.run(qpos, qvel, action)
+    shapes = scene_shapes(env)
+    pos, quat = _link_poses(shapes, rollouts.states[1])
+    model = env.model
+    data = mujoco.MjData(model)
+    link2 = model.body("link2").id
+    for t in (0, 10, rollouts.states.shape[1] - 1):
+        data.qpos[:] = rollouts.qpos[1, t]
+        mujoco.mj_kinematics(model, data)
+        np.testing.assert_allclose(pos[1, t], data.xpos[link2], atol=1e-9)
+        np.testing.assert_allclose(np.abs(quat[1, t] @ data.xquat[link2]), 1.0, atol=1e-9)
+    path = tmp_path / "arm.rrd"
+    with TrainRecorder(path, recording_id="arm") as recorder:
+        recorder.log_trajectories(rollouts.states, env)
+    verify_rrd(path)
+    listing = rrd_print(path)
+    for entity in ("/scenarios/0/sphere", "/scenarios/0/sphere/sphere", "/scenarios/1/links/link1",
+                   "/scenarios/1/links/link2/link2", "/scenarios/0/joints/shoulder", "/scenarios/0/joints/elbow",
+                   "/scenarios/0/world/table", "/scenarios/0/world/base"):
+        assert entity + " " in listing, f"{entity} missing from rrd print:\n{listing}"
+    assert "/scenarios/0/shoulder " not in listing  # a joint row is not drawn as a body
 
 
 def chunk_rows(listing: str, entity: str) -> list[int]:
@@ -194,13 +243,9 @@ def test_bad_inputs_are_rejected(tmp_path: Path) -> None:
         TrainRecorder(tmp_path / "x.rrd", recording_id="x", live_url="http://127.0.0.1:1/")
     recorder = TrainRecorder(tmp_path / "y.rrd", recording_id="y")
     with pytest.raises(ValueError, match=r"\[K, T\+1, N, 13\]"):
-        recorder.log_trajectories(
-            np.zeros((2, 3, 13)), box_edge=BOX_EDGE, ball_radius=BALL_RADIUS, control_dt=CONTROL_DT, categories=[0]
-        )
-    with pytest.raises(ValueError, match="categories"):
-        recorder.log_trajectories(
-            tower_states(), box_edge=BOX_EDGE, ball_radius=BALL_RADIUS, control_dt=CONTROL_DT, categories=[0, 1]
-        )
+        recorder.log_trajectories(np.zeros((2, 3, 13)), make_env("tower3d"))
+    with pytest.raises(ValueError, match="the scene has 3 rows"):
+        recorder.log_trajectories(tower_states(), make_env("arm2d"))
     recorder.close()
     recorder.close()
     with pytest.raises(RuntimeError, match="closed"):

@@ -16,21 +16,25 @@ import weakref
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 import torch
+import viser
 from viser import _messages
 
 from app.recording import verify_rrd
 from app.scene import ModelCatalog, SceneServer
 from app.scene.catalog import ModelLoadError
 from app.scene.client import Received, SceneClient
-from app.scene.draw import ARROW_LENGTH
+from app.scene.draw import ARROW_LENGTH, PANEL_SHIFT, scene_envs
+from app.scene.geometry import BodySet, Style, add_static
 from app.scene.panel import ITERATIONS, RESTARTS
 from app.scene.record import SessionArchive
 from app.scene.session import Session
 from app.settings import Settings
 from app.viewer import LiveViewer, rerun_cli
+from mpcu.envs import ENV_NAMES, make_env
 from mpcu.storage import default_run_dir, load_run, save_run
 from tests.servers import free_port
 
@@ -123,7 +127,7 @@ def arrow_tips(message: Received) -> np.ndarray:
 
 
 def test_the_scene_is_built_from_the_mjmodel(scene: SceneServer) -> None:
-    client, _ = connect(scene)
+    client, session = connect(scene)
     with client:
         names = {m.name for m in client.messages if m.name}
         for copy_name in ("/post/mujoco", "/pre/mujoco", "/post/model", "/pre/model"):
@@ -136,6 +140,68 @@ def test_the_scene_is_built_from_the_mjmodel(scene: SceneServer) -> None:
         # The gizmo of the planar scene moves only in the x-z plane.
         gizmo = next(m for m in client.messages if m.type == "TransformControlsMessage")
         assert gizmo.body["props"]["active_axes"] == [True, False, True]
+        # The dragged arrow starts at the actuated body (the ball's centre).
+        probe = session._probe
+        assert probe is not None
+        np.testing.assert_allclose(session.drawing.centre, probe.actuated_position, atol=1e-12)
+        np.testing.assert_allclose(session.drawing.centre, np.asarray(probe.initial_states[0, 0:3]), atol=1e-9)
+
+
+def test_every_geom_kind_of_the_registered_scenes_is_drawn() -> None:
+    """Spheres, boxes, cylinders and capsules (the arms' links) from the MjModel, each at its size."""
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        for name in ENV_NAMES:
+            env = make_env(name)
+            for g in range(env.model.ngeom):
+                kind, size = int(env.model.geom_type[g]), env.model.geom_size[g]
+                if kind == mujoco.mjtGeom.mjGEOM_PLANE:
+                    continue
+                handle = BodySet._add_geom(server.scene, env.model, g, f"/{name}", Style())
+                if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                    assert (handle.radius, handle.height) == pytest.approx((size[0], 2 * size[1]))
+                elif kind == mujoco.mjtGeom.mjGEOM_SPHERE:
+                    assert handle.radius == pytest.approx(size[0])
+                elif kind == mujoco.mjtGeom.mjGEOM_BOX:
+                    assert tuple(handle.dimensions) == pytest.approx(tuple(2 * size))
+                else:  # a capsule: a frame at the geom's pose holding its shaft and end caps
+                    assert kind == mujoco.mjtGeom.mjGEOM_CAPSULE
+                    np.testing.assert_allclose(handle.position, env.model.geom_pos[g], atol=1e-12)
+            bodies = BodySet(server.scene, env, f"/{name}/bodies", Style())
+            assert bodies.names == [r.body for r in env.rows if r.kind == "body"]
+            add_static(server.scene, env.model)
+    finally:
+        server.stop()
+
+
+def test_the_camera_frames_the_actuated_body_with_the_focus_bodies(scene: SceneServer) -> None:
+    client, session = connect(scene)
+    with client:
+        probe = session._probe
+        assert probe is not None
+        camera = probe.env.view.cameras[0]
+        look_at, position = np.asarray(session.client.camera.look_at), np.asarray(session.client.camera.position)
+        # Looking along the scene's default camera direction from its distance...
+        np.testing.assert_allclose(position - look_at, np.asarray(camera.direction) * camera.distance, atol=1e-3)
+        # ...at the middle of the ball and the tower's bottom box, shifted right (along x here) for the panel.
+        middle = (probe.initial_states[0, 0:3] + probe.initial_states[1, 0:3]) / 2
+        np.testing.assert_allclose(look_at - middle, [PANEL_SHIFT * camera.distance, 0.0, 0.0], atol=1e-3)
+
+
+def test_the_scene_lists_only_scenes_with_a_drag_and_refuses_the_others(scene: SceneServer) -> None:
+    client, session = connect(scene)
+    with client:
+        dropdown = client.wait_for(lambda m: m.type == "GuiDropdownMessage" and m.body["props"]["label"] == "Scene")
+        shown = list(dropdown.body["props"]["options"])
+        assert shown == [n for n in ENV_NAMES if make_env(n).view.interactive] == list(scene_envs())
+        assert shown[:2] == ["tower2d", "tower3d"]
+        later = [n for n in ENV_NAMES if n not in shown]
+        if later:  # the arms, once registered: the panel says they come later
+            assert all(n in dropdown.body["props"]["hint"] for n in later)
+            before = send_value(client, "GuiDropdownMessage", "Scene", {"value": later[0]})
+            notification(client, "no drag interaction in the 3-D scene yet", after=before)
+            time.sleep(0.3)
+            assert session._env_name == "tower2d"
 
 
 def test_a_drag_plans_from_the_dragged_force_and_moves_the_scene(scene: SceneServer) -> None:
@@ -153,7 +219,7 @@ def test_a_drag_plans_from_the_dragged_force_and_moves_the_scene(scene: SceneSer
         # The plan started from the dragged force: restart 0's first iterate is exactly it.
         np.testing.assert_allclose(record.dragged, force, atol=1e-9)
         np.testing.assert_allclose(record.iterates[0], force, atol=1e-5)
-        np.testing.assert_allclose(record.pre.force, [force[0], force[2]], atol=1e-9)
+        np.testing.assert_allclose(record.pre.action, [[force[0], force[2]]], atol=1e-9)  # the action is (fx, fz)
         # One arrow per iterate; the first points at the dragged force, at the documented scale.
         tips = arrow_tips(iterates)
         assert len(tips) == session.panel.probe_config().iterations
@@ -165,7 +231,13 @@ def test_a_drag_plans_from_the_dragged_force_and_moves_the_scene(scene: SceneSer
         assert moved.at >= released
         # MPCu's force differs from the drag and is predicted more curious.
         assert record.post.predicted_log_error >= record.pre.predicted_log_error
-        assert "post-MPCu" in session.panel.readout.content
+        readout = session.panel.readout.content
+        assert "post-MPCu" in readout
+        # One row per scene event and the objects moved, out of the scene's targets (the three boxes).
+        for row in ("| objects moved |", "| toppled |", "| contact |", "| interaction |"):
+            assert row in readout, readout
+        assert re.search(r"\| objects moved \| [0-3] of 3", readout), readout
+        assert f"fx {force[0]:.1f}, fz {force[2]:.1f}" in readout, readout
 
 
 def test_the_planar_drag_stays_in_plane_and_the_force_is_clamped(scene: SceneServer) -> None:

@@ -16,7 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.db import JobBusyError, QueueFullError, Status, TransitionError, allowed_actions
 from app.feed import EventStream
-from app.jobs import KINDS
+from app.jobs import KINDS, has_shipped_model
 from app.lab import JOB_ID, Lab, LabDep, job_or_404
 
 PAGE, MAX_PAGE = 100, 500
@@ -208,9 +208,13 @@ def _check_limits(kind: str, values: dict[str, Any], lab: Lab) -> None:
         if field in values and isinstance(values[field], int) and values[field] > limit:
             raise RequestValidationError([{"loc": ("body", "config", field), "type": "less_than_equal",
                                            "msg": f"{field} must be at most {limit} (server limit)"}])
+    env = values.get("env")
+    if kind == "evaluate" and values.get("run") in (None, f"default-{env}") and not has_shipped_model(str(env)):
+        raise RequestValidationError([{"loc": ("body", "config", "run"), "type": "value_error",
+                                       "msg": f"run must name a succeeded train job: scene {env} ships no model"}])
     for field, want in (("data", "generate"), ("run", "train")):
         ref = values.get(field)
-        if ref is None or (field == "run" and ref == f"default-{values.get('env')}"):
+        if ref is None or (field == "run" and ref == f"default-{env}"):
             continue
         job = lab.store.get(ref) if isinstance(ref, str) and JOB_ID.match(ref) else None
         if job is None or job["kind"] != want or job["status"] != Status.SUCCEEDED:

@@ -9,9 +9,9 @@ from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, JSONResponse
 
 import mpcu
-from app.jobs import KINDS, shipped_models
+from app.jobs import KINDS, has_shipped_model, shipped_models
 from app.lab import Lab, LabDep
-from mpcu.envs import ENV_NAMES
+from mpcu.envs import ENV_NAMES, make_env
 from mpcu.planners import PLANNERS
 
 STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"
@@ -37,19 +37,33 @@ def healthz(request: Request) -> JSONResponse:
                         status_code=200 if store["writable"] else 503)
 
 
+def scene_facts(name: str) -> dict[str, Any]:
+    """What a client needs to know of scene ``name``, asked of the scene itself (its contract)."""
+    env = make_env(name)
+    return {"action_space": env.action_space.describe(), "layout_fields": dict(env.layout_fields),
+            "rows": [{"name": r.name, "kind": r.kind} for r in env.rows],
+            "targets": [env.rows[i].name for i in env.targets], "control_dt": env.control_dt,
+            "horizon": env.horizon, "interactive": env.view.interactive, "shipped_model": has_shipped_model(name)}
+
+
 @router.get("/api/info")
 def info(lab: LabDep) -> dict[str, Any]:
+    """The lab's version, its scenes (``envs``, and per scene in ``scenes`` its action space, layout fields, state
+    rows, targets and whether the 3-D scene shows it), job kinds, planners, links and server limits."""
     s = lab.settings
-    return {"version": mpcu.__version__, "envs": list(ENV_NAMES), "kinds": list(KINDS),
-            "planners": list(PLANNERS), "rerun_web_url": lab.rerun_web_url, "scene_url": lab.scene_url,
+    return {"version": mpcu.__version__, "envs": list(ENV_NAMES), "scenes": {n: scene_facts(n) for n in ENV_NAMES},
+            "kinds": list(KINDS), "planners": list(PLANNERS), "rerun_web_url": lab.rerun_web_url,
+            "scene_url": lab.scene_url,
             "limits": {"max_scenarios": s.max_scenarios, "max_steps": s.max_steps,
                        "max_episodes": s.max_episodes, "max_concurrent_jobs": s.max_concurrent_jobs}}
 
 
 @router.get("/api/models")
 def list_models(lab: LabDep) -> dict[str, Any]:
-    """The shipped models, then every succeeded train job (all of them: this list is not paged)."""
+    """The shipped models, then every succeeded train job (all of them: this list is not paged); ``interactive``:
+    the 3-D scene offers the model (its scene has a drag interaction there)."""
     trained = [{"id": j["id"], "env": j["config"].get("env"), "source": "job", "job_id": j["id"]}
                for j in lab.trained_models()]
     shipped = [{k: m[k] for k in ("id", "env", "source", "job_id")} for m in shipped_models()]
-    return {"models": shipped + trained}
+    return {"models": [{**m, "interactive": m["env"] in ENV_NAMES and make_env(m["env"]).view.interactive}
+                       for m in shipped + trained]}

@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 import viser
 
-from mpcu.state import FloatArray, rpy_to_quat
+from mpcu.envs import Env
+from mpcu.state import POS, RPY, FloatArray, rpy_to_quat
 
 RGB = tuple[int, int, int]
 
@@ -34,43 +35,53 @@ def _colour(rgba: FloatArray, tint: RGB | None) -> RGB:
 
 
 def add_static(scene: viser.SceneApi, model: mujoco.MjModel, *, extent: float = 3.0) -> None:
-    """The world body's geoms (the floor) under ``/world``; planes become a finite slab plus a grid."""
+    """The world body's geoms under ``/world``: a plane becomes a finite slab plus a grid (``/world/floor``,
+    ``/world/grid``), any other geom is drawn as it is (a fixed base, a table)."""
     for g in range(model.ngeom):
         if model.geom_bodyid[g] != 0:
             continue
         if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
+            z = float(model.geom_pos[g][2])
             scene.add_box("/world/floor", color=_colour(model.geom_rgba[g], None),
-                          dimensions=(2 * extent, 2 * extent, 0.002), position=(0.0, 0.0, -0.001),
+                          dimensions=(2 * extent, 2 * extent, 0.002), position=(0.0, 0.0, z - 0.001),
                           cast_shadow=False)
             scene.add_grid("/world/grid", width=2 * extent, height=2 * extent, cell_size=0.1,
-                           section_size=1.0, position=(0.0, 0.0, 0.0005), shadow_opacity=0.0)
+                           section_size=1.0, position=(0.0, 0.0, z + 0.0005), shadow_opacity=0.0)
+        else:
+            BodySet._add_geom(scene, model, g, "/world", Style())
 
 
 class BodySet:
-    """One drawn copy of the scene's moving bodies under ``root`` (``root/<body name>``).
+    """One drawn copy of the scene's body rows under ``root`` (``root/<MuJoCo body name>``), posed from states.
 
-    Object slot ``j`` of a state is MuJoCo body ``j + 1`` (the scenes list their objects in body order).
+    Which row is a body, and which MuJoCo body it is, is the scene's ``rows``; each body's geoms come from
+    its ``MjModel``. Joint rows (an arm's) are not bodies and are not drawn here.
     """
 
-    def __init__(self, scene: viser.SceneApi, model: mujoco.MjModel, root: str, style: Style,
-                 *, visible: bool = True) -> None:
+    def __init__(self, scene: viser.SceneApi, env: Env, root: str, style: Style, *, visible: bool = True) -> None:
+        model = env.model
         self.root = root
         self.frames: list[viser.FrameHandle] = []
         self.names: list[str] = []
+        self.rows: list[int] = []
+        """State row of each frame."""
         self._children: list[Any] = []
-        for body in range(1, model.nbody):
-            name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, body) or f"body{body}"
-            frame = scene.add_frame(f"{root}/{name}", show_axes=False, visible=visible)
+        for i, row in enumerate(env.rows):
+            if row.kind != "body":
+                continue
+            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, row.body)
+            frame = scene.add_frame(f"{root}/{row.body}", show_axes=False, visible=visible)
             self.frames.append(frame)
-            self.names.append(name)
+            self.names.append(row.body)
+            self.rows.append(i)
             for g in range(model.ngeom):
                 if model.geom_bodyid[g] == body:
-                    self._children.append(self._add_geom(scene, model, g, f"{root}/{name}", style))
+                    self._children.append(self._add_geom(scene, model, g, f"{root}/{row.body}", style))
 
     @staticmethod
     def _add_geom(scene: viser.SceneApi, model: mujoco.MjModel, g: int, parent: str, style: Style) -> Any:
         gname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
-        kind, size = model.geom_type[g], np.asarray(model.geom_size[g], dtype=float)
+        kind, size = mujoco.mjtGeom(int(model.geom_type[g])), np.asarray(model.geom_size[g], dtype=float)
         colour = _colour(model.geom_rgba[g], style.tint)
         position = np.asarray(model.geom_pos[g], dtype=float)
         wxyz = np.asarray(model.geom_quat[g], dtype=float)
@@ -82,15 +93,33 @@ class BodySet:
             return scene.add_box(f"{parent}/{gname}", color=colour, dimensions=2 * size, opacity=style.opacity,
                                  wireframe=style.wireframe, cast_shadow=style.opacity is None, position=position,
                                  wxyz=wxyz)
-        raise ValueError(f"geom {gname!r}: type {int(kind)} is not drawn yet (spheres and boxes are)")
+        if kind in (mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_CAPSULE):
+            # MuJoCo's cylinder and capsule run along the geom's z axis, as viser's cylinder does; a capsule adds
+            # a hemisphere (drawn as a sphere) at each end of its shaft.
+            radius, half = float(size[0]), float(size[1])
+            if kind == mujoco.mjtGeom.mjGEOM_CYLINDER:
+                return scene.add_cylinder(f"{parent}/{gname}", radius=radius, height=2 * half, color=colour,
+                                          opacity=style.opacity, wireframe=style.wireframe,
+                                          cast_shadow=style.opacity is None, position=position, wxyz=wxyz)
+            frame = scene.add_frame(f"{parent}/{gname}", show_axes=False, position=position, wxyz=wxyz)
+            scene.add_cylinder(f"{parent}/{gname}/shaft", radius=radius, height=2 * half, color=colour,
+                               opacity=style.opacity, wireframe=style.wireframe, cast_shadow=style.opacity is None)
+            for end, z in (("cap0", -half), ("cap1", half)):
+                scene.add_icosphere(f"{parent}/{gname}/{end}", radius=radius, color=colour, subdivisions=2,
+                                    opacity=style.opacity, wireframe=style.wireframe,
+                                    cast_shadow=style.opacity is None, position=(0.0, 0.0, z))
+            return frame
+        raise ValueError(f"geom {gname!r}: type {int(kind)} is not drawn yet (spheres, boxes, cylinders and "
+                         "capsules are)")
 
     def set_visible(self, visible: bool) -> None:
         for frame in self.frames:
             frame.visible = visible
 
     def set_state(self, states: FloatArray) -> None:
-        """Place every body from object states ``[N, 13]`` (position and roll-pitch-yaw)."""
-        quats = rpy_to_quat(states[:, 6:9])
+        """Place every body from object states ``[N, 13]`` (its row's position and roll-pitch-yaw)."""
+        rows = states[self.rows]
+        quats = rpy_to_quat(rows[:, RPY])
         for j, frame in enumerate(self.frames):
-            frame.position = np.asarray(states[j, 0:3], dtype=float)
+            frame.position = np.asarray(rows[j, POS], dtype=float)
             frame.wxyz = np.asarray(quats[j], dtype=float)

@@ -17,6 +17,9 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.scene.draw import draggable, scene_envs
+from app.scene.record import moved_text
+from mpcu.envs import ENV_NAMES, ActionSpace, make_env
 from mpcu.planners import PLANNERS, GradientPlanner, Plan
 from mpcu.probe import ProbeConfig, Trial
 from mpcu.state import FloatArray
@@ -91,6 +94,18 @@ def checked_name(label: str, value: object, allowed: Sequence[str]) -> str:
     raise InputError(f"unknown {label} {shown(value)}; choose one of {', '.join(allowed)}")
 
 
+def checked_scene(value: object) -> str:
+    """``value`` if the 3-D scene shows that scene (:func:`app.scene.draw.scene_envs`).
+
+    Raises:
+        InputError: not a registered scene, or one the 3-D scene cannot show yet (the message says why).
+    """
+    allowed = scene_envs()
+    if isinstance(value, str) and len(value) <= MAX_NAME_LENGTH and value in ENV_NAMES and value not in allowed:
+        raise InputError(f"{draggable(make_env(value))}; the 3-D scene shows {', '.join(allowed)}")
+    return checked_name("scene", value, allowed)
+
+
 class Panel:
     """The GUI of one client; user changes reach ``on_event``, changes made here do not."""
 
@@ -99,8 +114,13 @@ class Panel:
         self.client = client
         self._on_event = on_event
         gui.configure_theme(control_width="large")
+        later = [e for e in ENV_NAMES if e not in envs]
         with gui.add_folder("Scene"):
-            self.env = gui.add_dropdown("Scene", tuple(envs), initial_value=envs[0])
+            self.env = gui.add_dropdown(
+                "Scene", tuple(envs), initial_value=envs[0],
+                hint="The scenes whose drag the 3-D scene implements" + (
+                    f"; {', '.join(later)} come here in a later release (train and evaluate them in the lab)"
+                    if later else ""))
             self.model = gui.add_dropdown("Model", (f"default-{envs[0]}",), initial_value=f"default-{envs[0]}",
                                           hint="The shipped model, then every succeeded train job of this scene")
             self.refresh = gui.add_button("Refresh models", hint="List train jobs that finished since")
@@ -138,7 +158,7 @@ class Panel:
         self._accepted: dict[str, Any] = {
             "env": envs[0], "model": f"default-{envs[0]}", "planner": "gradient", ITERATIONS.label: _DEFAULT_ITERATIONS,
             RESTARTS.label: _DEFAULT_RESTARTS, STEP_SIZE.label: _DEFAULT.step_size, "time": 0.0}
-        self._bind(self.env, "env", lambda h: self._checked_choice(h, "env", "scene", self._envs))
+        self._bind(self.env, "env", self._checked_env)
         self._bind(self.model, "model", self._checked_model)
         self._bind(self.planner, "planner", lambda h: self._checked_choice(h, "planner", "planner", tuple(PLANNERS)))
         for slider, bounds in ((self.iterations, ITERATIONS), (self.step_size, STEP_SIZE),
@@ -191,6 +211,15 @@ class Panel:
             self._revert(handle, key)
             raise
         self._accepted[key] = value
+        return value
+
+    def _checked_env(self, handle: Any) -> str:
+        try:
+            value = checked_scene(handle.value)
+        except InputError:
+            self._revert(handle, "env")
+            raise
+        self._accepted["env"] = value
         return value
 
     def _checked_model(self, handle: Any) -> str:
@@ -273,21 +302,23 @@ class Panel:
         self.curiosity.data = (k, np.asarray(scores, dtype=np.float64))
 
     def show_readout(self, *, plan: Plan, config: ProbeConfig, pre: Trial, post: Trial, timing: Timing,
-                     restart: int) -> None:
+                     restart: int, space: ActionSpace) -> None:
+        """The pre- and post-MPCu trials side by side: action, curiosity, loss, interaction, the objects moved
+        (of the scene's targets) and every event the scene measures."""
         def row(name: str, a: str, b: str) -> str:
             return f"| {name} | {a} | {b} |"
 
-        def yes(v: bool) -> str:
-            return "yes" if v else "no"
+        def yes(v: bool | None) -> str:
+            return "—" if v is None else "yes" if v else "no"
 
         rows = [
             "| | pre-MPCu | post-MPCu |", "|---|---|---|",
-            row("force", _vector(pre.force), _vector(post.force)),
+            row("action", action_text(pre.action, space), action_text(post.action, space)),
             row("predicted curiosity", f"{pre.predicted_log_error:.2f}", f"{post.predicted_log_error:.2f}"),
             row("model's actual loss", f"{pre.actual_log_error:.2f}", f"{post.actual_log_error:.2f}"),
             row("interaction", yes(pre.interacted), yes(post.interacted)),
-            row("boxes moved", str(pre.boxes_moved), str(post.boxes_moved)),
-            row("toppled", yes(pre.toppled), yes(post.toppled)),
+            row("objects moved", moved_text(pre), moved_text(post)),
+            *(row(event, yes(pre.event(event)), yes(post.event(event))) for event in pre.outcome.events),
         ]
         if config.planner == "gradient":
             source = "your force (restart 0)" if restart == 0 else f"restart {restart} of {config.restarts}"
@@ -300,5 +331,12 @@ class Panel:
         self.readout.content = "\n".join(rows)
 
 
-def _vector(v: FloatArray) -> str:
-    return "(" + ", ".join(f"{x:.1f}" for x in np.asarray(v).reshape(-1)) + f"), {np.linalg.norm(v):.1f} N"
+def action_text(action: FloatArray, space: ActionSpace) -> str:
+    """One action for the readout: ``fx -14.0, fz 6.0 (15.2 N)`` for one step, else its size and bound use."""
+    a = np.asarray(action, dtype=float).reshape(space.horizon, space.dim)
+    used = float(space.fraction(a[None])[0])
+    if space.horizon == 1:
+        values = ", ".join(f"{n} {x:.1f}" for n, x in zip(space.names, a[0], strict=True))
+        size = f"{np.linalg.norm(a[0]):.1f} {space.unit}" if space.shape == "ball" else f"{used:.0%} of the limits"
+        return f"{values} ({size})"
+    return f"{space.horizon} x {space.dim} ({space.unit}), {used:.0%} of the limits"

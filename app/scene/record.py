@@ -30,7 +30,8 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings as bindings
 
-from app.recording import _accepts_connections, send_trajectory
+from app.recording import SceneShapes, _accepts_connections, send_trajectory
+from mpcu.envs.base import ActionSpace
 from mpcu.probe import Trial
 from mpcu.state import FloatArray
 from mpcu.storage import atomic_path
@@ -55,10 +56,10 @@ class PlanRecord:
     env: str
     model: str
     planner: str
-    ball_centre: FloatArray
-    """``[3]`` where the force acts."""
+    origin: FloatArray
+    """``[3]`` where the force acts: the actuated body's centre at t = 0."""
     arrow_scale: float
-    """Metres of arrow per newton."""
+    """Metres of arrow per unit of force."""
     dragged: FloatArray
     """``[3]`` the dragged (pre-MPCu) world force."""
     iterates: FloatArray
@@ -68,11 +69,13 @@ class PlanRecord:
     chosen: FloatArray
     """``[3]`` the planner's (post-MPCu) world force."""
     pre: Trial
+    """The dragged action's trial (``pre.action`` is the action ``[H, A]``)."""
     post: Trial
-    box_edge: float
-    ball_radius: float
+    space: ActionSpace
+    """The scene's action space (names and unit of the actions in the readout)."""
+    shapes: SceneShapes
+    """How the scene's rows are drawn (:func:`app.recording.scene_shapes`)."""
     control_dt: float
-    categories: tuple[int, ...]
 
 
 def curiosity_colours(scores: FloatArray) -> np.ndarray:
@@ -344,30 +347,43 @@ def _send_plan(stream: rr.RecordingStream, index: int, plan: PlanRecord) -> None
                         columns=rr.Scalars.columns(scalars=np.asarray(plan.iterate_scores, dtype=float)))
     # Also as a static bar chart: the 3-D views play on the `time` timeline, where the scalars don't show.
     stream.log(f"{root}/curiosity_by_iterate", rr.BarChart(np.asarray(plan.iterate_scores, dtype=float)), static=True)
-    origins = np.tile(plan.ball_centre, (k, 1))
+    origins = np.tile(plan.origin, (k, 1))
     stream.log(f"{root}/force/iterates", rr.Arrows3D(origins=origins, vectors=plan.iterates * plan.arrow_scale,
                                                      colors=curiosity_colours(plan.iterate_scores)), static=True)
     for name, force, rgb in (("dragged", plan.dragged, (150, 150, 150)), ("chosen", plan.chosen, (30, 180, 60))):
-        stream.log(f"{root}/force/{name}", rr.Arrows3D(origins=[plan.ball_centre], vectors=[force * plan.arrow_scale],
+        stream.log(f"{root}/force/{name}", rr.Arrows3D(origins=[plan.origin], vectors=[force * plan.arrow_scale],
                                                        colors=[rgb]), static=True)
     for label, trial in (("pre", plan.pre), ("post", plan.post)):
         for source, states, alpha in (("mujoco", trial.true_states, 255), ("model", trial.predicted_states, 90)):
-            send_trajectory(stream, f"{root}/{label}/{source}", states, box_edge=plan.box_edge,
-                            ball_radius=plan.ball_radius, control_dt=plan.control_dt, categories=plan.categories,
-                            floor=label == "post" and source == "mujoco", alpha=alpha)
+            send_trajectory(stream, f"{root}/{label}/{source}", states, shapes=plan.shapes, control_dt=plan.control_dt,
+                            world=label == "post" and source == "mujoco", alpha=alpha)
     lines = [f"# Plan {index}: {plan.planner} on {plan.env} with model `{plan.model}`", "",
              "| | pre-MPCu (dragged) | post-MPCu (chosen) |", "|---|---|---|"]
+    space = plan.space
     getters: list[tuple[str, Callable[[Trial], str]]] = [
-        ("force (N)", lambda t: np.array2string(t.force, precision=2)),
+        (f"action ({', '.join(space.names)}; {space.unit})",
+         lambda t: np.array2string(np.asarray(t.action).reshape(-1) if space.horizon == 1 else t.action, precision=2)),
         ("predicted curiosity (log error)", lambda t: f"{t.predicted_log_error:.3f}"),
         ("dynamics model's actual log error", lambda t: f"{t.actual_log_error:.3f}"),
         ("interaction", lambda t: "yes" if t.interacted else "no"),
-        ("boxes moved", lambda t: str(t.boxes_moved)),
-        ("toppled", lambda t: "yes" if t.toppled else "no"),
+        ("objects moved", lambda t: moved_text(t)),
+        *((event, functools.partial(_event_text, event)) for event in plan.pre.outcome.events),
     ]
     for name, get in getters:
         lines.append(f"| {name} | {get(plan.pre)} | {get(plan.post)} |")
     stream.log(f"{root}/summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def moved_text(trial: Trial) -> str:
+    """``"2 of 3 (box1, box2)"``: how many of the scene's targets moved, and which."""
+    outcome = trial.outcome
+    moved = [name for name, flag in zip(outcome.targets, outcome.moved[0], strict=True) if flag]
+    return f"{len(moved)} of {len(outcome.targets)}" + (f" ({', '.join(moved)})" if moved else "")
+
+
+def _event_text(event: str, trial: Trial) -> str:
+    flag = trial.event(event)
+    return "—" if flag is None else "yes" if flag else "no"
 
 
 def _blueprint(first: int, end: int) -> rrb.Blueprint:

@@ -19,15 +19,18 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.recording import scene_shapes
 from app.scene.catalog import ModelCatalog, ModelLoadError
-from app.scene.draw import SceneDrawing, limit_force
-from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_name, shown
+from app.scene.draw import ForceFrame, SceneDrawing, body_positions, scene_envs
+from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_scene, shown
 from app.scene.record import PlanRecord, SceneRecorder, SessionArchive, release_streams
-from mpcu.envs import ENV_NAMES, make_env
+from mpcu.envs import make_env
 from mpcu.planners import Plan
 from mpcu.probe import NonFiniteError, Probe, Trial
 from mpcu.state import FloatArray
 
+DEFAULT_PUSH = 0.4
+"""The starting force, as a fraction of the largest: a push straight away from the focus bodies (a miss)."""
 PREVIEW_INTERVAL_S = 0.08
 """Fewest seconds between two plans computed while the gizmo is being dragged."""
 ANIMATION_BUDGET_S = 0.15
@@ -54,40 +57,43 @@ class Session:
 
     def __init__(self, client: viser.ClientHandle, *, catalog: ModelCatalog, live_url: str | None,
                  archive: SessionArchive | None, on_retired: Callable[[], None] = release_streams,
-                 env: str = "tower2d", seed: int | None = None) -> None:
+                 env: str | None = None, seed: int | None = None) -> None:
         """Args:
             client: the browser's viser handle.
             catalog: the models offered.
             live_url: the lab's rerun gRPC proxy (``None``: no live stream).
             archive: where the session's ``.rrd`` is saved when it closes (``None``: nowhere).
             on_retired: called when a rerun stream of this session is done with (see :class:`SceneRecorder`).
-            env: the scene shown first.
+            env: the scene shown first (default: the first of :func:`~app.scene.draw.scene_envs`).
             seed: the layouts' seed (default: the client id).
         """
         self.client = client
         self.catalog = catalog
         self.archive = archive
         self.id = f"{int(time.time())}-{client.client_id}"
+        env = env if env is not None else scene_envs()[0]
         self.recorder = SceneRecorder(self.id, live_url=live_url, on_retired=on_retired)
         self.plans_done = 0
         self._rng = np.random.default_rng(seed if seed is not None else client.client_id)
         self._cond = threading.Condition()
-        self._latest: tuple[str, FloatArray, float] | None = None  # (kind, world force, t_received)
+        self._latest: tuple[str, FloatArray, float] | None = None  # (kind, action [H, A], t_received)
         self._control: collections.deque[tuple[str | None, Callable[[], None]]] = collections.deque()
         self._closed = False
         self._drag_refused = False
         self._full_reported = False
         self._last_preview = 0.0
         self._probe: Probe | None = None
+        self._frame_of: ForceFrame | None = None
         self._env_name = env
         self._model_id = f"default-{env}"
         self._layout_seed = int(self._rng.integers(1 << 31))
-        self._force: FloatArray = np.zeros(3)
+        self._action: FloatArray | None = None
+        """The dragged action ``[H, A]`` (``None`` until a scene is loaded)."""
         self._result: tuple[Plan, Trial, Trial] | None = None
         self._frame = 0
         self._playing = True
         self._next_frame_at = 0.0
-        self.panel = Panel(client, envs=ENV_NAMES, on_event=self._on_panel)
+        self.panel = Panel(client, envs=scene_envs(), on_event=self._on_panel)
         self.drawing = SceneDrawing(client, on_drag=self._on_drag)
         self._thread = threading.Thread(target=self._loop, name=f"scene-session-{client.client_id}", daemon=True)
         self._thread.start()
@@ -117,15 +123,15 @@ class Session:
             self.panel.error(f"too many changes at once: {MAX_PENDING_CHANGES} are waiting; later ones are ignored")
         return not full
 
-    def request_plan(self, kind: str, world_force: FloatArray, received: float) -> None:
-        """Ask for a plan from ``world_force``: ``preview`` (while dragging) or ``full`` (on release)."""
+    def request_plan(self, kind: str, action: FloatArray, received: float) -> None:
+        """Ask for a plan from ``action [H, A]``: ``preview`` (while dragging) or ``full`` (on release)."""
         with self._cond:
-            self._latest = (kind, np.asarray(world_force, dtype=float), received)
+            self._latest = (kind, np.asarray(action, dtype=float), received)
             self._cond.notify()
 
-    def _on_drag(self, phase: str, world_force: FloatArray) -> None:
+    def _on_drag(self, phase: str, action: FloatArray) -> None:
         now = time.perf_counter()
-        if not np.all(np.isfinite(world_force)):
+        if not np.all(np.isfinite(action)):
             # Refused at the input: no plan runs, the gizmo goes back to the last force (said once per drag).
             if not self._drag_refused or phase == "start":
                 self._drag_refused = True
@@ -133,10 +139,10 @@ class Session:
             return
         self._drag_refused = False
         if phase == "end":
-            self.request_plan("full", world_force, now)
+            self.request_plan("full", action, now)
         elif phase == "update" and now - self._last_preview >= PREVIEW_INTERVAL_S:
             self._last_preview = now
-            self.request_plan("preview", world_force, now)
+            self.request_plan("preview", action, now)
 
     def _on_panel(self, event: str, value: Any) -> None:
         """A user change, its value already checked by the panel (the model's existence is checked here)."""
@@ -153,7 +159,7 @@ class Session:
         elif event == "refresh_models":
             self.post(self._refresh_models, key="refresh_models")
         elif event == "planner":
-            self.post(lambda: self.request_plan("full", self._force, time.perf_counter()), key="planner")
+            self.post(self._replan, key="planner")
         elif event == "play":
             self.post(lambda: self._set_playing(bool(value)))
         elif event == "time":
@@ -226,8 +232,13 @@ class Session:
                  if t is not None]
         return min(times) if times else None
 
+    def _replan(self) -> None:
+        if self._action is not None:
+            self.request_plan("full", self._action, time.perf_counter())
+
     def _refuse_drag(self) -> None:
-        self.drawing.set_force(self._force)  # the gizmo goes back to the last force
+        if self._action is not None:
+            self.drawing.set_action(self._action)  # the gizmo goes back to the last force
         raise InputError("the dragged force is not finite: the gizmo went back to the last force")
 
     # -- scene, model and layout -----------------------------------------------------------------------
@@ -236,7 +247,7 @@ class Session:
         self.panel.set_models(options, self._model_id)
 
     def _load(self, *, env: str, model_id: str, new_layout: bool, reset: bool = False) -> None:
-        checked_name("scene", env, ENV_NAMES)
+        checked_scene(env)
         try:
             known = [m for m, _ in self.catalog.models(env)] if len(model_id) <= MAX_NAME_LENGTH else []
             if model_id not in known:
@@ -252,54 +263,60 @@ class Session:
         if new_layout:
             self._layout_seed = int(self._rng.integers(1 << 31))
         scene = make_env(env)
+        frame = ForceFrame(scene)
         layout = scene.sample_layouts(1, generator=np.random.default_rng(self._layout_seed))
         probe = Probe(scene, models, layout)
         if self._probe is not None:
             self._probe.close()
-        self._probe, self._env_name, self._model_id = probe, env, model_id
+        self._probe, self._frame_of, self._env_name, self._model_id = probe, frame, env, model_id
         self._result = None
         self.panel.set_env(env, horizon=scene.horizon, step=scene.control_dt)
         self._refresh_models()
-        self.drawing.build(probe, reset_camera=env_changed or new_layout or reset)
-        if env_changed or new_layout or reset or not np.any(self._force):
-            self._force = self._default_force(probe)
-        self.drawing.set_force(self._force)
-        self.request_plan("full", self._force, time.perf_counter())
+        self.drawing.build(probe, frame, reset_camera=env_changed or new_layout or reset)
+        if env_changed or new_layout or reset or self._action is None or not np.any(self._action):
+            self._action = self._default_action(probe, frame)
+        self.drawing.set_action(self._action)
+        self.request_plan("full", self._action, time.perf_counter())
 
     @staticmethod
-    def _default_force(probe: Probe) -> FloatArray:
-        """A push of 40% of the maximum straight away from the tower: a miss, for MPCu to improve on."""
-        away = probe.ball_centre - probe.initial_states[1, 0:3]
+    def _default_action(probe: Probe, frame: ForceFrame) -> FloatArray:
+        """A push of :data:`DEFAULT_PUSH` of the largest force along the floor, straight away from the view's focus
+        bodies: a miss, for MPCu to improve on."""
+        focus = body_positions(probe.env, probe.qpos[0], probe.env.view.focus).mean(axis=0)
+        away = probe.actuated_position - focus
         away[2] = 0.0
         away /= max(float(np.linalg.norm(away)), 1e-9)
-        return np.asarray(away * 0.4 * probe.env.max_force)
+        return frame.clamp(frame.to_action(away * DEFAULT_PUSH * frame.space.limit[0]))
 
     # -- planning ----------------------------------------------------------------------------------
-    def _plan(self, kind: str, world_force: FloatArray, received: float) -> None:
-        probe = self._probe
-        if probe is None:
+    def _plan(self, kind: str, dragged: FloatArray, received: float) -> None:
+        probe, frame = self._probe, self._frame_of
+        if probe is None or frame is None:
             return
         env = probe.env
-        if not np.all(np.isfinite(world_force)):
+        if dragged.shape != (frame.space.horizon, frame.space.dim):
+            return  # dragged in the scene shown before this one
+        if not np.all(np.isfinite(dragged)):
             raise InputError("the dragged force is not finite")
-        action = probe.clamp(world_to_action(limit_force(world_force, env.max_force), env.action_dim))
-        self._force = env.world_force(action[None])[0]
+        action = frame.clamp(dragged)
+        self._action = action
+        world = frame.to_world(action)
         config = self.panel.probe_config()
         plan = probe.plan(action, config)
         planned = time.perf_counter()
         path, scores = animated_path(plan)
-        world_path = env.world_force(path)
-        chosen = env.world_force(plan.action.double().numpy())[0]
-        self.drawing.set_force(self._force)
+        world_path = frame.to_world(path)
+        chosen = frame.to_world(plan.action.double().numpy())
+        self.drawing.set_action(action)
         self.drawing.show_iterates(world_path[:1], scores[:1])
         self.client.flush()
         first = time.perf_counter()
         if kind == "preview":
             self.drawing.show_iterates(world_path, scores)
-            self.drawing.show_restarts(plan, env.world_force)
+            self.drawing.show_restarts(plan)
             self.panel.show_curiosity(scores)
             return
-        trials = probe.trials(np.stack([action, plan.action[0].double().numpy()]))
+        trials = probe.trials(np.stack([action, plan.action.double().numpy()]))
         pre, post = trials
         frame_s = min(0.03, ANIMATION_BUDGET_S / max(1, len(world_path) - 1))
         for k in range(2, len(world_path) + 1):
@@ -307,7 +324,7 @@ class Session:
                 return
             time.sleep(frame_s)
             self.drawing.show_iterates(world_path[:k], scores[:k])
-        self.drawing.show_restarts(plan, env.world_force)
+        self.drawing.show_restarts(plan)
         self.drawing.show_chosen(chosen)
         self._result = (plan, pre, post)
         self._frame = 0
@@ -319,15 +336,14 @@ class Session:
         shown = time.perf_counter()
         timing = Timing(plan_s=planned - received, first_iterate_s=first - received, trajectories_s=shown - received)
         self.panel.show_readout(plan=plan, config=config, pre=pre, post=post, timing=timing,
-                                restart=plan.best_restart)
+                                restart=plan.best_restart, space=env.action_space)
         self.panel.show_curiosity(scores)
         self.panel.set_time(0.0)
         self.recorder.log(PlanRecord(
-            env=env.name, model=self._model_id, planner=config.planner, ball_centre=probe.ball_centre,
-            arrow_scale=self.drawing.arrow_scale, dragged=self._force, iterates=world_path, iterate_scores=scores,
-            chosen=chosen, pre=pre, post=post, box_edge=env.box_edge,
-            ball_radius=float(env.model.geom_size[env.model.body_geomadr[1], 0]), control_dt=env.control_dt,
-            categories=env.categories))
+            env=env.name, model=self._model_id, planner=config.planner, origin=self.drawing.centre.copy(),
+            arrow_scale=self.drawing.arrow_scale, dragged=world, iterates=world_path, iterate_scores=scores,
+            chosen=chosen, pre=pre, post=post, space=env.action_space, shapes=scene_shapes(env),
+            control_dt=env.control_dt))
         self.plans_done += 1  # last: a reader that sees the count also sees the plan's record
 
     # -- playback ----------------------------------------------------------------------------------
@@ -374,19 +390,13 @@ class Session:
         self.client.send_file_download(f"mpcu-scene-{self.id}.rrd", self.recorder.export())
 
 
-def world_to_action(world: FloatArray, action_dim: int) -> FloatArray:
-    """A world-frame force ``[3]`` as a scene action (``(fx, fz)`` in planar scenes)."""
-    w = np.asarray(world, dtype=float)
-    return np.array([w[0], w[2]]) if action_dim == 2 else w.copy()
-
-
 def animated_path(plan: Plan) -> tuple[FloatArray, FloatArray]:
-    """The search path the scene animates (``[K, A]`` forces, ``[K]`` scores).
+    """The search path the scene animates (``[K, H, A]`` actions, ``[K]`` scores).
 
-    For ``gradient`` it is restart 0, the ascent that starts at the dragged force; the chosen force may
+    For ``gradient`` it is restart 0, the ascent that starts at the dragged action; the chosen action may
     come from another restart (:attr:`Plan.best_restart`), drawn faintly. Other planners animate their
     own best-so-far path.
     """
     if plan.all_iterates is not None and plan.all_scores is not None:
-        return plan.all_iterates[:, 0, 0].double().numpy(), plan.all_scores[:, 0].double().numpy()
-    return plan.iterates[:, 0].double().numpy(), plan.iterate_scores.double().numpy()
+        return plan.all_iterates[:, 0].double().numpy(), plan.all_scores[:, 0].double().numpy()
+    return plan.iterates.double().numpy(), plan.iterate_scores.double().numpy()
