@@ -27,8 +27,8 @@ from pydantic import ConfigDict, TypeAdapter
 from app.db import JobStore, Status, StoreFullError, TransitionError, is_disk_full
 from mpcu.data import GenerateConfig
 from mpcu.evaluate import EvalJobConfig
+from mpcu.learn.train import TrainJobConfig
 from mpcu.storage import remove_scratch
-from mpcu.train import TrainJobConfig
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=256, strict=True)
 
@@ -267,6 +267,7 @@ def _run_train(
     from mpcu.data import generate
     from mpcu.envs import make_env
     from mpcu.evaluate import EvalConfig, evaluate
+    from mpcu.learn.train import train
     from mpcu.progress import Progress
     from mpcu.storage import (
         load_dataset,
@@ -275,7 +276,6 @@ def _run_train(
         save_train_state,
         write_json,
     )
-    from mpcu.train import train
 
     env = make_env(cfg.env)
     # One bar over the job's stages: scenarios generated, optimiser steps, evaluation episodes.

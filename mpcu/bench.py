@@ -31,11 +31,11 @@ import torch
 from mpcu.data import GenerateConfig, generate, sample_actions
 from mpcu.envs import make_env
 from mpcu.evaluate import EvalConfig, evaluate, held_out_cases, measure
-from mpcu.models import to_model_state
-from mpcu.planners import PLANNERS
+from mpcu.learn.models import to_model_state
+from mpcu.learn.train import default_preset, heldout_calibration, train
+from mpcu.plan.planners import PLANNERS
 from mpcu.sim import Simulator, default_threads, engine_scenario_rate, simulate
 from mpcu.storage import default_run_dir, load_dataset, load_run
-from mpcu.train import default_preset, heldout_calibration, train
 
 Printer = Callable[[str], None]
 DEFAULT_SECTIONS = ("planners", "calibration", "scenes", "budget", "trap")

@@ -18,7 +18,7 @@ from typing import Any, NoReturn
 from tqdm import tqdm
 
 from mpcu.envs import ENV_NAMES, make_env
-from mpcu.planners import PLANNERS
+from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
 EXIT_USAGE = 2
@@ -101,8 +101,8 @@ def _train_cmd(args: argparse.Namespace) -> None:
     import dataclasses
 
     from mpcu.data import GenerateConfig, generate
+    from mpcu.learn.train import TrainConfig, default_preset, train
     from mpcu.storage import default_run_dir, load_dataset, save_run
-    from mpcu.train import TrainConfig, default_preset, train
 
     if args.preset == "default":
         if args.env is None:
@@ -145,7 +145,7 @@ def _last(history: list[dict[str, float]], key: str) -> float:
 
 def _evaluate_cmd(args: argparse.Namespace) -> None:
     from mpcu.evaluate import EvalConfig, evaluate, export_records, load_cases
-    from mpcu.planners import make_planner
+    from mpcu.plan.planners import make_planner
     from mpcu.storage import default_run_dir, load_run, write_json
 
     env = make_env(args.env)

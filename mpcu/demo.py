@@ -9,8 +9,8 @@ from pathlib import Path
 
 from mpcu.data import GenerateConfig, generate
 from mpcu.evaluate import EvalConfig, evaluate
+from mpcu.learn.train import TrainConfig, train
 from mpcu.storage import default_run_dir, load_dataset, load_run, save_run
-from mpcu.train import TrainConfig, train
 
 
 def run(*, env: str, scenarios: int, steps: int, episodes: int, out: Callable[[str], None]) -> None:

@@ -33,9 +33,9 @@ from mpcu.checks import NonFiniteError, check_seed
 from mpcu.data import sample_actions
 from mpcu.envs import Layout, check_env_name, make_env
 from mpcu.envs.base import MOVED_FRACTION, Env, Outcome
-from mpcu.models import TrainedModels, to_model_state
-from mpcu.objectives import curiosity_objective
-from mpcu.planners import PLANNERS, make_planner
+from mpcu.learn.models import TrainedModels, to_model_state
+from mpcu.plan.objectives import curiosity_objective
+from mpcu.plan.planners import PLANNERS, make_planner
 from mpcu.progress import Progress, ProgressFn
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray

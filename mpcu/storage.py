@@ -38,10 +38,10 @@ import numpy as np
 import torch
 
 from mpcu.envs.base import Layout
-from mpcu.models import CuriosityModel, DynamicsModel, ModelConfig, TrainedModels
+from mpcu.learn.models import CuriosityModel, DynamicsModel, ModelConfig, TrainedModels
 
 if TYPE_CHECKING:
-    from mpcu.train import TrainState
+    from mpcu.learn.train import TrainState
 from mpcu.state import FloatArray
 
 DATASET_FORMAT = 2
@@ -296,7 +296,7 @@ def load_train_state(path: str | os.PathLike[str]) -> TrainState:
     Raises:
         CheckpointError: missing or unreadable.
     """
-    from mpcu.train import TrainState  # train imports this module
+    from mpcu.learn.train import TrainState  # train imports this module
 
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)

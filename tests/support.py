@@ -15,8 +15,8 @@ import numpy.typing as npt
 import torch
 
 from mpcu.data import GenerateConfig, generate
+from mpcu.learn.train import TrainConfig, TrainResult, train
 from mpcu.storage import Dataset, load_dataset, save_run
-from mpcu.train import TrainConfig, TrainResult, train
 
 Array = npt.NDArray[np.floating[Any]]
 REPO_ROOT = Path(__file__).resolve().parent.parent

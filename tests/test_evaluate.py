@@ -28,9 +28,9 @@ from mpcu.evaluate import (
     parse_cases,
     world_force,
 )
-from mpcu.models import to_model_state
-from mpcu.objectives import curiosity_objective
-from mpcu.planners import PLANNERS
+from mpcu.learn.models import to_model_state
+from mpcu.plan.objectives import curiosity_objective
+from mpcu.plan.planners import PLANNERS
 from mpcu.sim import Simulator, simulate
 from mpcu.state import JOINT_Q
 from tests.support import TinyRuns, body_positions, plain_replay

@@ -10,7 +10,7 @@ import pytest
 
 from tests.support import REPO_ROOT, cli_env
 
-CORE_MODULES = ("mpcu", "mpcu.cli", "mpcu.train", "mpcu.evaluate", "mpcu.planners", "mpcu.bench")
+CORE_MODULES = ("mpcu", "mpcu.cli", "mpcu.learn.train", "mpcu.evaluate", "mpcu.plan.planners", "mpcu.bench")
 BANNED = ("fastapi", "starlette", "pydantic", "uvicorn", "viser", "rerun", "app")
 
 

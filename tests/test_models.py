@@ -1,4 +1,4 @@
-"""Dynamics and curiosity models (mpcu.models) and the shipped default models."""
+"""Dynamics and curiosity models (mpcu.learn.models) and the shipped default models."""
 
 from __future__ import annotations
 
@@ -12,11 +12,11 @@ import pytest
 import torch
 
 from mpcu.envs import ENV_NAMES, make_env
-from mpcu.models import MODEL_FEATURES, TrainedModels, pose_error, relative_inputs, to_model_state
-from mpcu.objectives import curiosity_objective
+from mpcu.learn.models import MODEL_FEATURES, TrainedModels, pose_error, relative_inputs, to_model_state
+from mpcu.learn.train import model_config_for
+from mpcu.plan.objectives import curiosity_objective
 from mpcu.state import N_FEATURES
 from mpcu.storage import default_run_dir, load_run
-from mpcu.train import model_config_for
 from tests.support import TinyRuns
 
 

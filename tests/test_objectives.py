@@ -1,4 +1,4 @@
-"""Objectives (mpcu.objectives): differentiable maps from actions [B, H, A] to scores [B]."""
+"""Objectives (mpcu.plan.objectives): differentiable maps from actions [B, H, A] to scores [B]."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from mpcu.envs import ENV_NAMES, make_env
-from mpcu.models import M_POS, to_model_state
-from mpcu.objectives import curiosity_objective, goal_objective
-from mpcu.planners import make_planner
+from mpcu.learn.models import M_POS, to_model_state
+from mpcu.plan.objectives import curiosity_objective, goal_objective
+from mpcu.plan.planners import make_planner
 from tests.support import TinyRuns
 
 

@@ -1,4 +1,4 @@
-"""Planners (mpcu.planners) on closed-form objectives, for every registered planner, in ball and box action spaces."""
+"""Planners (mpcu.plan.planners) on closed-form objectives, every planner, in ball and box action spaces."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from mpcu.envs import ENV_NAMES, ActionSpace, make_env
-from mpcu.planners import PLANNERS, Objective, Plan, make_planner
+from mpcu.plan.planners import PLANNERS, Objective, Plan, make_planner
 
 SEARCHING = sorted(name for name in PLANNERS if name != "random")
 ACTION_DIMS = sorted({make_env(n).action_space.dim for n in ENV_NAMES if make_env(n).action_space.shape == "ball"})

@@ -1,4 +1,4 @@
-"""The interactive scene's science (mpcu.probe): plans from a given action, MuJoCo and the model side by side."""
+"""The interactive scene's science (mpcu.plan.probe): plans from a given action, MuJoCo and the model side by side."""
 
 from __future__ import annotations
 
@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from mpcu.envs import ENV_NAMES, Layout, make_env
-from mpcu.models import to_model_state
-from mpcu.probe import NonFiniteError, Probe, ProbeConfig, model_to_object_states
+from mpcu.learn.models import to_model_state
+from mpcu.learn.train import scenario_errors
+from mpcu.plan.probe import NonFiniteError, Probe, ProbeConfig, model_to_object_states
 from mpcu.sim import simulate
 from mpcu.storage import default_run_dir, load_run
-from mpcu.train import scenario_errors
 from tests.support import Array, body_positions
 
 TOWERS = ("tower2d", "tower3d")

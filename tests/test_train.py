@@ -1,4 +1,4 @@
-"""Training (mpcu.train) and checkpoints (mpcu.storage.save_run / load_run)."""
+"""Training (mpcu.learn.train) and checkpoints (mpcu.storage.save_run / load_run)."""
 
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ import torch
 
 from mpcu.checks import NonFiniteError
 from mpcu.envs import ENV_NAMES, TowerEnv, make_env
-from mpcu.models import Normaliser, pose_error, relative_inputs, to_model_state
-from mpcu.objectives import predicted_log_error
+from mpcu.learn.models import Normaliser, pose_error, relative_inputs, to_model_state
+from mpcu.learn.train import TrainConfig, planning_inputs, scenario_errors, train, window_errors
+from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress
 from mpcu.storage import CheckpointError, load_dataset, load_run, save_run
-from mpcu.train import TrainConfig, planning_inputs, scenario_errors, train, window_errors
 from tests.support import TINY_TRAIN, TinyRuns, state_dicts_equal
 
 TOWERS = ("tower2d", "tower3d")

@@ -12,7 +12,7 @@ import mpcu
 from app.jobs import KINDS, has_shipped_model, shipped_models
 from app.lab import Lab, LabDep
 from mpcu.envs import ENV_NAMES, make_env
-from mpcu.planners import PLANNERS
+from mpcu.plan.planners import PLANNERS
 
 STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"
 

@@ -8,7 +8,7 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
-from mpcu.models import TrainedModels
+from mpcu.learn.models import TrainedModels
 from mpcu.storage import load_run
 
 ModelLister = Callable[[str], list[tuple[str, str]]]

@@ -22,8 +22,8 @@ from app.scene.geometry import BodySet, Style, add_static
 from app.scene.record import curiosity_colours
 from mpcu.envs import ENV_NAMES, Env, make_env
 from mpcu.evaluate import world_force
-from mpcu.planners import Plan
-from mpcu.probe import Probe, Trial
+from mpcu.plan.planners import Plan
+from mpcu.plan.probe import Probe, Trial
 from mpcu.state import POS, FloatArray
 
 ARROW_LENGTH = 0.5

@@ -20,8 +20,8 @@ import viser.uplot
 from app.scene.draw import draggable, scene_envs
 from app.scene.record import moved_text
 from mpcu.envs import ENV_NAMES, ActionSpace, make_env
-from mpcu.planners import PLANNERS, GradientPlanner, Plan
-from mpcu.probe import ProbeConfig, Trial
+from mpcu.plan.planners import PLANNERS, GradientPlanner, Plan
+from mpcu.plan.probe import ProbeConfig, Trial
 from mpcu.state import FloatArray
 
 if TYPE_CHECKING:

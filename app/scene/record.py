@@ -32,7 +32,7 @@ import rerun_bindings as bindings
 
 from app.recording import SceneShapes, _accepts_connections, send_trajectory
 from mpcu.envs.base import ActionSpace
-from mpcu.probe import Trial
+from mpcu.plan.probe import Trial
 from mpcu.state import FloatArray
 from mpcu.storage import atomic_path
 

@@ -25,8 +25,8 @@ from app.scene.draw import ForceFrame, SceneDrawing, body_positions, scene_envs
 from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_scene, shown
 from app.scene.record import PlanRecord, SceneRecorder, SessionArchive, release_streams
 from mpcu.envs import make_env
-from mpcu.planners import Plan
-from mpcu.probe import NonFiniteError, Probe, Trial
+from mpcu.plan.planners import Plan
+from mpcu.plan.probe import NonFiniteError, Probe, Trial
 from mpcu.state import FloatArray
 
 DEFAULT_PUSH = 0.4

@@ -18,12 +18,12 @@ import torch
 from mpcu.checks import NonFiniteError as NonFiniteError  # re-exported: the scene catches it from here
 from mpcu.envs import Layout, make_env
 from mpcu.envs.base import Env, Outcome
-from mpcu.models import M_POS, M_ROT, TrainedModels, to_model_state
-from mpcu.objectives import curiosity_objective, predicted_log_error
-from mpcu.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, make_planner
+from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
+from mpcu.learn.train import scenario_errors
+from mpcu.plan.objectives import curiosity_objective, predicted_log_error
+from mpcu.plan.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, make_planner
 from mpcu.sim import Simulator
 from mpcu.state import CATEGORY, LINVEL, N_FEATURES, POS, RPY, FloatArray, matrix_to_rpy, rot6d_to_matrix
-from mpcu.train import scenario_errors
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

@@ -14,8 +14,8 @@ import math
 import torch
 
 from mpcu.envs.base import ActionSpace
-from mpcu.models import M_POS, TrainedModels
-from mpcu.planners import Objective
+from mpcu.learn.models import M_POS, TrainedModels
+from mpcu.plan.planners import Objective
 
 
 def predicted_log_error(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor,

@@ -6,7 +6,7 @@ Here the curiosity model is fitted to the *trained* dynamics model's errors on s
 never trained on (a share of the data kept from it), so what MPCu ascends is where the shipped
 dynamics model is wrong on new data, not where it failed to fit its own training set. The
 curiosity target is per action step (the mean one-step error over the control steps the step
-covers, see :class:`mpcu.models.CuriosityModel`); its calibration is reported on held-out data.
+covers, see :class:`mpcu.learn.models.CuriosityModel`); its calibration is reported on held-out data.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ import torch
 from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import check_env_name, make_env
 from mpcu.envs.base import ActionSpace, Env, displacement_outcome
-from mpcu.models import (
+from mpcu.learn.models import (
     CuriosityModel,
     DynamicsModel,
     ModelConfig,
@@ -33,7 +33,7 @@ from mpcu.models import (
     row_scales,
     to_model_state,
 )
-from mpcu.objectives import predicted_log_error
+from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.storage import Dataset
 
@@ -195,7 +195,7 @@ def planning_inputs(dynamics: DynamicsModel, space: ActionSpace, model_states: t
     """The states the curiosity model sees where each action step begins, ``[S, H, N, 15]``.
 
     At planning time MPCu feeds it the dynamics model's own open-loop prediction from the first
-    state (:func:`mpcu.objectives.predicted_log_error`), so it trains on the same: the rollout of
+    state (:func:`mpcu.plan.objectives.predicted_log_error`), so it trains on the same: the rollout of
     ``dynamics`` under the scenario's actions, not MuJoCo's true states. Trained on true states, it
     would meet predicted ones only when planning, and gradient ascent finds where the two differ
     (predicted states no true scenario reaches, scored as curious) rather than where the dynamics
@@ -409,7 +409,7 @@ def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Ten
                         object_states: Any) -> dict[str, float]:
     """Calibration of what MPCu ascends on scenarios neither model trained on.
 
-    Predicted: the objective over the horizon (:func:`mpcu.objectives.predicted_log_error`, along the
+    Predicted: the objective over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`, along the
     dynamics model's own rollout); actual: ``log`` of the dynamics model's mean one-step error on
     MuJoCo's trajectory; hits: an object moved (``object_states [S, T + 1, N, F]``).
     """

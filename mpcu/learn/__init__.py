@@ -1,0 +1,1 @@
+"""Learning: the dynamics and curiosity models and how they are trained."""
