@@ -113,6 +113,19 @@ def test_curiosity_set_is_apart_from_the_dynamics_training_set(env_name: str, ti
     assert not torch.allclose(models.curiosity.inputs.mean, curiosity_inputs(train_set).mean)
 
 
+@pytest.mark.parametrize("env_name", ENV_NAMES)
+def test_curiosity_keeps_the_step_with_the_lowest_validation_loss(env_name: str, tiny: TinyRuns) -> None:
+    result = tiny.run(env_name).result
+    rows = [r for r in result.history if "curiosity_val_loss" in r]
+    assert rows, "the curiosity phase reports its validation loss"
+    best = min(rows, key=lambda r: r["curiosity_val_loss"])
+    config = TINY_TRAIN
+    assert result.summary["curiosity_best_step"] == best["step"] - config.steps
+    # The kept model's held-out loss is the one reported (not the last step's, unless the last is best).
+    kept = next(r for r in rows if r["step"] == best["step"])
+    assert result.summary["heldout_curiosity_loss"] == pytest.approx(kept["heldout_curiosity_loss"], rel=1e-5)
+
+
 @pytest.mark.parametrize("env_name", TOWERS)
 def test_one_step_scenario_errors_are_the_first_releases_mean_one_step_error(env_name: str, tiny: TinyRuns) -> None:
     env = make_env(env_name)

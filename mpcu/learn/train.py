@@ -11,6 +11,7 @@ covers, see :class:`mpcu.learn.models.CuriosityModel`); its calibration is repor
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -363,9 +364,24 @@ def train(
     cur.target.fit(log_err[cur_idx].reshape(-1, 1))
     y = cur.target(log_err.reshape(-1, 1)).reshape(log_err.shape)
     h = space.horizon
-    cur_samples = (cur_idx[:, None] * h + torch.arange(h)).flatten()  # (scenario, step) pairs, flat
-    hold_samples = (hold_idx[:, None] * h + torch.arange(h)).flatten()
+    # A tenth of the curiosity set (by scenario) picks the step to keep: with 20 action steps of a
+    # 100-number torque sequence the regression overfits long before its last step (arm3d's held-out
+    # loss rose from 0.58 at step 500 to 0.71 at 6000), and an overfit curiosity model is what
+    # gradient ascent exploits.
+    n_val = max(1, len(cur_idx) // 10)
+
+    def pairs(scenarios: torch.Tensor) -> torch.Tensor:
+        return (scenarios[:, None] * h + torch.arange(h)).flatten()  # (scenario, step) pairs, flat
+
+    cur_samples, val_samples, hold_samples = pairs(cur_idx[n_val:]), pairs(cur_idx[:n_val]), pairs(hold_idx)
     flat_s, flat_a, flat_y = s_k.flatten(0, 1), action.flatten(0, 1), y.flatten()
+
+    def cur_loss(samples: torch.Tensor) -> float:
+        with torch.no_grad():
+            ev = samples[:50_000]
+            return float(((cur(flat_s[ev], flat_a[ev]) - flat_y[ev]) ** 2).mean())
+
+    best_val, best_step, best_state = math.inf, 0, copy.deepcopy(cur.state_dict())
     opt_c = torch.optim.Adam(cur.parameters(), lr=config.lr)
     for step in range(config.curiosity_steps):
         if should_stop():
@@ -379,13 +395,14 @@ def train(
         loss.backward()
         opt_c.step()
         if (step + 1) % config.eval_every == 0 or step + 1 == config.curiosity_steps:
-            with torch.no_grad():
-                ev = hold_samples[:50_000]
-                ho_loss = ((cur(flat_s[ev], flat_a[ev]) - flat_y[ev]) ** 2).mean()
+            val = cur_loss(val_samples)
+            if val < best_val:
+                best_val, best_step, best_state = val, step + 1, copy.deepcopy(cur.state_dict())
             report(config.steps + step + 1, "curiosity", {
-                "curiosity_loss": float(loss.detach()), "heldout_curiosity_loss": float(ho_loss),
-                "lr": opt_c.param_groups[0]["lr"],
+                "curiosity_loss": float(loss.detach()), "curiosity_val_loss": val,
+                "heldout_curiosity_loss": cur_loss(hold_samples), "lr": opt_c.param_groups[0]["lr"],
             })
+    cur.load_state_dict(best_state)
     cur.eval()
     models = TrainedModels(dynamics=dyn, curiosity=cur, env=env.name, meta={})
     calib = heldout_calibration(models, env, states[hold_idx[:5000]], action[hold_idx[:5000]],
@@ -395,7 +412,8 @@ def train(
         "train_seconds": time.perf_counter() - t0,
         "heldout_dynamics_loss": last_dyn["heldout_dynamics_loss"],
         "heldout_dynamics_pose_error": last_dyn["heldout_dynamics_pose_error"],
-        "heldout_curiosity_loss": history[-1]["heldout_curiosity_loss"],
+        "heldout_curiosity_loss": cur_loss(hold_samples),
+        "curiosity_best_step": float(best_step),
         "train_scenarios": float(len(train_idx)),
         "curiosity_scenarios": float(len(cur_idx)),
         "heldout_scenarios": float(len(hold_idx)),
