@@ -24,12 +24,11 @@ import torch
 from app.recording import (
     RecordingError,
     TrainRecorder,
-    _link_poses,
     metric_entity_path,
     rpy_to_quaternion,
-    scene_shapes,
     verify_rrd,
 )
+from app.trajectories import _link_poses, scene_shapes
 from app.viewer import LiveViewer, rerun_cli
 from mpcu.envs import make_env
 from mpcu.sim import Simulator

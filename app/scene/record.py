@@ -30,8 +30,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings as bindings
 
-from app.recording import SceneShapes, _accepts_connections, send_trajectory
-from mpcu.envs.base import ActionSpace
+from app.recording import _accepts_connections
+from app.trajectories import SceneShapes, send_trajectory
+from mpcu.envs.actions import ActionSpace
 from mpcu.plan.probe import Trial
 from mpcu.state import FloatArray
 from mpcu.storage import atomic_path
@@ -74,7 +75,7 @@ class PlanRecord:
     space: ActionSpace
     """The scene's action space (names and unit of the actions in the readout)."""
     shapes: SceneShapes
-    """How the scene's rows are drawn (:func:`app.recording.scene_shapes`)."""
+    """How the scene's rows are drawn (:func:`app.trajectories.scene_shapes`)."""
     control_dt: float
 
 

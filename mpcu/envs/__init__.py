@@ -8,9 +8,10 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 
+from mpcu.envs.actions import ActionSpace
 from mpcu.envs.arm2d import make_arm2d
 from mpcu.envs.arm3d import make_arm3d
-from mpcu.envs.base import ActionSpace, Env, Layout, Outcome, Row, ViewHints
+from mpcu.envs.base import Env, Layout, Outcome, Row, ViewHints
 from mpcu.envs.tower import TowerConfig, TowerEnv, make_tower2d, make_tower3d
 
 REGISTRY: dict[str, Callable[[], Env]] = {

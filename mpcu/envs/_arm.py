@@ -8,8 +8,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from mpcu.envs.actions import ActionSpace, held_ctrl
 from mpcu.envs.base import (
-    ActionSpace,
     BoolArray,
     Layout,
     Outcome,
@@ -20,7 +20,6 @@ from mpcu.envs.base import (
     contact_between,
     displacement_outcome,
     geoms_of,
-    held_ctrl,
 )
 from mpcu.state import (
     ANGVEL,

@@ -12,8 +12,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from mpcu.envs.actions import ActionSpace, held_ctrl
 from mpcu.envs.base import (
-    ActionSpace,
     Camera,
     Layout,
     Outcome,
@@ -24,7 +24,6 @@ from mpcu.envs.base import (
     contact_between,
     displacement_outcome,
     geoms_of,
-    held_ctrl,
 )
 from mpcu.state import (
     ANGVEL,

@@ -23,7 +23,8 @@ import torch
 
 from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import check_env_name, make_env
-from mpcu.envs.base import ActionSpace, Env, displacement_outcome
+from mpcu.envs.actions import ActionSpace
+from mpcu.envs.base import Env, displacement_outcome
 from mpcu.learn.models import (
     CuriosityModel,
     DynamicsModel,

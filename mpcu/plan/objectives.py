@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from mpcu.envs.base import ActionSpace
+from mpcu.envs.actions import ActionSpace
 from mpcu.learn.models import M_POS, TrainedModels
 from mpcu.plan.planners import Objective
 

@@ -22,7 +22,7 @@ from typing import Protocol
 
 import torch
 
-from mpcu.envs.base import ActionSpace
+from mpcu.envs.actions import ActionSpace
 
 Objective = Callable[[torch.Tensor], torch.Tensor]
 
