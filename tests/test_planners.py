@@ -8,7 +8,17 @@ import pytest
 import torch
 
 from mpcu.envs import ENV_NAMES, ActionSpace, make_env
-from mpcu.plan.planners import PLANNERS, Objective, Plan, make_planner
+from mpcu.plan.planners import (
+    PLANNERS,
+    CostedObjective,
+    GradientPlanner,
+    Objective,
+    Plan,
+    Planner,
+    default_budget,
+    gradient_budget,
+    make_planner,
+)
 
 SEARCHING = sorted(name for name in PLANNERS if name != "random")
 ACTION_DIMS = sorted({make_env(n).action_space.dim for n in ENV_NAMES if make_env(n).action_space.shape == "ball"})
@@ -23,20 +33,40 @@ TARGETS = 6
 # On the TARGETS fixed targets here gradient stays <= 0.02 everywhere. Its 3-D outliers on the sphere
 # come from projected Adam (per-coordinate steps, then projection), not from the budget: normalised
 # projected gradient steps of decaying size reach ~1e-4 on the same targets.
-TOLERANCE = {"gradient": {2: 0.03, 3: 0.03}, "cem": {2: 0.05, 3: 0.05}, "sampling": {2: 0.2, 3: 0.4}}
+# The peers, measured the same way (library planners, default settings): mppi <= 0.032 / 0.153 inside
+# and 0.003 / 0.021 on the sphere; icem <= 0.002 / 0.009 inside and 0.002 / 0.027 on the sphere.
+TOLERANCE = {"gradient": {2: 0.03, 3: 0.03}, "cem": {2: 0.05, 3: 0.05}, "sampling": {2: 0.2, 3: 0.4},
+             "mppi": {2: 0.1, 3: 0.3}, "icem": {2: 0.05, 3: 0.06}}
 
 
 class CountingObjective:
-    """``score = -|a - target|^2`` summed over the horizon; counts the actions it scores."""
+    """``score = -|a - target|^2`` summed over the horizon; counts the actions it scores, forward and backward."""
 
-    def __init__(self, target: torch.Tensor) -> None:
+    def __init__(self, target: torch.Tensor, cost: int = 1) -> None:
         self.target = target
+        self.cost = cost
         self.evaluations = 0
+        self.backwards = 0
 
     def __call__(self, action: torch.Tensor) -> torch.Tensor:
         self.evaluations += action.shape[0]
         score = -(action - self.target).square().sum(dim=(-2, -1))
+        if score.requires_grad:
+            n = action.shape[0]
+
+            def count(grad: torch.Tensor) -> None:
+                self.backwards += n
+
+            score.register_hook(count)  # type: ignore[no-untyped-call]
         return score
+
+    @property
+    def transitions(self) -> int:
+        """The budget convention: a forward costs ``cost`` per candidate, a backward twice that."""
+        return self.cost * (self.evaluations + 2 * self.backwards)
+
+    def costed(self) -> CostedObjective:
+        return CostedObjective(self, cost=self.cost)
 
 
 def _targets(action_dim: int, radius: float) -> torch.Tensor:
@@ -58,15 +88,18 @@ def box(horizon: int, limits: tuple[float, ...]) -> ActionSpace:
                        names=tuple(f"j{i}" for i in range(len(limits))), unit="N m", noise_beta=2.0, noise_scale=0.5)
 
 
-def _plan(name: str, objective: Objective, initial: torch.Tensor, *, budget: int = BUDGET, seed: int = 0,
+def _plan(name: str | Planner, objective: Objective, initial: torch.Tensor, *, budget: int = BUDGET, seed: int = 0,
           space: ActionSpace | None = None) -> Plan:
     space = space or ball(initial.shape[0], initial.shape[1])
-    return make_planner(name).plan(objective, initial, space=space, budget=budget,
-                                   generator=torch.Generator().manual_seed(seed))
+    planner = make_planner(name) if isinstance(name, str) else name
+    return planner.plan(objective, initial, space=space, budget=budget, generator=torch.Generator().manual_seed(seed))
+
+
+NO_WARM = GradientPlanner(warm_start=0.0)
 
 
 def test_registry_and_unknown_planner() -> None:
-    assert {"gradient", "random", "sampling", "cem"} <= set(PLANNERS)
+    assert {"gradient", "random", "sampling", "cem", "mppi", "icem"} <= set(PLANNERS)
     for name, planner in PLANNERS.items():
         assert planner.name == name
     with pytest.raises(ValueError, match="gradient"):
@@ -136,22 +169,44 @@ def test_same_generator_seed_same_plan(name: str) -> None:
 
 @pytest.mark.parametrize("budget", [1, 7, 20, 100, 256, 1000])
 @pytest.mark.parametrize("name", sorted(PLANNERS))
-def test_evaluations_are_the_actions_scored_within_budget(name: str, budget: int) -> None:
-    objective = CountingObjective(torch.tensor([[10.0, 0.0]]))
-    plan = _plan(name, objective, torch.zeros(1, 2), budget=budget)
-    assert plan.evaluations == objective.evaluations
+@pytest.mark.parametrize("cost", [1, 20])
+def test_evaluations_are_the_transitions_spent_within_budget(name: str, budget: int, cost: int) -> None:
+    # The convention: a candidate scored costs the objective's cost, a backward pass twice that.
+    objective = CountingObjective(torch.tensor([[10.0, 0.0]]), cost=cost)
+    budget *= cost
+    plan = _plan(name, objective.costed(), torch.zeros(1, 2), budget=budget)
+    assert plan.evaluations == objective.transitions
     assert plan.evaluations <= budget
     if name != "random":
         assert plan.evaluations >= budget // 2  # spends most of what it is given
+    if name != "gradient":
+        assert objective.backwards == 0
 
 
-@pytest.mark.parametrize("budget", [3, 6])
+@pytest.mark.parametrize("name", SEARCHING)
+def test_a_budget_below_one_candidate_is_refused(name: str) -> None:
+    objective = CountingObjective(torch.tensor([[10.0, 0.0]]), cost=20)
+    with pytest.raises(ValueError, match="below one candidate's cost"):
+        _plan(name, objective.costed(), torch.zeros(1, 2), budget=19)
+    assert default_budget(20) == 20 * 1024
+
+
+def test_gradient_budget_is_forward_plus_two_backward_per_step() -> None:
+    objective = CountingObjective(torch.tensor([[10.0, 0.0]]), cost=3)
+    plan = _plan(GradientPlanner(warm_start=0.0, max_restarts=4, min_iterations=5), objective.costed(),
+                 torch.zeros(1, 2), budget=gradient_budget(4, 5, 3))
+    assert plan.all_iterates is not None and plan.all_iterates.shape[:2] == (5, 4)
+    assert objective.backwards == 4 * 4 and objective.evaluations == 4 * 5
+    assert plan.evaluations == gradient_budget(4, 5, 3) == 3 * (4 * 5 + 2 * 4 * 4)
+
+
+@pytest.mark.parametrize("budget", [7, 16])
 def test_gradient_iterates_start_at_initial_and_ascend(budget: int) -> None:
     target = torch.tensor([[12.0, -9.0]])
     initial = torch.tensor([[-4.0, 2.0]])
     objective = CountingObjective(target)
-    plan = _plan("gradient", objective, initial, budget=budget)  # a tiny budget buys a single restart
-    assert plan.evaluations == objective.evaluations == budget
+    plan = _plan(NO_WARM, objective, initial, budget=budget)  # a tiny budget buys a single restart
+    assert plan.evaluations == objective.transitions == budget
     assert torch.equal(plan.iterates[0], initial)
     torch.testing.assert_close(plan.iterate_scores, objective(plan.iterates))
     best = int(torch.argmax(plan.iterate_scores))
@@ -163,16 +218,16 @@ def test_gradient_iterates_start_at_initial_and_ascend(budget: int) -> None:
     assert (steps > 0).all() and steps.max() < 0.5 * MAX_NORM
 
 
-@pytest.mark.parametrize("budget", [64, 256, 1000])
+@pytest.mark.parametrize("budget", [256, 1000, 4000])
 def test_gradient_restarts_account_for_the_budget(budget: int) -> None:
     target = torch.tensor([[12.0, -9.0]])
     initial = torch.tensor([[-4.0, 2.0]])
     objective = CountingObjective(target)
-    plan = _plan("gradient", objective, initial, budget=budget)
+    plan = _plan(NO_WARM, objective, initial, budget=budget)
     assert plan.all_iterates is not None
     k, r = plan.all_iterates.shape[:2]
     assert plan.all_iterates.shape[2:] == (1, 2)
-    assert plan.evaluations == objective.evaluations == k * r <= budget
+    assert plan.evaluations == objective.transitions == gradient_budget(r, k) <= budget
     assert r > 1  # a real budget buys restarts
     assert torch.equal(plan.all_iterates[0, 0], initial)  # restart 0 starts at the pre-MPCu action
     assert (plan.all_iterates.norm(dim=-1) <= MAX_NORM * (1 + 1e-5)).all()
@@ -182,6 +237,24 @@ def test_gradient_restarts_account_for_the_budget(budget: int) -> None:
     torch.testing.assert_close(plan.iterate_scores, objective(plan.iterates))
     assert plan.score == pytest.approx(float(objective(plan.all_iterates.reshape(-1, 1, 2)).max()))
     assert plan.score == pytest.approx(float(objective(plan.action[None])[0]))
+
+
+def test_gradient_warm_start_ascends_from_the_best_samples() -> None:
+    target = torch.tensor([[12.0, -9.0]])
+    objective = CountingObjective(target)
+    planner = GradientPlanner(warm_start=0.5, max_restarts=4)
+    plan = _plan(planner, objective, torch.tensor([[-20.0, 20.0]]), budget=400)
+    assert plan.all_iterates is not None and plan.all_scores is not None
+    k, r = plan.all_iterates.shape[:2]
+    n_warm = 200
+    assert r == 4 and plan.evaluations == objective.transitions == n_warm + gradient_budget(r, k) <= 400
+    # The same seed's warm pool: the starts are its four best, in order.
+    space = ball(1, 2)
+    pool = torch.cat([torch.tensor([[[-20.0, 20.0]]]),
+                      space.sample(n_warm - 1, generator=torch.Generator().manual_seed(0))])
+    best = pool[torch.topk(CountingObjective(target)(pool), 4).indices]
+    torch.testing.assert_close(plan.all_iterates[0], best)
+    assert plan.score >= float(plan.all_scores[0].max())
 
 
 def test_random_planner_uses_no_evaluations_and_stays_in_ball() -> None:
@@ -224,20 +297,28 @@ def test_box_space_projects_and_samples_smooth_coloured_noise() -> None:
     assert (samples > 0).any() and (samples < 0).any()
 
 
+# Relative error at the optimum of a 40-D and a 100-D box (measured with these settings):
+# gradient reaches the corner (2e-4 in 40-D, 0.021 in 100-D, where the budget buys fewer steps); the
+# samplers stay far from it.
+BOX_LIMITS = {
+    (2.0, 1.0): {"gradient": 0.01, "cem": 0.6, "sampling": 0.7, "mppi": 0.7, "icem": 0.7},
+    (2.0, 1.0, 1.5, 0.5, 1.0): {"gradient": 0.05, "cem": 0.8, "sampling": 0.9, "mppi": 0.9, "icem": 0.9},
+}
+
+
+@pytest.mark.parametrize("limits", list(BOX_LIMITS))
 @pytest.mark.parametrize("name", SEARCHING)
-def test_finds_clipped_optimum_in_a_high_dimensional_box(name: str) -> None:
-    # 20 steps x 2 torques = 40 numbers; the optimum clips every coordinate past its bound.
-    space = box(20, (2.0, 1.0))
-    target = torch.linspace(-3.0, 3.0, 40).reshape(20, 2)
+def test_finds_clipped_optimum_in_a_high_dimensional_box(name: str, limits: tuple[float, ...]) -> None:
+    # 20 steps x 2 torques = 40 numbers (x 5 = 100); the optimum clips every coordinate past its bound.
+    space = box(20, limits)
+    target = torch.linspace(-3.0, 3.0, 20 * len(limits)).reshape(20, len(limits))
     optimum = space.project(target[None])[0]
     objective = CountingObjective(target)
-    plan = _plan(name, objective, torch.zeros(20, 2), budget=4096, space=space)
-    assert plan.action.shape == (20, 2)
-    assert (plan.action.abs() <= torch.tensor([2.0, 1.0]) * (1 + 1e-6)).all()
+    plan = _plan(name, objective, torch.zeros(20, len(limits)), budget=4096, space=space)
+    assert plan.action.shape == (20, len(limits))
+    assert (plan.action.abs() <= torch.tensor(limits) * (1 + 1e-6)).all()
     error = float((plan.action - optimum).norm() / optimum.norm())
-    # Gradient ascent reaches the corner (measured 2e-4); sampling and CEM stay ~0.5-0.6 away in 40 dimensions.
-    limit = {"gradient": 0.01, "cem": 0.6, "sampling": 0.7}[name]
-    assert error < limit, error
+    assert error < BOX_LIMITS[limits][name], error
 
 
 def test_gradient_path_has_no_no_grad() -> None:

@@ -13,6 +13,7 @@ import torch
 from mpcu.envs import ENV_NAMES, Layout, make_env
 from mpcu.learn.models import to_model_state
 from mpcu.learn.train import scenario_errors
+from mpcu.plan.planners import gradient_budget
 from mpcu.plan.probe import NonFiniteError, Probe, ProbeConfig, model_to_object_states
 from mpcu.sim import simulate
 from mpcu.storage import default_run_dir, load_run
@@ -67,7 +68,8 @@ def _start(probe: Probe) -> Array:
 
 def test_config_budget_and_validation() -> None:
     config = ProbeConfig(iterations=5, restarts=7)
-    assert config.budget == 35
+    assert config.budget(1) == 7 * (3 * 4 + 1)  # 4 steps of forward + backward, then the last forward
+    assert config.budget(20) == 20 * config.budget(1)
     for bad, field in (({"planner": "nope"}, "planner"), ({"iterations": 0}, "iterations"),
                        ({"restarts": 0}, "restarts"), ({"step_size": math.nan}, "step_size"),
                        ({"step_size": 0.0}, "step_size")):
@@ -90,7 +92,7 @@ def test_gradient_ascends_from_the_given_action(probe: Probe) -> None:
     assert plan.all_iterates is not None and plan.all_scores is not None
     assert plan.all_iterates.shape == (6, 4, space.horizon, space.dim)
     assert plan.action.shape == (space.horizon, space.dim)
-    assert plan.evaluations == 24
+    assert plan.evaluations == gradient_budget(4, 6, space.horizon)  # the curiosity costs H per candidate
     # Restart 0 starts exactly at the given action; the chosen action is restart best_restart's best iterate.
     np.testing.assert_allclose(plan.all_iterates[0, 0].numpy(), start, rtol=1e-6, atol=1e-7)
     k = int(torch.argmax(plan.all_scores[:, plan.best_restart]))

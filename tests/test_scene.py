@@ -35,6 +35,7 @@ from app.scene.session import Session
 from app.settings import Settings
 from app.viewer import LiveViewer, rerun_cli
 from mpcu.envs import ENV_NAMES, make_env
+from mpcu.plan.planners import gradient_budget
 from mpcu.storage import default_run_dir, load_run, save_run
 from tests.servers import free_port
 
@@ -512,7 +513,7 @@ def test_out_of_range_gui_values_are_clamped_or_refused(scene: SceneServer) -> N
         wait_until(lambda: session.plans_done > plans and session.panel.probe_config().iterations == 64)
         assert session.panel.probe_config().restarts == 64
         assert len(session.recorder.plans[-1].iterates) <= ITERATIONS.high  # the plan ran 64 iterations, not 512
-        assert f"{64 * 64} model evaluations" in session.panel.status.content
+        assert f"{gradient_budget(64, 64)} model transitions" in session.panel.status.content
         # Not finite, or not one of the choices: refused, and the input shows its last accepted value again.
         before = send_value(client, "GuiSliderMessage", "Step size", {"value": math.nan})
         notification(client, "step size is not finite", after=before)

@@ -322,9 +322,9 @@ class Panel:
         ]
         if config.planner == "gradient":
             source = "your force (restart 0)" if restart == 0 else f"restart {restart} of {config.restarts}"
-            note = f"Best iterate from {source}; {plan.evaluations} model evaluations."
+            note = f"Best iterate from {source}; {plan.evaluations} model transitions."
         else:
-            note = f"{config.planner}: {plan.evaluations} model evaluations."
+            note = f"{config.planner}: {plan.evaluations} model transitions."
         self.status.content = (f"{note} Curiosity and loss are log mean one-step pose errors. Plan "
                                f"{timing.plan_s * 1e3:.0f} ms, trajectories shown {timing.trajectories_s * 1e3:.0f} ms "
                                "after release.")

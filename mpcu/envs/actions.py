@@ -89,6 +89,8 @@ class ActionSpace:
         times ``noise_scale * limit``, clipped to the box: smooth torque sweeps, not jitter.
         """
         shape = (n, self.horizon, self.dim)
+        if n == 0:
+            return torch.zeros(shape, dtype=dtype)
         if self.shape == "ball":
             direction = torch.randn(shape, generator=generator, dtype=torch.float64)
             direction = direction / direction.norm(dim=-1, keepdim=True).clamp_min(1e-12)

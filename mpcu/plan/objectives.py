@@ -15,7 +15,7 @@ import torch
 
 from mpcu.envs.actions import ActionSpace
 from mpcu.learn.models import M_POS, TrainedModels
-from mpcu.plan.planners import Objective
+from mpcu.plan.planners import CostedObjective
 
 
 def predicted_log_error(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor,
@@ -42,29 +42,45 @@ def predicted_log_error(models: TrainedModels, space: ActionSpace, model_state: 
     return torch.logsumexp(scores + log_w, dim=1)
 
 
-def curiosity_objective(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor) -> Objective:
-    """MPCu's objective from one state ``[N, 15]`` for actions ``[B, H, A]``: :func:`predicted_log_error`."""
+def curiosity_cost(space: ActionSpace) -> int:
+    """Model transitions per candidate of :func:`curiosity_objective`: ``H`` (one per action step)."""
+    return space.horizon
+
+
+def curiosity_objective(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor) -> CostedObjective:
+    """MPCu's objective from one state ``[N, 15]`` for actions ``[B, H, A]``: :func:`predicted_log_error`.
+
+    Costs ``H`` model transitions per candidate (one curiosity evaluation per action step, each
+    where the dynamics model's rollout puts it).
+    """
 
     def objective(action: torch.Tensor) -> torch.Tensor:
         return predicted_log_error(models, space, model_state.expand(action.shape[0], *model_state.shape), action)
 
-    return objective
+    return CostedObjective(objective, cost=curiosity_cost(space))
 
 
 def goal_objective(
-    models: TrainedModels, space: ActionSpace, model_state: torch.Tensor, goal: torch.Tensor, *, row: int = 0
-) -> Objective:
+    models: TrainedModels, space: ActionSpace, model_state: torch.Tensor, goal: torch.Tensor, *, row: int = 0,
+    running: float = 0.0,
+) -> CostedObjective:
     """Reach ``goal [3]`` with row ``row``'s position at the scenario's end.
 
     The action ``[B, H, A]`` becomes every control step's action (the scene's ``per_step``), the
     dynamics model is rolled out by feeding its predictions back, and the gradient flows through
-    every step.
+    every step. The score is ``-|p_T - goal|^2``, plus ``running`` times ``-mean_t |p_t - goal|^2``
+    over the predicted positions after every control step ``t = 1..T`` (0, the default: the final
+    distance only; a running term rewards getting there early, which closed-loop MPC executes).
+    Costs ``T`` model transitions per candidate (the whole scenario's rollout, whatever ``running``).
     """
 
     def objective(action: torch.Tensor) -> torch.Tensor:
         b = action.shape[0]
         traj = models.dynamics.rollout(model_state.expand(b, *model_state.shape), space.per_step(action))
-        final = traj[:, -1, row, M_POS]
-        return -((final - goal) ** 2).sum(-1)
+        squared = ((traj[:, 1:, row, M_POS] - goal) ** 2).sum(-1)  # [B, T]
+        score = -squared[:, -1]
+        if running:
+            score = score - running * squared.mean(1)
+        return score
 
-    return objective
+    return CostedObjective(objective, cost=space.steps)

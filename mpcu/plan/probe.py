@@ -21,7 +21,7 @@ from mpcu.envs.base import Env, Outcome
 from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
 from mpcu.learn.train import scenario_errors
 from mpcu.plan.objectives import curiosity_objective, predicted_log_error
-from mpcu.plan.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, make_planner
+from mpcu.plan.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, gradient_budget, make_planner
 from mpcu.sim import Simulator
 from mpcu.state import CATEGORY, LINVEL, N_FEATURES, POS, RPY, FloatArray, matrix_to_rpy, rot6d_to_matrix
 
@@ -33,7 +33,8 @@ class ProbeConfig:
     planner: str = "gradient"
     """Registered planner name."""
     iterations: int = 8
-    """Gradient steps per restart (``gradient``); rounds (``cem``). The budget is ``iterations * restarts``."""
+    """Gradient steps per restart (``gradient``); rounds (``cem``). The budget is what ``restarts`` such
+    ascents cost."""
     restarts: int = 32
     """Starts of the gradient ascent: the first is the dragged action, the rest the scene's random samples."""
     step_size: float = 0.2
@@ -51,16 +52,17 @@ class ProbeConfig:
         if not (math.isfinite(self.step_size) and 0.0 < self.step_size <= 2.0):
             raise ValueError(f"step_size must be in (0, 2], got {self.step_size}")
 
-    @property
-    def budget(self) -> int:
-        """Model evaluations per plan."""
-        return self.iterations * self.restarts
+    def budget(self, cost: int) -> int:
+        """Model transitions per plan for an objective of ``cost``: what ``restarts`` ascents of
+        ``iterations`` steps spend (the sampling planners get the same)."""
+        return gradient_budget(self.restarts, self.iterations, cost)
 
     def make_planner(self) -> Planner:
         """The planner these settings describe (gradient and cem take the iteration count as given)."""
         if self.planner == "gradient":
+            # No warm start: restart 0 ascends from the person's action.
             return GradientPlanner(step_size=self.step_size, max_restarts=self.restarts,
-                                   min_iterations=self.iterations)
+                                   min_iterations=self.iterations, warm_start=0.0)
         if self.planner == "cem":
             return CEMPlanner(rounds=self.iterations)
         return make_planner(self.planner)
@@ -170,7 +172,8 @@ class Probe:
         objective = curiosity_objective(self.models, space, self.model_state)
         initial = torch.from_numpy(self.clamp(action)).float()
         generator = torch.Generator().manual_seed(config.seed)
-        plan = config.make_planner().plan(objective, initial, space=space, budget=config.budget, generator=generator)
+        plan = config.make_planner().plan(objective, initial, space=space, budget=config.budget(objective.cost),
+                                     generator=generator)
         scores = plan.iterate_scores
         if config.planner != "random" and not bool(torch.isfinite(scores).all()):
             raise NonFiniteError(f"the curiosity model returned a non-finite score ({float(scores[-1])})")
