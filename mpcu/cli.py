@@ -148,12 +148,12 @@ def _evaluate_cmd(args: argparse.Namespace) -> None:
     from mpcu.plan.planners import make_planner
     from mpcu.storage import default_run_dir, load_run, write_json
 
-    env = make_env(args.env)
     make_planner(args.planner)
     if args.cases is not None and (args.episodes is not None):
         raise CliError("give either --cases FILE or --episodes N, not both")
     config = EvalConfig(env=args.env, planner=args.planner, budget=args.budget,
-                        episodes=args.episodes or 200, seed=args.seed)
+                        episodes=args.episodes or 200, seed=args.seed, horizon=args.horizon)
+    env = make_env(args.env, args.horizon)
     cases = load_cases(args.cases, env) if args.cases is not None else None
     models = load_run(args.run or default_run_dir(args.env))
     with progress_bar(f"evaluate {args.planner}", unit="case") as on_progress:
@@ -168,7 +168,7 @@ def _evaluate_cmd(args: argparse.Namespace) -> None:
                            if k.endswith("_rate") and not k.startswith("pre_") and "interaction" not in k)
         print(f"{s['planner']} on {s['cases']} {s['env']} cases: interaction {s['interaction_rate']:.3f} "
               f"(pre-MPCu {s['pre_interaction_rate']:.3f}), multi {s['multi_interaction_rate']:.3f}, {events}, "
-              f"objective {s['objective_mean']:.3f}, {s['model_evaluations']:.0f} evals, "
+              f"objective {s['objective_mean']:.3f}, {s['model_evaluations']:.0f} model transitions, "
               f"{s['decision_ms_median']:.1f} ms/decision")
 
 
@@ -176,7 +176,7 @@ def _bench_cmd(args: argparse.Namespace) -> None:
     from mpcu import bench
 
     bench.run(sections=args.section, episodes=args.episodes, envs=args.env or list(ENV_NAMES),
-              data=args.data, out=print)
+              data=args.data, out=print, plot=args.plot)
 
 
 def _demo_cmd(args: argparse.Namespace) -> None:
@@ -225,18 +225,22 @@ def build_parser() -> argparse.ArgumentParser:
                    "format with an example per scene in mpcu/evaluate.py's docstring")
     v.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
     v.add_argument("--seed", type=int, default=0)
-    v.add_argument("--budget", type=_positive, default=256, help="model evaluations per decision")
+    v.add_argument("--budget", type=_positive, help="model transitions per decision (a backward pass counts as "
+                   "two; default: 1024 candidates' worth, 1024 on the towers, 20480 on the arms)")
+    v.add_argument("--horizon", type=_positive, help="action steps of the scene variant (arms; default: the scene's)")
     v.add_argument("--json", action="store_true", help="print the summary as JSON")
     v.add_argument("--export", help="write per-case qpos, qvel, actions, displacements, events to this JSON file")
     v.set_defaults(func=_evaluate_cmd)
 
     b = sub.add_parser("bench", help="the issue's figures, compared side by side")
     b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "calibration", "scenes",
-                                                         "generate", "train"],
+                                                         "generate", "train", "dimension", "mpc"],
                    help="repeatable; default: planners, calibration, scenes, budget, trap")
     b.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: every scene")
     b.add_argument("--episodes", type=_positive, default=500)
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")
+    b.add_argument("--plot", default="bench-dimension.png",
+                   help="PNG the dimension section writes (and PNG.json with every cell)")
     b.set_defaults(func=_bench_cmd)
 
     d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate")
@@ -256,7 +260,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (CliError, CasesError, CheckpointError, DatasetError, ValueError, OSError) as exc:
+    except (CliError, CasesError, CheckpointError, DatasetError, ValueError, OSError, ImportError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         sys.stderr.write(f"mpcu: error: {message}\n")
         return EXIT_USAGE

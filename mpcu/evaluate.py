@@ -34,8 +34,8 @@ from mpcu.data import sample_actions
 from mpcu.envs import Layout, check_env_name, make_env
 from mpcu.envs.base import MOVED_FRACTION, Env, Outcome
 from mpcu.learn.models import TrainedModels, to_model_state
-from mpcu.plan.objectives import curiosity_objective
-from mpcu.plan.planners import PLANNERS, make_planner
+from mpcu.plan.objectives import curiosity_cost, curiosity_objective
+from mpcu.plan.planners import PLANNERS, default_budget, make_planner
 from mpcu.progress import Progress, ProgressFn
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray
@@ -62,19 +62,25 @@ class EvalConfig:
     """Registered scene name."""
     planner: str = "gradient"
     """Registered planner name."""
-    budget: int = 256
-    """Model evaluations per decision."""
+    budget: int | None = None
+    """Model transitions per decision (:mod:`mpcu.plan.planners`' convention); ``None``: the default,
+    1024 candidates' worth (1024 on the towers, 20,480 on the arms)."""
     episodes: int = 200
     """Random held-out cases, when no cases file is given."""
     seed: int = 0
     """Seed of the held-out cases and of the planner."""
+    horizon: int | None = None
+    """Action steps of the scene variant to plan in (torque scenes); ``None``: the scene's own."""
 
     def __post_init__(self) -> None:
         check_env_name(self.env)
         if self.planner not in PLANNERS:
             raise ValueError(f"unknown planner {self.planner!r}; choose one of {', '.join(PLANNERS)}")
-        if self.budget <= 0:
-            raise ValueError(f"budget must be positive, got {self.budget}")
+        space = make_env(self.env, self.horizon).action_space
+        cost = curiosity_cost(space)
+        if self.budget is not None and self.budget < cost:
+            raise ValueError(f"budget must be at least one candidate's cost ({cost} model transitions in "
+                             f"{self.env} with H = {space.horizon}), got {self.budget}")
         if self.episodes <= 0:
             raise ValueError(f"episodes must be positive, got {self.episodes}")
         check_seed(self.seed)
@@ -196,10 +202,11 @@ def evaluate(
     on_progress: ProgressFn | None = None,
 ) -> EvalResult:
     """Plan one action per case with ``config.planner`` and measure both it and the initial action."""
-    env = make_env(config.env)
+    env = make_env(config.env, config.horizon)
     if models.env != env.name:
         raise ValueError(f"model was trained on {models.env}, not {env.name}")
     space = env.action_space
+    budget = config.budget or default_budget(curiosity_cost(space))
     planner = make_planner(config.planner)
     cases = cases or held_out_cases(env, config.episodes, seed=config.seed)
     qpos, qvel = env.initial_qpos_qvel(cases.layout)
@@ -217,7 +224,7 @@ def evaluate(
             start = time.perf_counter()
             objective = curiosity_objective(models, space, model_states[i])
             initial = torch.from_numpy(cases.action[i]).float()
-            plan = planner.plan(objective, initial, space=space, budget=config.budget, generator=gen)
+            plan = planner.plan(objective, initial, space=space, budget=budget, generator=gen)
             times.append(time.perf_counter() - start)
             actions[i] = plan.action.detach().double().numpy()
             with torch.no_grad():  # the objective reached, for every planner alike (not counted as evaluations)
@@ -236,14 +243,17 @@ def evaluate(
     with Simulator(env) as sim:
         post = measure(env, sim, qpos, qvel, actions)
         pre = measure(env, sim, qpos, qvel, cases.action)
+    lo, hi = mean_ci(scores)
     summary: dict[str, Any] = {
         "env": env.name,
         "planner": planner.name,
         "cases": n,
-        "budget": config.budget,
+        "budget": budget,
+        "horizon": space.horizon,
         **post.rates(),
         **pre.rates("pre_"),
         "objective_mean": float(np.mean(scores)),
+        "objective_ci95": [lo, hi],
         "pre_objective_mean": float(np.mean(pre_scores)),
         "model_evaluations": float(np.mean(evals)),
         "decision_ms_median": float(np.median(times) * 1e3),
@@ -252,6 +262,13 @@ def evaluate(
     }
     return EvalResult(summary=summary, qpos=qpos, qvel=qvel, initial_action=cases.action, action=actions,
                       outcome=post, pre_outcome=pre, scores=scores)
+
+
+def mean_ci(values: FloatArray, z: float = 1.96) -> tuple[float, float]:
+    """The normal-approximation 95% confidence interval of the mean of ``values``."""
+    v = np.asarray(values, dtype=float)
+    half = z * float(v.std(ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else math.nan
+    return float(v.mean()) - half, float(v.mean()) + half
 
 
 def world_force(env: Env, action: FloatArray) -> FloatArray | None:

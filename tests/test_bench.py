@@ -6,9 +6,14 @@ sections must run end to end on the shipped models, so a broken bench never reac
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import pytest
 
 from mpcu import bench
+from mpcu.bench.dimension import bench_dimension, load_cells
+from mpcu.plan.planners import PLANNERS
 
 
 def _printed() -> tuple[list[str], bench.Printer]:
@@ -20,7 +25,7 @@ def _printed() -> tuple[list[str], bench.Printer]:
 def test_planners_section_prints_every_planner_and_the_scenes_targets(env_name: str) -> None:
     lines, out = _printed()
     results = bench.bench_planners(env_name, 3, out)
-    assert set(results) == {"gradient", "random", "sampling", "cem"}
+    assert set(results) == set(PLANNERS)
     text = "\n".join(lines)
     assert "interaction_rate" in text and "objective_mean" in text
     assert "gradient interaction >= 0.9" in text and "gradient >= 3x random" in text
@@ -47,3 +52,24 @@ def test_generate_section_compares_with_mujocos_own_rollout() -> None:
     figures = bench.bench_generate("arm2d", 600, out)
     assert figures["engine"] > 0 and figures["rate"] > 0
     assert any("ratio to mujoco.rollout" in line for line in lines)
+
+
+def test_dimension_section_sweeps_planners_budgets_and_horizons(tmp_path: Path) -> None:
+    lines, out = _printed()
+    png = tmp_path / "dimension.png"
+    cells = bench_dimension(["tower2d", "arm2d"], 3, out, budgets=(256, 1024), horizons=(5, 10), plot_path=png)
+    variants = {(c.env, c.horizon, c.dim) for c in cells}
+    assert variants == {("tower2d", 1, 2), ("arm2d", 5, 10), ("arm2d", 10, 20)}
+    for c in cells:
+        assert c.ci_low <= c.objective <= c.ci_high and 0.0 <= c.interaction <= 1.0 and c.ms > 0
+        assert c.evaluations <= c.budget
+    # Every peer at every budget it can afford; gradient also at a fifth of each.
+    arm = {(c.planner, c.budget) for c in cells if c.horizon == 10}
+    assert {b for p, b in arm if p == "gradient"} == {51, 204, 256, 1024}
+    assert {b for p, b in arm if p == "icem"} == {256, 1024}
+    text = "\n".join(lines)
+    assert "95% CI" in text and "ahead at equal time" in text
+    assert "every budget: gradient at 1/5" not in text  # no variant reaches 40 numbers here
+    assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert load_cells(str(png) + ".json") == cells
+    assert json.loads(Path(str(png) + ".json").read_text())["episodes"] == 3

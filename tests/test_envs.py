@@ -348,3 +348,26 @@ def test_same_seed_same_layouts(env_name: str) -> None:
     np.testing.assert_array_equal(a["ball"], b["ball"])
     np.testing.assert_array_equal(a["tower"], b["tower"])
     assert not np.array_equal(a["ball"], c["ball"])
+
+
+@pytest.mark.parametrize("name", ["arm2d", "arm3d"])
+def test_torque_scenes_take_any_horizon_and_keep_their_name(name: str) -> None:
+    base = make_env(name)
+    for h in (5, 40):
+        env = make_env(name, h)
+        space = env.action_space
+        assert env.name == name and (space.horizon, space.steps, space.hold) == (h, h, 1)
+        assert space.dim == base.action_space.dim and space.limit == base.action_space.limit
+        assert env.horizon == pytest.approx(h * base.horizon / base.action_space.horizon)
+        assert make_env(name, h) is env  # cached per horizon
+    assert make_env(name, None) is base
+
+
+@pytest.mark.parametrize(("name", "horizon", "match"), [
+    ("tower2d", 5, "one push"), ("tower3d", 2, "one push"), ("arm2d", 0, "horizon must be in"),
+    ("arm3d", 10_000, "horizon must be in"),
+])
+def test_bad_horizons_are_refused(name: str, horizon: int, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        make_env(name, horizon)
+    assert make_env("tower2d", 1).action_space.horizon == 1

@@ -10,6 +10,8 @@ Sections (each prints a table and the target it is held to):
 * ``trap``: is MPCu's choice driven by interaction or by sheer force? (one-step force scenes)
 * ``generate``: scenarios/s of ``generate`` vs MuJoCo's own multi-threaded rollout, and peak memory.
 * ``train``: wall time and held-out loss plateau of training on 50,000 scenarios.
+* ``dimension``: gradient vs sampling, CEM, MPPI and iCEM as the action grows (:mod:`mpcu.bench.dimension`).
+* ``mpc``: closed-loop goal reaching with every planner on the same goals (:mod:`mpcu.bench.mpc`).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from mpcu.envs import make_env
 from mpcu.evaluate import EvalConfig, evaluate, held_out_cases, measure
 from mpcu.learn.models import to_model_state
 from mpcu.learn.train import default_preset, heldout_calibration, train
+from mpcu.plan.objectives import curiosity_cost
 from mpcu.plan.planners import PLANNERS
 from mpcu.sim import Simulator, default_threads, engine_scenario_rate, simulate
 from mpcu.storage import default_run_dir, load_dataset, load_run
@@ -55,13 +58,14 @@ def _table(out: Printer, header: Sequence[str], rows: Sequence[Sequence[Any]]) -
 
 
 def bench_planners(env_name: str, episodes: int, out: Printer) -> dict[str, dict[str, Any]]:
-    """Every planner at budget 256 on the same held-out cases."""
+    """Every planner at the default budget (1024 candidates' worth) on the same held-out cases."""
     models = load_run(default_run_dir(env_name))
     env = make_env(env_name)
     results = {}
     for name in PLANNERS:
         results[name] = evaluate(EvalConfig(env=env_name, planner=name, episodes=episodes, seed=1), models).summary
-    out(f"\n## planners on {episodes} held-out {env_name} layouts (shipped model, budget 256, "
+    budget = results["gradient"]["budget"]
+    out(f"\n## planners on {episodes} held-out {env_name} layouts (shipped model, budget {budget} model transitions, "
         f"action {env.action_space.horizon} x {env.action_space.dim} = {env.action_space.size} numbers)")
     keys = [k for k in results["gradient"] if k.endswith("_rate") and not k.startswith("pre_")]
     keys += ["pre_interaction_rate", "objective_mean", "model_evaluations", "decision_ms_median",
@@ -80,7 +84,7 @@ def bench_planners(env_name: str, episodes: int, out: Printer) -> dict[str, dict
             f"{_check(g['multi_interaction_rate'] >= 0.6)}")
         out(f"gradient decision < 50 ms median: {g['decision_ms_median']:.1f} ms "
             f"{_check(g['decision_ms_median'] < 50)}")
-        out(f"gradient >= sampling at 256: {g['interaction_rate']:.3f} vs "
+        out(f"gradient >= sampling at {budget}: {g['interaction_rate']:.3f} vs "
             f"{results['sampling']['interaction_rate']:.3f} "
             f"{_check(g['interaction_rate'] >= results['sampling']['interaction_rate'])}")
     if env_name == "arm3d":
@@ -128,9 +132,10 @@ def bench_scenes(env_name: str, n: int, out: Printer) -> dict[str, float]:
 
 
 def bench_budget(env_name: str, episodes: int, out: Printer) -> None:
-    """The interaction-rate curve over budgets, gradient vs sampling."""
+    """The interaction-rate curve over budgets (in candidates' worth of model transitions), gradient vs sampling."""
     models = load_run(default_run_dir(env_name))
-    budgets = (16, 32, 64, 128, 256, 512)
+    cost = curiosity_cost(make_env(env_name).action_space)
+    budgets = tuple(b * cost for b in (16, 32, 64, 128, 256, 512, 1024))
     rows = []
     for b in budgets:
         row: list[Any] = [b]
@@ -138,7 +143,8 @@ def bench_budget(env_name: str, episodes: int, out: Printer) -> None:
             s = evaluate(EvalConfig(env=env_name, planner=name, episodes=episodes, seed=1, budget=b), models).summary
             row += [s["interaction_rate"]]
         rows.append(row)
-    out(f"\n## interaction rate over budget on {episodes} held-out {env_name} layouts")
+    out(f"\n## interaction rate over budget (model transitions; one candidate costs {cost}) on {episodes} "
+        f"held-out {env_name} layouts")
     _table(out, ["budget", "gradient", "sampling", "cem"], rows)
 
 
@@ -270,11 +276,20 @@ def bench_train(env_name: str, data: str | None, out: Printer) -> None:
         f"changed {100 * change:.1f}% (flat: < 5%) {_check(abs(change) < 0.05)}")
 
 
-def run(*, sections: Sequence[str] | None, episodes: int, envs: Sequence[str], data: str | None, out: Printer) -> None:
+def run(*, sections: Sequence[str] | None, episodes: int, envs: Sequence[str], data: str | None, out: Printer,
+        plot: str | None = "bench-dimension.png") -> None:
     """Run the chosen sections for every scene in ``envs``."""
     chosen = list(sections or DEFAULT_SECTIONS)
     torch.set_num_threads(default_threads())
+    if "dimension" in chosen:
+        from mpcu.bench.dimension import bench_dimension
+
+        bench_dimension(envs, episodes, out, plot_path=plot)
     for env_name in envs:
+        if "mpc" in chosen:
+            from mpcu.bench.mpc import bench_mpc
+
+            bench_mpc(env_name, episodes, out)
         force_scene = make_env(env_name).view.initial_action == "force"
         if "planners" in chosen:
             bench_planners(env_name, episodes, out)

@@ -123,6 +123,6 @@ def _build_mjcf(name: str, c: Arm2dConfig) -> str:
 """
 
 
-def make_arm2d() -> Arm2dEnv:
-    """The paper's planar arm scene (Fig. 1b)."""
-    return Arm2dEnv("arm2d", Arm2dConfig())
+def make_arm2d(horizon: int | None = None) -> Arm2dEnv:
+    """The paper's planar arm scene (Fig. 1b); ``horizon``: action steps per scenario (default 20, one second)."""
+    return Arm2dEnv("arm2d", Arm2dConfig() if horizon is None else Arm2dConfig(action_steps=horizon))

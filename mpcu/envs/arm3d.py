@@ -170,6 +170,6 @@ def _build_mjcf(name: str, c: Arm3dConfig) -> str:
 """
 
 
-def make_arm3d() -> Arm3dEnv:
-    """The 3-D arm scene."""
-    return Arm3dEnv("arm3d", Arm3dConfig())
+def make_arm3d(horizon: int | None = None) -> Arm3dEnv:
+    """The 3-D arm scene; ``horizon``: action steps per scenario (default 20, one second)."""
+    return Arm3dEnv("arm3d", Arm3dConfig() if horizon is None else Arm3dConfig(action_steps=horizon))

@@ -328,11 +328,18 @@ def _build_mjcf(name: str, c: TowerConfig) -> str:
 """
 
 
-def make_tower2d() -> TowerEnv:
-    """The paper's planar scene."""
+def _one_push(name: str, horizon: int | None) -> None:
+    if horizon not in (None, 1):
+        raise ValueError(f"{name}'s action is one push (H = 1): it has no horizon {horizon}")
+
+
+def make_tower2d(horizon: int | None = None) -> TowerEnv:
+    """The paper's planar scene (one push: ``horizon`` may only be 1)."""
+    _one_push("tower2d", horizon)
     return TowerEnv("tower2d", TowerConfig(dims=2))
 
 
-def make_tower3d() -> TowerEnv:
-    """The same objects in 3-D."""
+def make_tower3d(horizon: int | None = None) -> TowerEnv:
+    """The same objects in 3-D (one push: ``horizon`` may only be 1)."""
+    _one_push("tower3d", horizon)
     return TowerEnv("tower3d", TowerConfig(dims=3))

@@ -1,0 +1,219 @@
+"""``mpcu bench --section dimension``: MPCu's gradient against the sampling planners as the action grows.
+
+The same learned objective (MPCu's multi-step curiosity, the shipped models) on the same held-out
+layouts, at action dimensions 2 (tower2d), 3 (tower3d), and ``H x A`` for the arms at
+``H in (5, 10, 20, 40)`` (arm2d: 2 torques per step, arm3d: 6). Every planner at every budget (model
+transitions, :mod:`mpcu.plan.planners`' convention); the gradient planner also at a fifth of each
+budget, for the "fewer evaluations" target. Each cell: the objective reached (mean, 95% CI), the
+wall-clock per decision (median, one torch thread), and MuJoCo's interaction rate of the chosen action.
+
+Objective ratios are taken on the linear scale: the objective is ``log`` of the predicted mean pose
+error, so "95% of the best peer's objective" means ``exp(g) >= 0.95 exp(p)``, i.e. ``g >= p + log 0.95``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from mpcu.envs import make_env
+from mpcu.evaluate import EvalConfig, evaluate, held_out_cases, mean_ci
+from mpcu.plan.objectives import curiosity_cost
+from mpcu.storage import default_run_dir, load_run, write_json
+
+Printer = Callable[[str], None]
+BUDGETS = (256, 1024, 4096, 16384)
+HORIZONS = (5, 10, 20, 40)
+PEERS = ("sampling", "cem", "mppi", "icem")
+FEWER = 5
+"""The gradient planner is also measured at ``budget // FEWER`` (the target: <= 20% of the peers' evaluations)."""
+RATIO = math.log(0.95)
+"""``log 0.95``: the objective margin of "95% of the best peer's"."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Cell:
+    """One planner at one budget in one scene variant."""
+
+    env: str
+    horizon: int
+    dim: int
+    """``H x A``: numbers per action."""
+    planner: str
+    budget: int
+    objective: float
+    ci_low: float
+    ci_high: float
+    interaction: float
+    ms: float
+    """Median wall-clock per decision, milliseconds."""
+    evaluations: float
+    """Mean model transitions actually spent."""
+
+
+def run_cells(env_name: str, horizon: int | None, episodes: int, budgets: Sequence[int],
+              planners: Sequence[str], out: Printer) -> list[Cell]:
+    """Every planner at every budget it can afford on the same ``episodes`` held-out layouts."""
+    env = make_env(env_name, horizon)
+    space = env.action_space
+    models = load_run(default_run_dir(env_name))
+    cases = held_out_cases(env, episodes, seed=1)
+    cost = curiosity_cost(space)
+    cells = []
+    for name in planners:
+        own = sorted({*budgets, *(b // FEWER for b in budgets)}) if name == "gradient" else sorted(budgets)
+        for budget in own:
+            if budget < cost:
+                continue
+            config = EvalConfig(env=env_name, planner=name, budget=budget, episodes=episodes, seed=1, horizon=horizon)
+            result = evaluate(config, models, cases)
+            s = result.summary
+            lo, hi = mean_ci(result.scores)
+            cells.append(Cell(env=env_name, horizon=space.horizon, dim=space.size, planner=name, budget=budget,
+                              objective=s["objective_mean"], ci_low=lo, ci_high=hi,
+                              interaction=s["interaction_rate"], ms=s["decision_ms_median"],
+                              evaluations=s["model_evaluations"]))
+            out(f"  {env_name} H={space.horizon} {name:>8s} budget {budget:>6d}: objective {s['objective_mean']:7.3f} "
+                f"[{lo:.3f}, {hi:.3f}], interaction {s['interaction_rate']:.3f}, {s['decision_ms_median']:.1f} ms")
+    return cells
+
+
+def _at(cells: list[Cell], planner: str, budget: int) -> Cell | None:
+    return next((c for c in cells if c.planner == planner and c.budget == budget), None)
+
+
+def _interp_objective(cells: list[Cell], planner: str, ms: float) -> float | None:
+    """The planner's objective at ``ms`` per decision, interpolated in log time between its measured
+    budgets; ``None`` outside its measured range (never extrapolated)."""
+    pts = sorted((c.ms, c.objective) for c in cells if c.planner == planner)
+    if not pts or ms < pts[0][0] or ms > pts[-1][0]:
+        return None
+    for (t0, y0), (t1, y1) in itertools.pairwise(pts):
+        if t0 <= ms <= t1:
+            w = 0.0 if t1 == t0 else (math.log(ms) - math.log(t0)) / (math.log(t1) - math.log(t0))
+            return y0 + w * (y1 - y0)
+    return pts[-1][1]
+
+
+def verdicts(cells: list[Cell], budgets: Sequence[int]) -> list[dict[str, Any]]:
+    """Per budget: gradient at a fifth of it vs the best peer at it, and gradient vs peers at equal wall-clock."""
+    rows = []
+    peers = sorted({c.planner for c in cells} - {"gradient", "random"})
+    for budget in budgets:
+        peer_cells = [c for p in peers if (c := _at(cells, p, budget)) is not None]
+        fewer = _at(cells, "gradient", budget // FEWER)
+        same = _at(cells, "gradient", budget)
+        if not peer_cells or same is None:
+            continue
+        best = max(peer_cells, key=lambda c: c.objective)
+        row: dict[str, Any] = {"budget": budget, "best_peer": best.planner, "best_peer_objective": best.objective,
+                               "gradient_objective": same.objective, "gradient_ms": same.ms}
+        if fewer is not None:
+            row["gradient_fifth_objective"] = fewer.objective
+            row["fifth_within_95pct"] = fewer.objective >= best.objective + RATIO
+        # Equal wall-clock: each peer's objective at gradient's time per decision, where measured.
+        ahead = []
+        for p in peers:
+            y = _interp_objective(cells, p, same.ms)
+            if y is not None:
+                ahead.append(same.objective > y)
+        row["equal_time_peers_compared"] = len(ahead)
+        row["ahead_at_equal_time"] = bool(ahead) and all(ahead)
+        rows.append(row)
+    return rows
+
+
+def plot(cells: list[Cell], path: str | Path) -> None:
+    """Objective vs model transitions, one panel per scene variant, one line per planner (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = sorted({(c.dim, c.env, c.horizon) for c in cells})
+    cols = min(4, len(variants))
+    rows = math.ceil(len(variants) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.4 * rows), squeeze=False)
+    for ax, (dim, env, h) in zip(axes.flat, variants, strict=False):
+        mine = [c for c in cells if c.env == env and c.horizon == h]
+        for planner in sorted({c.planner for c in mine}):
+            pts = sorted((c.budget, c.objective, c.ci_low, c.ci_high) for c in mine if c.planner == planner)
+            x = [p[0] for p in pts]
+            ax.plot(x, [p[1] for p in pts], marker="o", lw=2.2 if planner == "gradient" else 1.2, label=planner)
+            ax.fill_between(x, [p[2] for p in pts], [p[3] for p in pts], alpha=0.15)
+        ax.set_xscale("log")
+        ax.set_title(f"{env} H={h}: {dim} numbers")
+        ax.set_xlabel("model transitions per decision")
+        ax.set_ylabel("objective (predicted log error)")
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(variants):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=8)
+    fig.tight_layout()
+    tmp = Path(str(path) + ".tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def bench_dimension(envs: Sequence[str], episodes: int, out: Printer, *, budgets: Sequence[int] = BUDGETS,
+                    horizons: Sequence[int] = HORIZONS, planners: Sequence[str] = ("gradient", *PEERS),
+                    plot_path: str | Path | None = "bench-dimension.png") -> list[Cell]:
+    """The sweep; prints the table and the targets, writes the plot and ``<plot>.json`` with every cell."""
+    cells: list[Cell] = []
+    out(f"\n## dimension sweep: MPCu's curiosity objective on {episodes} held-out layouts per scene variant "
+        f"(budgets in model transitions; gradient also at a fifth of each)")
+    for env_name in envs:
+        one_push = make_env(env_name).action_space.horizon == 1
+        for h in [None] if one_push else horizons:
+            cells += run_cells(env_name, h, episodes, budgets, planners, out)
+    out("")
+    from mpcu.bench import _table
+
+    _table(out, ["scene", "H", "dim", "planner", "budget", "objective", "95% CI", "interaction", "ms/decision"],
+           [[c.env, c.horizon, c.dim, c.planner, c.budget, c.objective, f"[{c.ci_low:.3f}, {c.ci_high:.3f}]",
+             c.interaction, c.ms] for c in cells])
+    out("\n### targets (dimension >= 40: gradient at a fifth of the budget >= 95% of the best peer; "
+        "ahead at equal wall-clock)")
+    summary = []
+    for key in sorted({(c.dim, c.env, c.horizon) for c in cells}):
+        mine = [c for c in cells if (c.dim, c.env, c.horizon) == key]
+        for v in verdicts(mine, budgets):
+            summary.append({"env": key[1], "horizon": key[2], "dim": key[0], **v})
+    _table(out, ["scene", "H", "dim", "budget", "best peer", "peer obj", "gradient obj", "gradient@1/5 obj",
+                 ">=95% at 1/5", "ahead at equal time (peers compared)"],
+           [[s["env"], s["horizon"], s["dim"], s["budget"], s["best_peer"], s["best_peer_objective"],
+             s["gradient_objective"], s.get("gradient_fifth_objective", float("nan")),
+             _yes(s.get("fifth_within_95pct")), f"{_yes(s['ahead_at_equal_time'])} ({s['equal_time_peers_compared']})"]
+            for s in summary])
+    high = [s for s in summary if s["dim"] >= 40]
+    if high:
+        fifth = all(s.get("fifth_within_95pct", False) for s in high)
+        timed = all(s["ahead_at_equal_time"] for s in high if s["equal_time_peers_compared"])
+        out(f"dimension >= 40, every budget: gradient at 1/5 >= 95% of the best peer: {_pass(fifth)}; "
+            f"ahead at equal wall-clock where compared: {_pass(timed)}")
+    if plot_path is not None:
+        plot(cells, plot_path)
+        write_json(str(plot_path) + ".json",
+                   {"cells": [dataclasses.asdict(c) for c in cells], "verdicts": summary, "episodes": episodes})
+        out(f"plot: {plot_path}; every cell: {plot_path}.json")
+    return cells
+
+
+def _yes(v: bool | None) -> str:
+    return "-" if v is None else ("yes" if v else "no")
+
+
+def _pass(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
+
+
+def load_cells(path: str | Path) -> list[Cell]:
+    """Cells written by :func:`bench_dimension` (to rebuild the table or the plot)."""
+    return [Cell(**c) for c in json.loads(Path(path).read_text())["cells"]]
+
