@@ -12,6 +12,8 @@ Sections (each prints a table and the target it is held to):
 * ``train``: wall time and held-out loss plateau of training on 50,000 scenarios.
 * ``dimension``: gradient vs sampling, CEM, MPPI and iCEM as the action grows (:mod:`mpcu.bench.dimension`).
 * ``mpc``: closed-loop goal reaching with every planner on the same goals (:mod:`mpcu.bench.mpc`).
+* ``privileged``: the scripted heuristic with the true geometry, the yardstick for interaction
+  (:mod:`mpcu.bench.privileged`).
 """
 
 from __future__ import annotations
@@ -290,6 +292,10 @@ def run(*, sections: Sequence[str] | None, episodes: int, envs: Sequence[str], d
             from mpcu.bench.mpc import bench_mpc
 
             bench_mpc(env_name, episodes, out)
+        if "privileged" in chosen:
+            from mpcu.bench.privileged import bench_privileged
+
+            bench_privileged(env_name, episodes, out)
         force_scene = make_env(env_name).view.initial_action == "force"
         if "planners" in chosen:
             bench_planners(env_name, episodes, out)
