@@ -1,7 +1,8 @@
-"""Tune the peer planners' settings on the learned MPCu objective, on development layouts.
+"""Tune the planners' settings on the learned MPCu objective, on development layouts.
 
 The dimension sweep (`mpcu bench --section dimension`) holds each peer to the settings chosen here,
-so the peers are compared at their best, not at library defaults. Development layouts come from
+so the peers are compared at their best, not at library defaults; the gradient planner's warm start,
+step size and restart/iteration split are measured the same way. Development layouts come from
 seed 2 of the held-out stream; the bench measures on seed 1. Prints one table per scene and budget:
 the mean objective reached (predicted log error, higher is better) per setting.
 
@@ -27,7 +28,9 @@ GRID: dict[str, list[Planner]] = {
     "icem": [ICEMPlanner(rounds=r, noise=n) for r, n in itertools.product((4, 8, 16), (0.25, 0.5, 1.0))],
     "mppi": [MPPIPlanner(rounds=r, temperature=t, noise=n)
              for r, t, n in itertools.product((4, 16, 32), (0.001, 0.01, 0.1, 1.0), (0.25, 0.5, 1.0))],
-    "gradient": [GradientPlanner(warm_start=w) for w in (0.0, 0.25, 0.5)],
+    "gradient": [GradientPlanner(warm_start=w) for w in (0.0, 0.25, 0.5)]
+    + [GradientPlanner(step_size=s, min_iterations=k) for s, k in itertools.product((0.1, 0.2, 0.4), (4, 8, 16))
+       if (s, k) != (0.2, 8)],
 }
 
 

@@ -326,7 +326,7 @@ def test_an_arm2d_train_job_and_an_evaluate_job_of_its_model_run(client: TestCli
     assert not make_env("arm2d").view.interactive
     # A scene without a shipped model: evaluating "the shipped model" is refused up front, naming the run.
     monkeypatch.setattr("app.routes.jobs.has_shipped_model", lambda env: env != "arm2d")
-    r = client.post("/api/jobs", json={"kind": "evaluate", "config": {"env": "arm2d", "episodes": 4, "budget": 16}})
+    r = client.post("/api/jobs", json={"kind": "evaluate", "config": {"env": "arm2d", "episodes": 4, "budget": 40}})
     assert r.status_code == 422 and "run" in r.text and "ships no model" in r.text, r.text
     monkeypatch.undo()
     job = client.post("/api/jobs", json={"kind": "train", "config": {"env": "arm2d", **TINY_ARM}})
@@ -345,7 +345,7 @@ def test_an_arm2d_train_job_and_an_evaluate_job_of_its_model_run(client: TestCli
     assert listed[done["id"]]["env"] == "arm2d" and listed[done["id"]]["interactive"] is False
     # Its model evaluates, from the scene's own random layouts and torque actions.
     ev = client.post("/api/jobs", json={"kind": "evaluate", "config": {
-        "env": "arm2d", "planner": "gradient", "episodes": 4, "budget": 16, "run": done["id"]}})
+        "env": "arm2d", "planner": "gradient", "episodes": 4, "budget": 40, "run": done["id"]}})
     assert ev.status_code == 201, ev.text
     evaluated = wait_for(client, ev.json()["id"], {"succeeded", "failed"}, timeout=240)
     assert evaluated["status"] == "succeeded", evaluated["error"]

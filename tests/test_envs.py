@@ -364,7 +364,7 @@ def test_torque_scenes_take_any_horizon_and_keep_their_name(name: str) -> None:
 
 
 @pytest.mark.parametrize(("name", "horizon", "match"), [
-    ("tower2d", 5, "one push"), ("tower3d", 2, "one push"), ("arm2d", 0, "horizon must be in"),
+    ("tower2d", 5, "horizon must be 1 in tower2d"), ("tower3d", 2, "one push"), ("arm2d", 0, "horizon must be in"),
     ("arm3d", 10_000, "horizon must be in"),
 ])
 def test_bad_horizons_are_refused(name: str, horizon: int, match: str) -> None:

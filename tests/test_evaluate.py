@@ -362,6 +362,15 @@ def test_eval_config_rejects_non_positive() -> None:
         EvalConfig(episodes=0)
 
 
+def test_eval_config_budget_is_in_model_transitions_of_the_scene_variant() -> None:
+    # One arm candidate's curiosity costs H transitions: a budget below that buys nothing.
+    with pytest.raises(ValueError, match=r"budget must be at least one candidate's cost \(20 model transitions"):
+        EvalConfig(env="arm2d", budget=19)
+    assert EvalConfig(env="arm2d", horizon=5, budget=5).budget == 5
+    with pytest.raises(ValueError, match="one push"):
+        EvalConfig(env="tower2d", horizon=3)
+
+
 @pytest.mark.parametrize("env_name", ENV_NAMES)
 def test_export_records_replay_with_plain_mujoco(env_name: str, tiny: TinyRuns) -> None:
     env = make_env(env_name)

@@ -330,7 +330,7 @@ def _build_mjcf(name: str, c: TowerConfig) -> str:
 
 def _one_push(name: str, horizon: int | None) -> None:
     if horizon not in (None, 1):
-        raise ValueError(f"{name}'s action is one push (H = 1): it has no horizon {horizon}")
+        raise ValueError(f"horizon must be 1 in {name} (its action is one push), got {horizon}")
 
 
 def make_tower2d(horizon: int | None = None) -> TowerEnv:
