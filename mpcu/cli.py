@@ -1,4 +1,4 @@
-"""The ``mpcu`` command line: env, generate, train, evaluate, bench, demo.
+"""The ``mpcu`` command line: env, generate, train, evaluate, mpc, bench, demo.
 
 Every failure the user can cause ends as one line on stderr (``mpcu: error: ...``) and exit
 status 2; files are written atomically, so a failed command leaves no partial output.
@@ -172,6 +172,43 @@ def _evaluate_cmd(args: argparse.Namespace) -> None:
               f"{s['decision_ms_median']:.1f} ms/decision")
 
 
+def _mpc_cmd(args: argparse.Namespace) -> None:
+    import dataclasses
+
+    from mpcu.plan.goals import load_goals, sample_goals
+    from mpcu.plan.mpc import MPCConfig, export_episodes, run_mpc
+    from mpcu.storage import default_run_dir, load_run, write_json
+
+    if args.goals is not None and args.episodes is not None:
+        raise CliError("give either --goals FILE or --episodes N, not both")
+    options = {k: getattr(args, k) for k in ("budget", "replan_every", "time_limit", "object", "running", "effort")
+               if getattr(args, k) is not None}
+    config = MPCConfig(env=args.env, planner=args.planner, episodes=args.episodes or 100, seed=args.seed, **options)
+    env = make_env(config.env)
+    row = config.row(env)
+    models = load_run(args.run or default_run_dir(args.env))
+    if args.goals is not None:
+        goals = load_goals(args.goals, env, row=row)
+        config = dataclasses.replace(config, episodes=len(goals))
+    else:
+        try:
+            goals = sample_goals(env, config.episodes, row=row, seed=config.seed)
+        except RuntimeError as exc:  # no reachable goal in the bounded tries: the scene cannot give this goal
+            raise CliError(str(exc)) from exc
+    with progress_bar(f"mpc {config.planner}", unit="episode") as on_progress:
+        result = run_mpc(config, models, goals, on_progress=on_progress)
+    if args.export:
+        write_json(args.export, export_episodes(result, config))
+    s = result.summary
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print(f"{s['planner']} on {s['episodes']} {s['env']} goals ({s['object']}): success {s['success_rate']:.3f}, "
+              f"final distance median {s['final_distance_median_m']:.3f} m ({s['final_distance_median_sizes']:.2f} "
+              f"sizes; start {s['initial_distance_median_m']:.3f} m), {s['plan_ms_median']:.1f} ms/re-plan, "
+              f"{s['replans']} re-plans of {s['budget']} model transitions")
+
+
 def _bench_cmd(args: argparse.Namespace) -> None:
     from mpcu import bench
 
@@ -234,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="the issue's figures, compared side by side")
     b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "calibration", "scenes",
-                                                         "generate", "train", "dimension", "mpc"],
+                                                         "generate", "train", "dimension", "mpc",
+                                                         "privileged"],
                    help="repeatable; default: planners, calibration, scenes, budget, trap")
     b.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: every scene")
     b.add_argument("--episodes", type=_positive, default=500)
@@ -242,6 +280,29 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--plot", default="bench-dimension.png",
                    help="PNG the dimension section writes (and PNG.json with every cell)")
     b.set_defaults(func=_bench_cmd)
+
+    c = sub.add_parser("mpc", help="goal-reaching MPC in closed loop: plan, act k steps in MuJoCo, re-plan")
+    c.add_argument("--env", required=True, choices=ENV_NAMES)
+    c.add_argument("--planner", required=True, choices=sorted(PLANNERS))
+    c.add_argument("--run", help="run directory (default: the shipped model)")
+    c.add_argument("--episodes", type=_positive, help="random reachable goals (default 100)")
+    c.add_argument("--seed", type=int, default=0, help="seed of the goals and the planner")
+    c.add_argument("--budget", type=_positive, help="model transitions per re-plan (one candidate costs T = 20; "
+                   "a backward pass counts as two; default 20480)")
+    c.add_argument("--object", help="row to bring to the goal (arm3d: sphere, box0, cylinder; default: the sphere, "
+                   "the ball)")
+    c.add_argument("--goals", help='JSON file {"env": ..., "cases": [{<layout arrays>, "goal": [x, y(, z)]}, ...]}; '
+                   "format in mpcu/plan/goals.py's docstring")
+    c.add_argument("--replan-every", type=_positive, help="control steps executed per plan (default: 5 on the "
+                   "arms, 20 = one push on the towers)")
+    c.add_argument("--time-limit", type=_positive, help="control steps per episode (default 60 = 3 s)")
+    c.add_argument("--running", type=float, help="weight of the squared distance along the predicted rollout "
+                   "(default 0)")
+    c.add_argument("--effort", type=float, help="weight of the mean squared action in bound units (default 0.01)")
+    c.add_argument("--json", action="store_true", help="print the summary as JSON")
+    c.add_argument("--export", help="write every episode (layout, initial qpos/qvel, goal, executed controls, "
+                   "qpos after each chunk, final position, success) to this JSON file")
+    c.set_defaults(func=_mpc_cmd)
 
     d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate")
     d.add_argument("--env", choices=ENV_NAMES, default="tower2d")

@@ -291,7 +291,7 @@ def run(*, sections: Sequence[str] | None, episodes: int, envs: Sequence[str], d
         if "mpc" in chosen:
             from mpcu.bench.mpc import bench_mpc
 
-            bench_mpc(env_name, episodes, out)
+            bench_mpc(env_name, min(episodes, 100), out)  # 12 re-plans an episode: 100 goals take ~10 min
         if "privileged" in chosen:
             from mpcu.bench.privileged import bench_privileged
 

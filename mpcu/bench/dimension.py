@@ -186,7 +186,7 @@ def plot(cells: list[Cell], path: str | Path, *, metric: str = "objective",
     axes.flat[0].legend(fontsize=8)
     fig.tight_layout()
     tmp = Path(str(path) + ".tmp.png")
-    fig.savefig(tmp, dpi=110)
+    fig.savefig(tmp, dpi=90)
     plt.close(fig)
     tmp.replace(path)
 
@@ -247,9 +247,10 @@ def report(cells: list[Cell], privileged: dict[str, float], budgets: Sequence[in
         out(f"dimension >= 40, every budget: gradient at 1/5 >= 95% of the best peer: {_pass(fifth)}; "
             f"ahead at equal wall-clock where compared: {_pass(timed)}")
         for env_name in sorted({s["env"] for s in high}):
-            mine = [s for s in high if s["env"] == env_name]
-            held = [f"H={s['horizon']} {s['budget']}" for s in mine if s.get("fifth_within_95pct")]
-            out(f"  {env_name}: 1/5 target held at {', '.join(held) or 'no budget'} of {len(mine)} (H, budget) pairs")
+            scene_rows = [s for s in high if s["env"] == env_name]
+            held = [f"H={s['horizon']} {s['budget']}" for s in scene_rows if s.get("fifth_within_95pct")]
+            out(f"  {env_name}: 1/5 target held at {', '.join(held) or 'no budget'} of {len(scene_rows)} "
+                "(H, budget) pairs")
     if plot_path is not None:
         plot(cells, plot_path)
         inter = Path(plot_path).with_name(Path(plot_path).stem + "-interaction.png")

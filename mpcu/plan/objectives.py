@@ -62,7 +62,7 @@ def curiosity_objective(models: TrainedModels, space: ActionSpace, model_state: 
 
 def goal_objective(
     models: TrainedModels, space: ActionSpace, model_state: torch.Tensor, goal: torch.Tensor, *, row: int = 0,
-    running: float = 0.0,
+    running: float = 0.0, effort: float = 0.0,
 ) -> CostedObjective:
     """Reach ``goal [3]`` with row ``row``'s position at the scenario's end.
 
@@ -70,7 +70,9 @@ def goal_objective(
     dynamics model is rolled out by feeding its predictions back, and the gradient flows through
     every step. The score is ``-|p_T - goal|^2``, plus ``running`` times ``-mean_t |p_t - goal|^2``
     over the predicted positions after every control step ``t = 1..T`` (0, the default: the final
-    distance only; a running term rewards getting there early, which closed-loop MPC executes).
+    distance only; a running term rewards getting there early, which closed-loop MPC executes), minus
+    ``effort`` times the mean squared action in units of its bound, ``mean((a / space.scale)^2)``
+    (0, the default: no control cost; a control cost makes doing nothing best once the goal is reached).
     Costs ``T`` model transitions per candidate (the whole scenario's rollout, whatever ``running``).
     """
 
@@ -81,6 +83,8 @@ def goal_objective(
         score = -squared[:, -1]
         if running:
             score = score - running * squared.mean(1)
+        if effort:
+            score = score - effort * ((action / space.scale) ** 2).mean((1, 2))
         return score
 
     return CostedObjective(objective, cost=space.steps)
