@@ -75,7 +75,9 @@ def test_gradient_planner_improves_goal_objective(env_name: str, tiny: TinyRuns)
     goal = state[row, M_POS] + torch.tensor([0.1, 0.0, 0.0])
     objective = goal_objective(models, space, state, goal, row=row)
     initial = torch.zeros(space.horizon, space.dim)
-    plan = make_planner("gradient").plan(objective, initial, space=space, budget=64,
+    # 64 candidates' worth of transitions: one candidate of the goal objective is a T-step rollout.
+    assert objective.cost == space.steps
+    plan = make_planner("gradient").plan(objective, initial, space=space, budget=64 * objective.cost,
                                          generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         start = float(objective(initial[None])[0])
