@@ -40,10 +40,11 @@ RUN --mount=type=bind,from=torch-wheels,target=/wheels \
               "or a wheelhouse (--build-context torch-wheels=DIR, or --build-arg TORCH_WHEELS_IMAGE=IMAGE); see docs/docker.md" >&2; \
          exit 1; fi \
     && pip install --no-deps --only-binary=:all: "torch==${TORCH_VERSION}"
-# The dependencies as pyproject.toml lists them (so this layer changes only with it). Then: refuse a CUDA build or
-# CUDA packages, and strip the symbol tables of the three largest native files (about 160 MB).
+# The dependencies as pyproject.toml lists them, with the peer planners' extra (MPPI, iCEM: the dashboard offers
+# them), so this layer changes only with it. Then: refuse a CUDA build or CUDA packages, and strip the symbol
+# tables of the three largest native files (about 160 MB).
 COPY pyproject.toml /tmp/pyproject.toml
-RUN python -c "import tomllib; print(*tomllib.load(open('/tmp/pyproject.toml', 'rb'))['project']['dependencies'], sep='\n')" > /tmp/requirements.txt \
+RUN python -c "import tomllib; p = tomllib.load(open('/tmp/pyproject.toml', 'rb'))['project']; print(*p['dependencies'], *p['optional-dependencies']['peers'], sep='\n')" > /tmp/requirements.txt \
     && pip install -r /tmp/requirements.txt \
     && python -c "import torch, sys; sys.exit('torch is a CUDA build' if torch.version.cuda else 0)" \
     && if pip list --format=freeze | grep -i '^nvidia-'; then echo "error: CUDA packages installed" >&2; exit 1; fi \
