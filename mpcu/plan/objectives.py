@@ -15,7 +15,7 @@ import torch
 
 from mpcu.envs.actions import ActionSpace
 from mpcu.learn.models import M_POS, TrainedModels
-from mpcu.plan.planners import CostedObjective
+from mpcu.plan.base import CostedObjective
 
 
 def predicted_log_error(models: TrainedModels, space: ActionSpace, model_state: torch.Tensor,
