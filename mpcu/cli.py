@@ -1,4 +1,4 @@
-"""The ``mpcu`` command line: env, generate, train, evaluate, mpc, bench, demo.
+"""The ``mpcu`` command line: env, generate, train, evaluate, error, mpc, bench, demo.
 
 Every failure the user can cause ends as one line on stderr (``mpcu: error: ...``) and exit
 status 2; files are written atomically, so a failed command leaves no partial output.
@@ -172,6 +172,26 @@ def _evaluate_cmd(args: argparse.Namespace) -> None:
               f"{s['decision_ms_median']:.1f} ms/decision")
 
 
+def _error_cmd(args: argparse.Namespace) -> None:
+    from mpcu.evaluate import held_out_cases, load_cases
+    from mpcu.learn.errors import model_errors
+    from mpcu.storage import default_run_dir, load_run
+
+    if args.cases is not None and args.episodes is not None:
+        raise CliError("give either --cases FILE or --episodes N, not both")
+    env = make_env(args.env)
+    cases = load_cases(args.cases, env) if args.cases is not None else held_out_cases(env, args.episodes or 200,
+                                                                                        seed=args.seed)
+    models = load_run(args.run or default_run_dir(args.env))
+    s = {"env": env.name, **model_errors(models, env, cases).summary()}
+    if args.json:
+        print(json.dumps(s, indent=2))
+    else:
+        print(f"{s['cases']} {s['env']} cases ({s['hits']} hits): one-step pose error {s['one_step_pose']:.4f}; "
+              f"targets one-step {s['one_step_position']:.4f} sizes / {s['one_step_rotation']:.4f} rad, "
+              f"rollout at the end {s['rollout_position']:.4f} sizes / {s['rollout_rotation']:.4f} rad")
+
+
 def _mpc_cmd(args: argparse.Namespace) -> None:
     import dataclasses
 
@@ -280,6 +300,15 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--plot", default="bench-dimension.png",
                    help="PNG the dimension section writes (and PNG.json with every cell)")
     b.set_defaults(func=_bench_cmd)
+
+    r = sub.add_parser("error", help="a model's one-step and rollout errors against MuJoCo on given cases")
+    r.add_argument("--env", required=True, choices=ENV_NAMES)
+    r.add_argument("--run", help="run directory (default: the shipped model)")
+    r.add_argument("--cases", help="cases file, as for evaluate (each case's action is simulated and predicted)")
+    r.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--json", action="store_true", help="print the errors as JSON")
+    r.set_defaults(func=_error_cmd)
 
     c = sub.add_parser("mpc", help="goal-reaching MPC in closed loop: plan, act k steps in MuJoCo, re-plan")
     c.add_argument("--env", required=True, choices=ENV_NAMES)

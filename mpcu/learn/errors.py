@@ -1,0 +1,105 @@
+"""A trained dynamics model scored against MuJoCo on given cases: one-step and rollout errors.
+
+``mpcu error`` runs this on any model and any cases (the cases format of :mod:`mpcu.evaluate`): MuJoCo
+simulates each case's action from its layout, then the dynamics model predicts the same scenario
+twice:
+
+* **one-step**: every control step from MuJoCo's true state before it (what training minimises);
+* **rollout**: open loop from the first true state, feeding its own predictions back over the whole
+  scenario (``T`` control steps; what planning relies on), scored at the last step.
+
+Errors are over the scene's target objects (:attr:`~mpcu.envs.base.Env.targets`), positions in each
+object's size (:attr:`~mpcu.envs.base.Row.size`) and rotations in radians (the distance of the 6-D
+rotation features, about the angle), plus the paper's pose error (their root sum of squares, over
+every row, the loss the curiosity model predicts). Each figure is given over all cases and apart on
+hits (the action moved a target, :attr:`~mpcu.envs.base.Outcome.interacted`) and misses.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpcu.envs.base import Env
+from mpcu.evaluate import Cases
+from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
+from mpcu.learn.train import scenario_errors
+from mpcu.sim import Simulator
+from mpcu.state import FloatArray
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class CaseErrors:
+    """Per-case errors ``[B]`` of one model on one set of cases."""
+
+    one_step_pose: FloatArray
+    """Mean one-step pose error over the scenario (every row; the training metric)."""
+    one_step_position: FloatArray
+    """Mean one-step position error of the targets, in object sizes."""
+    one_step_rotation: FloatArray
+    """Mean one-step rotation error of the targets, radians."""
+    rollout_position: FloatArray
+    """Open-loop position error of the targets at the scenario's end, in object sizes."""
+    rollout_rotation: FloatArray
+    """Open-loop rotation error of the targets at the scenario's end, radians."""
+    hit: np.ndarray[Any, np.dtype[np.bool_]]
+    """Whether the case's action moved a target in MuJoCo."""
+
+    def summary(self) -> dict[str, Any]:
+        """Means over all cases, hits and misses (``None`` where a group is empty)."""
+        out: dict[str, Any] = {"cases": len(self.hit), "hits": int(self.hit.sum())}
+        groups = {"": np.ones_like(self.hit), "_hits": self.hit, "_misses": ~self.hit}
+        for field in dataclasses.fields(self):
+            if field.name == "hit":
+                continue
+            values = getattr(self, field.name)
+            for suffix, mask in groups.items():
+                out[f"{field.name}{suffix}"] = float(values[mask].mean()) if mask.any() else None
+        return out
+
+
+def model_errors(models: TrainedModels, env: Env, cases: Cases, *, nthread: int | None = None) -> CaseErrors:
+    """Simulate ``cases`` in MuJoCo and score ``models.dynamics`` on them (the module docstring).
+
+    Raises:
+        ValueError: the model was trained on another scene.
+    """
+    if models.env != env.name:
+        raise ValueError(f"model was trained on {models.env}, not {env.name}")
+    space = env.action_space
+    qpos, qvel = env.initial_qpos_qvel(cases.layout)
+    action = space.project(torch.from_numpy(np.asarray(cases.action, dtype=float))).numpy()
+    with Simulator(env, nthread=nthread) as sim:
+        rollouts = sim.run(qpos, qvel, action)
+    outcome = env.measure(rollouts.states, rollouts.qpos)
+    true = to_model_state(torch.from_numpy(rollouts.states).float())  # [B, T + 1, N, 15]
+    act = torch.from_numpy(action).float()
+    targets = list(env.targets)
+    sizes = torch.tensor([env.rows[i].size for i in targets], dtype=torch.float32)
+    dyn = models.dynamics
+    with torch.no_grad():
+        pose = scenario_errors(dyn, space, true, act)
+        per_step = space.per_step(act)
+        b, t = per_step.shape[:2]
+        prev = true[:, :-1].flatten(0, 1)
+        one = dyn.step(prev, per_step.flatten(0, 1)).view(b, t, *true.shape[2:])
+        one_pos, one_rot = _errors(one[:, :, targets], true[:, 1:, targets], sizes)
+        rolled = dyn.rollout(true[:, 0], per_step)[:, -1]
+        roll_pos, roll_rot = _errors(rolled[:, targets], true[:, -1, targets], sizes)
+    return CaseErrors(
+        one_step_pose=pose.numpy().astype(float), one_step_position=one_pos.mean((1, 2)).numpy().astype(float),
+        one_step_rotation=one_rot.mean((1, 2)).numpy().astype(float),
+        rollout_position=roll_pos.mean(-1).numpy().astype(float),
+        rollout_rotation=roll_rot.mean(-1).numpy().astype(float),
+        hit=np.asarray(outcome.interacted, dtype=bool),
+    )
+
+
+def _errors(pred: torch.Tensor, true: torch.Tensor, sizes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Position error in sizes and rotation error in radians, ``[..., K]`` for target rows ``[..., K, 15]``."""
+    position = (pred[..., M_POS] - true[..., M_POS]).norm(dim=-1) / sizes
+    rotation = (pred[..., M_ROT] - true[..., M_ROT]).norm(dim=-1)
+    return position, rotation

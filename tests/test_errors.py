@@ -1,0 +1,84 @@
+"""A model's one-step and rollout errors against MuJoCo (mpcu.learn.errors, ``mpcu error``), on the shipped models."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mpcu.envs import make_env
+from mpcu.evaluate import held_out_cases
+from mpcu.learn.errors import model_errors
+from mpcu.learn.models import M_POS, to_model_state
+from mpcu.sim import simulate
+from mpcu.storage import default_run_dir, load_run
+from tests.support import run_cli
+
+
+@pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])
+def test_errors_split_by_hits_and_grow_over_the_rollout(env_name: str) -> None:
+    env = make_env(env_name)
+    models = load_run(default_run_dir(env_name))
+    cases = held_out_cases(env, 40, seed=1)
+    errors = model_errors(models, env, cases)
+    s = errors.summary()
+    assert s["cases"] == 40 and 0 < s["hits"] < 40
+    for key, value in s.items():
+        if key not in ("cases", "hits"):
+            assert value is not None and math.isfinite(value) and value >= 0, key
+    # The overall figure is the case-weighted mean of hits and misses.
+    for name in ("one_step_pose", "rollout_position"):
+        mixed = (s[f"{name}_hits"] * s["hits"] + s[f"{name}_misses"] * (40 - s["hits"])) / 40
+        assert s[name] == pytest.approx(mixed, rel=1e-9)
+    # Open loop, errors compound: the rollout's end is worse than the average single step, and hits are harder.
+    assert s["rollout_position"] > s["one_step_position"]
+    assert s["one_step_pose_hits"] > s["one_step_pose_misses"]
+
+
+def test_rollout_error_is_the_open_loop_prediction_against_mujoco() -> None:
+    env = make_env("arm2d")
+    models = load_run(default_run_dir("arm2d"))
+    cases = held_out_cases(env, 3, seed=4)
+    errors = model_errors(models, env, cases)
+    # By hand: MuJoCo's end state vs the dynamics model fed its own predictions, the sphere in its size.
+    qpos, qvel = env.initial_qpos_qvel(cases.layout)
+    true = to_model_state(torch.from_numpy(simulate(env, qpos, qvel, cases.action).states).float())
+    with torch.no_grad():
+        end = models.dynamics.rollout(true[:, 0], env.action_space.per_step(torch.from_numpy(cases.action).float()))
+    row = env.targets[0]
+    by_hand = (end[:, -1, row, M_POS] - true[:, -1, row, M_POS]).norm(dim=-1) / env.rows[row].size
+    np.testing.assert_allclose(errors.rollout_position, by_hand.numpy(), rtol=1e-5)
+
+
+def test_a_model_of_another_scene_is_refused() -> None:
+    env = make_env("tower3d")
+    with pytest.raises(ValueError, match="trained on tower2d"):
+        model_errors(load_run(default_run_dir("tower2d")), env, held_out_cases(env, 2, seed=0))
+
+
+def test_cli_scores_a_cases_file_and_refuses_bad_input(tmp_path: Path) -> None:
+    env = make_env("tower2d")
+    layout = env.sample_layouts(3, generator=np.random.default_rng(5))
+    doc = {"env": "tower2d", "cases": [{**{k: v[i].tolist() for k, v in layout.items()},
+                                        "action": [[20.0 * (i - 1), 5.0]]} for i in range(3)]}
+    cases = tmp_path / "cases.json"
+    cases.write_text(json.dumps(doc))
+    proc = run_cli("error", "--env", "tower2d", "--cases", cases, "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["env"] == "tower2d" and summary["cases"] == 3
+    assert summary["rollout_rotation"] >= 0
+    bad_inputs: list[tuple[list[str | Path], str]] = [
+        (["--env", "tower3d", "--cases", cases], "not 'tower3d'"),
+        (["--env", "tower2d", "--cases", cases, "--episodes", "3"], "not both"),
+        (["--env", "tower2d", "--cases", tmp_path / "missing.json"], "does not exist"),
+    ]
+    for bad, message in bad_inputs:
+        proc = run_cli("error", *bad)
+        assert proc.returncode == 2
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("mpcu: error:") and message in lines[0], proc.stderr
