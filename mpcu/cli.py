@@ -175,13 +175,18 @@ def _evaluate_cmd(args: argparse.Namespace) -> None:
 def _error_cmd(args: argparse.Namespace) -> None:
     from mpcu.evaluate import held_out_cases, load_cases
     from mpcu.learn.errors import model_errors
+    from mpcu.learn.testsets import fixed_cases
     from mpcu.storage import default_run_dir, load_run
 
-    if args.cases is not None and args.episodes is not None:
-        raise CliError("give either --cases FILE or --episodes N, not both")
+    if sum(x is not None for x in (args.cases, args.episodes, args.testset)) > 1:
+        raise CliError("give one of --cases FILE, --episodes N or --testset KIND")
     env = make_env(args.env)
-    cases = load_cases(args.cases, env) if args.cases is not None else held_out_cases(env, args.episodes or 200,
-                                                                                        seed=args.seed)
+    if args.cases is not None:
+        cases = load_cases(args.cases, env)
+    elif args.testset is not None:
+        cases = fixed_cases(env, args.testset, args.n)
+    else:
+        cases = held_out_cases(env, args.episodes or 200, seed=args.seed)
     models = load_run(args.run or default_run_dir(args.env))
     s = {"env": env.name, **model_errors(models, env, cases).summary()}
     if args.json:
@@ -307,6 +312,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--cases", help="cases file, as for evaluate (each case's action is simulated and predicted)")
     r.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
     r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--testset", choices=["uniform", "aimed"], help="the project's fixed test set of the scene "
+                   "(mpcu/learn/testsets.py: random actions, or interaction-rich ones aimed at the objects)")
+    r.add_argument("--n", type=_positive, default=1000, help="cases of the test set (default 1000)")
     r.add_argument("--json", action="store_true", help="print the errors as JSON")
     r.set_defaults(func=_error_cmd)
 

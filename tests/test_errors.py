@@ -11,10 +11,13 @@ import pytest
 import torch
 
 from mpcu.envs import make_env
+from mpcu.envs.base import Env
 from mpcu.evaluate import held_out_cases
 from mpcu.learn.errors import model_errors
 from mpcu.learn.models import M_POS, to_model_state
+from mpcu.learn.testsets import TESTSET_KINDS, fixed_cases
 from mpcu.sim import simulate
+from mpcu.state import FloatArray
 from mpcu.storage import default_run_dir, load_run
 from tests.support import run_cli
 
@@ -74,7 +77,7 @@ def test_cli_scores_a_cases_file_and_refuses_bad_input(tmp_path: Path) -> None:
     assert summary["rollout_rotation"] >= 0
     bad_inputs: list[tuple[list[str | Path], str]] = [
         (["--env", "tower3d", "--cases", cases], "not 'tower3d'"),
-        (["--env", "tower2d", "--cases", cases, "--episodes", "3"], "not both"),
+        (["--env", "tower2d", "--cases", cases, "--episodes", "3"], "give one of"),
         (["--env", "tower2d", "--cases", tmp_path / "missing.json"], "does not exist"),
     ]
     for bad, message in bad_inputs:
@@ -82,3 +85,33 @@ def test_cli_scores_a_cases_file_and_refuses_bad_input(tmp_path: Path) -> None:
         assert proc.returncode == 2
         lines = proc.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("mpcu: error:") and message in lines[0], proc.stderr
+
+
+@pytest.mark.parametrize("env_name", ["tower3d", "arm3d"])
+def test_fixed_test_sets_are_reproducible_and_the_aimed_one_is_interaction_rich(env_name: str) -> None:
+    env = make_env(env_name)
+    rates = {}
+    for kind in TESTSET_KINDS:
+        a, b = fixed_cases(env, kind, 60), fixed_cases(env, kind, 60)
+        np.testing.assert_array_equal(a.action, b.action)
+        for key in a.layout:
+            np.testing.assert_array_equal(a.layout[key], b.layout[key])
+        env.action_space.check(a.action)
+        qpos, qvel = env.initial_qpos_qvel(a.layout)
+        rates[kind] = float(env.measure(*_states_qpos(env, qpos, qvel, a.action)).interacted.mean())
+    # Measured on 300 cases: uniform 0.06 (tower3d) / 0.21 (arm3d); aimed 0.95 / 0.94.
+    assert rates["uniform"] < 0.4 and rates["aimed"] > 0.8, rates
+    with pytest.raises(ValueError, match="testset must be one of"):
+        fixed_cases(env, "sideways", 5)  # type: ignore[arg-type]
+
+
+def _states_qpos(env: Env, qpos: FloatArray, qvel: FloatArray, action: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r = simulate(env, qpos, qvel, action)
+    return r.states, r.qpos
+
+
+def test_cli_scores_the_fixed_test_set() -> None:
+    proc = run_cli("error", "--env", "tower2d", "--testset", "aimed", "--n", "20", "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["cases"] == 20 and summary["hits"] >= 15
