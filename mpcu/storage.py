@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from mpcu.envs.base import Layout
-from mpcu.learn.models import CuriosityModel, DynamicsModel, ModelConfig, TrainedModels
+from mpcu.learn.models import CuriosityModel, ModelConfig, TrainedModels, make_dynamics
 
 if TYPE_CHECKING:
     from mpcu.learn.train import TrainState
@@ -205,7 +205,8 @@ def load_dataset(path: str | os.PathLike[str]) -> Dataset:
 
 
 CHECKPOINT_FORMAT = 2
-"""2: actions ``[B, H, A]`` scaled per dimension, per-row length units, per-window curiosity."""
+"""2: actions ``[B, H, A]`` scaled per dimension, per-row length units, per-window curiosity. The dynamics
+architecture is ``model_config.kind`` (``mlp`` where a checkpoint predates the field)."""
 PRESET_DIR = Path(__file__).parent / "presets"
 
 
@@ -248,7 +249,7 @@ def save_run(
 
 
 def load_run(run_dir: str | os.PathLike[str]) -> TrainedModels:
-    """Load a run directory written by :func:`save_run`.
+    """Load a run directory written by :func:`save_run`, building the dynamics architecture its config names.
 
     Raises:
         CheckpointError: missing files, a corrupt file, or weights that do not match the config.
@@ -274,10 +275,10 @@ def load_run(run_dir: str | os.PathLike[str]) -> TrainedModels:
     try:
         fields: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in config["model_config"].items()}
         model_cfg = ModelConfig(**fields)
-        dyn, cur = DynamicsModel(model_cfg), CuriosityModel(model_cfg)
+        dyn, cur = make_dynamics(model_cfg), CuriosityModel(model_cfg)
         dyn.load_state_dict(blob["dynamics"])
         cur.load_state_dict(blob["curiosity"])
-    except (TypeError, KeyError, RuntimeError) as exc:
+    except (TypeError, KeyError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {run_dir}: weights do not fit the config: {exc}") from exc
     dyn.eval()
     cur.eval()

@@ -161,8 +161,12 @@ def test_shipped_default_model_loads_and_matches_code(env_name: str) -> None:
     run_dir = default_run_dir(env_name)
     models = load_run(run_dir)  # must exist: the lab starts without training
     config = json.loads((run_dir / "config.json").read_text())
-    assert config["model_config"] == json.loads(json.dumps(dataclasses.asdict(models.config)))
-    assert set(config["model_config"]) == {f.name for f in dataclasses.fields(models.config)}
+    current = json.loads(json.dumps(dataclasses.asdict(models.config)))
+    # Fields added since the presets were made (the model kind and the transformer's) may be absent: defaults.
+    added = {f.name: json.loads(json.dumps(f.default)) for f in dataclasses.fields(models.config)
+             if f.name not in config["model_config"]}
+    assert set(added) <= {"kind", "categories", "height_cap"}
+    assert {**config["model_config"], **added} == current
     assert config["env"] == models.env == env_name
     cfg = models.config
     expected = model_config_for(env, hidden=cfg.hidden, layers=cfg.layers)

@@ -212,7 +212,7 @@ def test_progress_callback_and_stop(tiny: TinyRuns) -> None:
 @pytest.mark.parametrize("field", ["steps", "curiosity_steps", "batch_size", "hidden", "eval_every"])
 def test_config_rejects_non_positive(field: str) -> None:
     with pytest.raises(ValueError, match=field):
-        TrainConfig(**{field: 0})
+        dataclasses.replace(TrainConfig(), **{field: 0})
 
 
 @pytest.mark.parametrize("env_name", ENV_NAMES)

@@ -23,9 +23,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from mpcu.envs.base import Env
+from mpcu.envs.base import Env, Outcome
 from mpcu.evaluate import Cases
-from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
+from mpcu.learn.models import M_POS, M_ROT, TrainedModels, adapt_to_scene, to_model_state
 from mpcu.learn.train import scenario_errors
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray
@@ -61,22 +61,53 @@ class CaseErrors:
         return out
 
 
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SimulatedCases:
+    """Cases simulated once in MuJoCo, to score any number of models on (:func:`score_errors`)."""
+
+    env: str
+    """The scene they were simulated in."""
+    true: torch.Tensor
+    """``[B, T + 1, N, 15]`` MuJoCo's model states."""
+    action: torch.Tensor
+    """``[B, H, A]`` the (projected) actions."""
+    hit: np.ndarray[Any, np.dtype[np.bool_]]
+    """Whether each action moved a target."""
+    outcome: Outcome
+    """The scene's measurement of every case."""
+
+    def __len__(self) -> int:
+        return int(self.action.shape[0])
+
+
+def simulate_cases(env: Env, cases: Cases, *, nthread: int | None = None) -> SimulatedCases:
+    """Simulate ``cases`` in MuJoCo (actions projected onto the scene's action space first)."""
+    qpos, qvel = env.initial_qpos_qvel(cases.layout)
+    action = env.action_space.project(torch.from_numpy(np.asarray(cases.action, dtype=float))).numpy()
+    with Simulator(env, nthread=nthread) as sim:
+        rollouts = sim.run(qpos, qvel, action)
+    outcome = env.measure(rollouts.states, rollouts.qpos)
+    return SimulatedCases(env=env.name, true=to_model_state(torch.from_numpy(rollouts.states).float()),
+                          action=torch.from_numpy(action).float(), hit=np.asarray(outcome.interacted, dtype=bool),
+                          outcome=outcome)
+
+
 def model_errors(models: TrainedModels, env: Env, cases: Cases, *, nthread: int | None = None) -> CaseErrors:
     """Simulate ``cases`` in MuJoCo and score ``models.dynamics`` on them (the module docstring).
 
     Raises:
         ValueError: the model was trained on another scene.
     """
-    if models.env != env.name:
-        raise ValueError(f"model was trained on {models.env}, not {env.name}")
+    models = adapt_to_scene(models, env)  # the same models; a transformer bound to another tower's rows
+    return score_errors(models, env, simulate_cases(env, cases, nthread=nthread))
+
+
+def score_errors(models: TrainedModels, env: Env, cases: SimulatedCases) -> CaseErrors:
+    """Score ``models.dynamics`` on cases already simulated in ``env`` (the module docstring)."""
+    if cases.env != env.name:
+        raise ValueError(f"the cases were simulated in {cases.env}, not {env.name}")
     space = env.action_space
-    qpos, qvel = env.initial_qpos_qvel(cases.layout)
-    action = space.project(torch.from_numpy(np.asarray(cases.action, dtype=float))).numpy()
-    with Simulator(env, nthread=nthread) as sim:
-        rollouts = sim.run(qpos, qvel, action)
-    outcome = env.measure(rollouts.states, rollouts.qpos)
-    true = to_model_state(torch.from_numpy(rollouts.states).float())  # [B, T + 1, N, 15]
-    act = torch.from_numpy(action).float()
+    true, act = cases.true, cases.action
     targets = list(env.targets)
     sizes = torch.tensor([env.rows[i].size for i in targets], dtype=torch.float32)
     dyn = models.dynamics
@@ -94,7 +125,7 @@ def model_errors(models: TrainedModels, env: Env, cases: Cases, *, nthread: int 
         one_step_rotation=one_rot.mean((1, 2)).numpy().astype(float),
         rollout_position=roll_pos.mean(-1).numpy().astype(float),
         rollout_rotation=roll_rot.mean(-1).numpy().astype(float),
-        hit=np.asarray(outcome.interacted, dtype=bool),
+        hit=cases.hit,
     )
 
 

@@ -1,6 +1,10 @@
 """The dynamics and curiosity models (torch only; no I/O here).
 
-Both are the paper's MLP baseline over the flattened object-centric state. Internally a
+The dynamics model is one of :data:`MODEL_KINDS` behind one face (:class:`Dynamics`), built by
+:func:`make_dynamics` from the kind its config names: ``mlp``, the paper's baseline over the flattened
+object-centric state (:class:`DynamicsModel`), or ``transformer``, the paper's object-centric model
+(Figure 2, :class:`mpcu.learn.transformer.TransformerDynamics`), which takes any number of objects.
+The curiosity model is always the MLP over the flattened state: its input is a fixed ``N``. Internally a
 scene's state is the *model state* ``[B, N, 15]``: ``pos(3) linvel(3) rot6d(6) angvel(3)``
 (:func:`mpcu.state.rpy_to_rot6d`), world frame; a joint row keeps ``q`` and ``dq`` in the first
 position and velocity slots. Inputs are made translation invariant by expressing the scene's
@@ -12,14 +16,19 @@ Actions enter one control step at a time, ``[B, A]``, divided by the scene's act
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import nn
 
 from mpcu.state import ANGVEL, LINVEL, POS, RPY, rpy_to_rot6d
 
+if TYPE_CHECKING:
+    from mpcu.envs.base import Env
+
 MODEL_FEATURES = 15
+MODEL_KINDS = ("mlp", "transformer")
+"""The dynamics architectures :func:`make_dynamics` builds."""
 M_POS = slice(0, 3)
 M_ROT = slice(6, 12)
 
@@ -58,6 +67,8 @@ def pose_error(pred: torch.Tensor, true: torch.Tensor, *, length_scale: float | 
 class ModelConfig:
     """Sizes of both networks; stored with every checkpoint."""
 
+    kind: str = "mlp"
+    """The dynamics model's architecture, one of :data:`MODEL_KINDS` (checkpoints older than the field: ``mlp``)."""
     n_objects: int = 4
     """Rows of the object state, ``N``."""
     action_dim: int = 2
@@ -76,6 +87,18 @@ class ModelConfig:
     """Width of the curiosity model's hidden layers."""
     curiosity_layers: int = 3
     """Hidden layers of the curiosity model."""
+    categories: tuple[int, ...] = ()
+    """``[N]`` each row's category id (:class:`mpcu.state.Category`): the transformer's encoder per row; ``()`` for
+    the MLP, which tells rows apart by their place in its input vector."""
+    height_cap: float = 0.0
+    """Metres: the transformer's tokens see heights ``z`` above this as this (smoothly), so the floor acts only on
+    what is near it and a taller tower's upper boxes are told apart by their relations alone; 0 for the MLP."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ValueError(f"kind must be one of {', '.join(MODEL_KINDS)}, got {self.kind!r}")
+        if self.kind == "transformer" and len(self.categories) != self.n_objects:
+            raise ValueError(f"categories must name each of the {self.n_objects} rows' category, got {self.categories}")
 
 
 def _mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
@@ -115,33 +138,47 @@ class Normaliser(nn.Module):
         return y * self.std + self.mean
 
 
-class DynamicsModel(nn.Module):
-    """Predicts the model state one control step ahead from (model state, action).
+class Dynamics(nn.Module):
+    """What every dynamics model is: the one face planners, objectives, errors and training use.
 
-    The network outputs the normalised change of every object's state (a residual), so an
-    object at rest stays at rest and free motion is a small correction to learn.
+    A model predicts the *normalised* change of every object's state over one control step
+    (:meth:`forward`, a residual), so an object at rest stays at rest and free motion is a small
+    correction to learn; :meth:`integrate` turns that into the next state.
     """
 
-    def __init__(self, config: ModelConfig) -> None:
-        super().__init__()
-        self.config = config
-        n_state = config.n_objects * MODEL_FEATURES
-        self.inputs = Normaliser(n_state)
-        self.deltas = Normaliser(n_state)
-        self.net = _mlp(n_state + config.action_dim, n_state, config.hidden, config.layers)
-        self.register_buffer("action_scale", torch.tensor(config.action_scale, dtype=torch.float32))
-
+    kind: ClassVar[str]
+    config: ModelConfig
     action_scale: torch.Tensor
 
     def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalised predicted change ``[B, N * 15]`` for states ``[B, N, 15]``, actions ``[B, A]``."""
-        x = self.inputs(relative_inputs(model_state, self.config.translation_dims))
-        return self.net(torch.cat([x, action / self.action_scale], dim=-1))  # type: ignore[no-any-return]
+        raise NotImplementedError
+
+    def normalised_delta(self, model_state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        """The change ``[B, N * 15]`` from ``model_state`` to ``next_state`` (``[B, N, 15]``), in forward's units."""
+        raise NotImplementedError
+
+    def integrate(self, model_state: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        """The state ``[B, N, 15]`` after the normalised change ``delta [B, N * 15]``."""
+        raise NotImplementedError
+
+    def fit_normalisers(self, model_state: torch.Tensor, next_state: torch.Tensor) -> None:
+        """Fit the fixed input and output normalisation once, on training transitions ``[M, N, 15]`` each."""
+        raise NotImplementedError
+
+    def bind_rows(self, categories: tuple[int, ...], length_scales: tuple[float, ...]) -> Dynamics:
+        """The same model, sharing its weights, for a scene whose ``N`` rows have these categories and units.
+
+        Raises:
+            ValueError: the model cannot take other rows (a flattened input).
+        """
+        check_fixed_rows(self.config.n_objects, len(categories), f"the {self.kind.upper()}",
+                         advice=": use --model transformer")
+        return self
 
     def step(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Next model state ``[B, N, 15]``."""
-        delta = self.deltas.inverse(self(model_state, action))
-        return model_state + delta.reshape(model_state.shape)
+        return self.integrate(model_state, self(model_state, action))
 
     def rollout(self, model_state: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Multi-step prediction by feeding predictions back.
@@ -157,6 +194,48 @@ class DynamicsModel(nn.Module):
         for t in range(actions.shape[1]):
             out.append(self.step(out[-1], actions[:, t]))
         return torch.stack(out, dim=1)
+
+
+class DynamicsModel(Dynamics):
+    """The paper's MLP baseline: one network over the flattened state of a fixed ``N`` objects."""
+
+    kind = "mlp"
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        self.config = config
+        n_state = config.n_objects * MODEL_FEATURES
+        self.inputs = Normaliser(n_state)
+        self.deltas = Normaliser(n_state)
+        self.net = _mlp(n_state + config.action_dim, n_state, config.hidden, config.layers)
+        self.register_buffer("action_scale", torch.tensor(config.action_scale, dtype=torch.float32))
+
+    def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Normalised predicted change ``[B, N * 15]`` for states ``[B, N, 15]``, actions ``[B, A]``.
+
+        Raises:
+            ValueError: ``N`` is not the ``n_objects`` the model was built for.
+        """
+        check_fixed_rows(self.config.n_objects, model_state.shape[-2], "the MLP", advice=": use --model transformer")
+        x = self.inputs(relative_inputs(model_state, self.config.translation_dims))
+        return self.net(torch.cat([x, action / self.action_scale], dim=-1))  # type: ignore[no-any-return]
+
+    def normalised_delta(self, model_state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        delta: torch.Tensor = self.deltas((next_state - model_state).flatten(start_dim=-2))
+        return delta
+
+    def integrate(self, model_state: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        return model_state + self.deltas.inverse(delta).reshape(model_state.shape)
+
+    def fit_normalisers(self, model_state: torch.Tensor, next_state: torch.Tensor) -> None:
+        self.inputs.fit(relative_inputs(model_state, self.config.translation_dims))
+        self.deltas.fit((next_state - model_state).flatten(1))
+
+
+def check_fixed_rows(expected: int, got: int, what: str, *, advice: str = "") -> None:
+    """Raise the one-line ``ValueError`` of a flattened-input network given another number of objects."""
+    if got != expected:
+        raise ValueError(f"{what}'s input is a fixed {expected}-object vector; it cannot take {got} objects{advice}")
 
 
 class CuriosityModel(nn.Module):
@@ -183,6 +262,7 @@ class CuriosityModel(nn.Module):
 
     def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalised prediction ``[B]``."""
+        check_fixed_rows(self.config.n_objects, model_state.shape[-2], "the curiosity model")
         x = self.inputs(relative_inputs(model_state, self.config.translation_dims))
         return self.net(torch.cat([x, action / self.action_scale], dim=-1)).squeeze(-1)  # type: ignore[no-any-return]
 
@@ -200,7 +280,7 @@ def row_scales(config: ModelConfig) -> torch.Tensor:
 class TrainedModels:
     """A trained pair, as a checkpoint holds it."""
 
-    dynamics: DynamicsModel
+    dynamics: Dynamics
     curiosity: CuriosityModel
     env: str
     """The scene the models were trained on."""
@@ -210,3 +290,42 @@ class TrainedModels:
     @property
     def config(self) -> ModelConfig:
         return self.dynamics.config
+
+
+def make_dynamics(config: ModelConfig) -> Dynamics:
+    """A fresh dynamics model of the architecture ``config.kind`` names (:data:`MODEL_KINDS`)."""
+    from mpcu.learn.transformer import TransformerDynamics  # it builds on this module's pieces
+
+    kinds: dict[str, type[Dynamics]] = {"mlp": DynamicsModel, "transformer": TransformerDynamics}
+    return kinds[config.kind](config)
+
+
+def adapt_to_scene(models: TrainedModels, env: Env) -> TrainedModels:
+    """``models`` ready to predict scene ``env``: themselves on the scene they were trained on, or a transformer
+    bound to another scene's rows (a tower of another height) that shares its weights.
+
+    Another scene is accepted for a transformer whose action space, translation invariance and categories fit it
+    (every row of ``env`` has an encoder); its curiosity model (an MLP) still takes only the trained ``N``.
+
+    Raises:
+        ValueError: one line saying why the models cannot predict ``env``.
+    """
+    config = models.dynamics.config
+    if models.env == env.name and env.n_objects == config.n_objects:
+        return models
+    if config.kind == "mlp":
+        check_fixed_rows(config.n_objects, env.n_objects, "the MLP", advice=": use --model transformer")
+        raise ValueError(f"model was trained on {models.env}, not {env.name}")
+    space = env.action_space
+    recorded = models.meta.get("dataset", {}).get("action_space")
+    if (recorded is not None and recorded != space.describe()) or config.action_dim != space.dim or \
+            tuple(config.action_scale) != tuple(float(v) for v in space.scale):
+        raise ValueError(f"model was trained on {models.env}, not {env.name}: their action spaces differ")
+    if config.translation_dims != env.translation_dims:
+        raise ValueError(f"model was trained on {models.env}, not {env.name}: their translation invariance differs")
+    unknown = sorted(set(env.categories) - set(config.categories))
+    if unknown:
+        raise ValueError(f"model was trained on {models.env}, not {env.name}: it has no encoder for categories "
+                         f"{unknown}")
+    dynamics = models.dynamics.bind_rows(env.categories, tuple(r.size for r in env.rows))
+    return dataclasses.replace(models, dynamics=dynamics)

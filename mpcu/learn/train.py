@@ -7,6 +7,10 @@ never trained on (a share of the data kept from it), so what MPCu ascends is whe
 dynamics model is wrong on new data, not where it failed to fit its own training set. The
 curiosity target is per action step (the mean one-step error over the control steps the step
 covers, see :class:`mpcu.learn.models.CuriosityModel`); its calibration is reported on held-out data.
+
+The dynamics model is the architecture ``TrainConfig.model`` names (:func:`mpcu.learn.models.make_dynamics`);
+it learns single control steps, or ``rollout_steps``-step open-loop rollouts (:func:`rollout_loss`). A run
+may start from trained models (``train(..., init=...)``: their weights and normalisers) instead of from scratch.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
@@ -26,10 +30,12 @@ from mpcu.envs import check_env_name, make_env
 from mpcu.envs.actions import ActionSpace
 from mpcu.envs.base import Env, displacement_outcome
 from mpcu.learn.models import (
+    MODEL_KINDS,
     CuriosityModel,
-    DynamicsModel,
+    Dynamics,
     ModelConfig,
     TrainedModels,
+    make_dynamics,
     pose_error,
     relative_inputs,
     row_scales,
@@ -59,16 +65,26 @@ class TrainConfig:
     seed: int = 0
     """Seed of the split, initialisation and batches."""
     hidden: int = 256
-    """Hidden width of the dynamics model."""
+    """Hidden width of the dynamics model (the transformer's token width: 64-128 is plenty)."""
     layers: int = 3
-    """Hidden layers of the dynamics model."""
+    """Hidden layers of the dynamics model (the transformer's attention blocks: 2-3)."""
     eval_every: int = 500
     """Steps between held-out evaluations."""
+    model: str = "mlp"
+    """The dynamics architecture: ``mlp`` (flattened state, a fixed ``N``) or ``transformer`` (tokens, any ``N``)."""
+    rollout_steps: int = 1
+    """Control steps of each training window: 1 learns single steps; ``k > 1`` learns ``k``-step open-loop
+    rollouts from true states (each step's target: the change back to the true state; ``batch_size // k``
+    windows per step, so each step still sees ``batch_size`` transitions)."""
 
     def __post_init__(self) -> None:
-        for name in ("steps", "curiosity_steps", "batch_size", "hidden", "layers", "eval_every"):
+        for name in ("steps", "curiosity_steps", "batch_size", "hidden", "layers", "eval_every", "rollout_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
+        if self.model == "transformer" and self.hidden % 4:
+            raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
             raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
         if not (0.0 < self.curiosity_fraction < 1.0 - self.holdout):
@@ -129,7 +145,7 @@ class TrainState:
     step: int
     """Dynamics optimiser steps done."""
     dynamics: dict[str, Any]
-    """``DynamicsModel.state_dict()``."""
+    """The dynamics model's ``state_dict()``."""
     optimizer: dict[str, Any]
     """The dynamics optimiser's ``state_dict()``."""
     rng: torch.Tensor
@@ -159,7 +175,7 @@ def _transitions(model_states: torch.Tensor, per_step: torch.Tensor) -> _Transit
 
 
 def window_errors(
-    dynamics: DynamicsModel, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
+    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
     chunk: int = 4096,
 ) -> torch.Tensor:
     """The dynamics model's mean one-step pose error over each action step's window, ``[S, H]``.
@@ -185,14 +201,14 @@ def window_errors(
 
 
 def scenario_errors(
-    dynamics: DynamicsModel, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor
+    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor
 ) -> torch.Tensor:
     """Mean one-step pose error of ``dynamics`` over each whole scenario, ``[S]``."""
     weights = torch.tensor([(b - a) / space.steps for a, b in space.windows()])
     return (window_errors(dynamics, space, model_states, action) * weights).sum(-1)
 
 
-def planning_inputs(dynamics: DynamicsModel, space: ActionSpace, model_states: torch.Tensor, per_step: torch.Tensor,
+def planning_inputs(dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, per_step: torch.Tensor,
                     *, chunk: int = 4096) -> torch.Tensor:
     """The states the curiosity model sees where each action step begins, ``[S, H, N, 15]``.
 
@@ -234,13 +250,75 @@ def calibration(predicted: torch.Tensor, actual: torch.Tensor, hit: torch.Tensor
     return out
 
 
-def model_config_for(env: Env, *, hidden: int, layers: int) -> ModelConfig:
+HEIGHT_CAP_SIZES = 1.5
+"""The transformer's height cap (:attr:`ModelConfig.height_cap`) in sizes of the scene's largest body: the floor
+(``z = 0`` in every scene) touches a body, or is reached in one control step, only below about that."""
+
+
+def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp") -> ModelConfig:
     """The models' sizes and units for a scene (its rows, action scale, translation invariance)."""
+    transformer = kind == "transformer"
+    bodies = [r.size for r in env.rows if r.kind == "body"]
     return ModelConfig(
-        n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
+        kind=kind, n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
         action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
-        hidden=hidden, layers=layers,
+        hidden=hidden, layers=layers, categories=env.categories if transformer else (),
+        height_cap=HEIGHT_CAP_SIZES * max(bodies) if transformer and bodies else 0.0,
     )
+
+
+@dataclasses.dataclass(frozen=True)
+class _Windows:
+    """Every run of ``k`` consecutive control steps in scenarios ``[S, T + 1, N, 15]`` (actions ``[S, T, A]``)."""
+
+    states: torch.Tensor
+    actions: torch.Tensor
+    k: int
+
+    def sample(self, n: int, *, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """``n`` random windows: true states ``[n, k + 1, N, 15]`` and actions ``[n, k, A]``."""
+        s, t = self.actions.shape[:2]
+        starts = t - self.k + 1
+        flat = torch.randint(s * starts, (n,), generator=generator)
+        scenario, first = flat // starts, flat % starts
+        steps = first[:, None] + torch.arange(self.k + 1)
+        return (self.states[scenario[:, None], steps], self.actions[scenario[:, None], steps[:, :-1]])
+
+
+def rollout_loss(dynamics: Dynamics, true: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Mean normalised squared error of an open-loop rollout from ``true[:, 0]`` under ``actions [B, k, A]``.
+
+    At each step the target is the change that takes the model's own state back to the true one
+    (``true [B, k + 1, N, 15]``), so the first step's term is the one-step loss and later ones teach it to
+    correct its own drift; the gradient flows through the whole rollout.
+    """
+    state, total = true[:, 0], true.new_zeros(())
+    for j in range(actions.shape[1]):
+        out = dynamics(state, actions[:, j])
+        total = total + ((out - dynamics.normalised_delta(state, true[:, j + 1])) ** 2).mean()
+        state = dynamics.integrate(state, out)
+    return total / actions.shape[1]
+
+
+def _check_init(init: TrainedModels, env: Env, config: ModelConfig) -> None:
+    """Raise ``ValueError`` unless ``init``'s models are the ones this run would make for ``env``."""
+    if init.env != env.name:
+        raise ValueError(f"init was trained on {init.env}, not on this data's {env.name}")
+    for name, net in (("dynamics", init.dynamics.config), ("curiosity", init.curiosity.config)):
+        differ = [f.name for f in dataclasses.fields(config) if getattr(net, f.name) != getattr(config, f.name)]
+        if differ:
+            raise ValueError(f"init's {name} model differs from this config's in {', '.join(differ)}")
+
+
+_Net = TypeVar("_Net", bound=torch.nn.Module)
+
+
+def _trainable_copy(net: _Net) -> _Net:
+    """A copy of ``net`` to train (the caller's stays as it was, frozen or not)."""
+    out = copy.deepcopy(net)
+    for p in out.parameters():
+        p.requires_grad_(True)
+    return out.train()
 
 
 def _check_loss(loss: torch.Tensor, phase: str, step: int, config: TrainConfig) -> None:
@@ -264,11 +342,24 @@ def train(
     should_stop: StopFn = never_stop,
     on_checkpoint: CheckpointFn | None = None,
     resume: TrainState | None = None,
+    init: TrainedModels | None = None,
+    split: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None,
 ) -> TrainResult:
     """Train both models on a generated dataset.
 
     ``on_checkpoint`` receives a :class:`TrainState` at every dynamics evaluation; passing the
     last one back as ``resume`` (same data and config) continues from that step.
+
+    ``init`` warm-starts both models from its weights and keeps its normalisers (refitting them would
+    change what the weights mean); the rest runs as usual, ``config.steps`` and ``config.curiosity_steps``
+    steps. It must be of the data's scene and of the architecture ``config`` makes.
+
+    ``split`` fixes which scenarios are held out, train the curiosity model and train the dynamics
+    model (three index tensors) instead of ``config.holdout``/``curiosity_fraction`` of a seeded
+    shuffle: a warm-started loop (:mod:`mpcu.explore`) keeps every scenario in the split it joined.
+
+    Raises:
+        ValueError: the data does not match the scene, or ``init`` does not match the data or ``config``.
 
     Returns:
         :class:`TrainResult`; metrics also leave through ``on_progress`` as they are measured.
@@ -280,7 +371,12 @@ def train(
                          f"{space.describe()}: regenerate it")
     gen = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)  # layer initialisation; the one global seed, at the edge
-    model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers)
+    model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers, kind=config.model)
+    if init is not None:
+        _check_init(init, env, model_cfg)
+    if config.rollout_steps > space.steps:
+        raise ValueError(f"rollout_steps must be at most the scenarios' {space.steps} control steps, "
+                         f"got {config.rollout_steps}")
     scales = row_scales(model_cfg)
     states = to_model_state(torch.from_numpy(np.asarray(data.states, dtype=np.float32)))
     action = torch.from_numpy(np.asarray(data.action, dtype=np.float32))
@@ -289,13 +385,20 @@ def train(
     n_hold = max(1, round(config.holdout * len(data)))
     n_cur = max(1, round(config.curiosity_fraction * len(data)))
     hold_idx, cur_idx, train_idx = perm[:n_hold], perm[n_hold : n_hold + n_cur], perm[n_hold + n_cur :]
+    if split is not None:
+        hold_idx, cur_idx, train_idx = split
+        if min(len(hold_idx), len(cur_idx)) == 0:
+            raise ValueError("split needs at least one held-out and one curiosity scenario")
     if len(train_idx) == 0:
         raise ValueError("dataset too small: no scenarios left for training after the holdout")
     tr = _transitions(states[train_idx], per_step[train_idx])
     ho = _transitions(states[hold_idx], per_step[hold_idx])
-    dyn = DynamicsModel(model_cfg)
-    dyn.inputs.fit(relative_inputs(tr.state, model_cfg.translation_dims))
-    dyn.deltas.fit((tr.next_state - tr.state).flatten(1))
+    if init is None:
+        dyn = make_dynamics(model_cfg)
+        dyn.fit_normalisers(tr.state, tr.next_state)
+    else:
+        dyn = _trainable_copy(init.dynamics)
+    windows = _Windows(states[train_idx], per_step[train_idx], config.rollout_steps)
     total = config.steps + config.curiosity_steps
     history: list[dict[str, float]] = []
     t0 = time.perf_counter()
@@ -307,7 +410,7 @@ def train(
             on_progress(Progress(step=step, total=total, metrics=metrics, phase=phase))
 
     def dyn_loss(batch: _Transitions) -> torch.Tensor:
-        target = dyn.deltas((batch.next_state - batch.state).flatten(1))
+        target = dyn.normalised_delta(batch.state, batch.next_state)
         mse: torch.Tensor = ((dyn(batch.state, batch.action) - target) ** 2).mean()
         return mse
 
@@ -330,11 +433,16 @@ def train(
     for step in range(first, config.steps):
         if should_stop():
             raise InterruptedError("training stopped")
-        idx = torch.randint(len(tr.state), (config.batch_size,), generator=gen)
         for group in opt.param_groups:
             group["lr"] = _lr_at(step, config.steps, config.lr)
-        batch = _Transitions(tr.state[idx], tr.action[idx], tr.next_state[idx])
-        loss = dyn_loss(batch)
+        if config.rollout_steps == 1:
+            idx = torch.randint(len(tr.state), (config.batch_size,), generator=gen)
+            batch = _Transitions(tr.state[idx], tr.action[idx], tr.next_state[idx])
+            loss = dyn_loss(batch)
+        else:
+            true, acts = windows.sample(max(1, config.batch_size // config.rollout_steps), generator=gen)
+            loss = rollout_loss(dyn, true, acts)
+            batch = _Transitions(true[:, 0], acts[:, 0], true[:, 1])
         _check_loss(loss, "dynamics", step, config)
         opt.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
@@ -360,9 +468,12 @@ def train(
     if not bool(torch.isfinite(log_err).all()):
         raise NonFiniteError("the trained dynamics model's errors are not finite: it cannot train a curiosity model")
     s_k = planning_inputs(dyn, space, states, per_step)  # [S, H, N, 15]
-    cur = CuriosityModel(model_cfg)
-    cur.inputs.fit(relative_inputs(s_k[cur_idx].flatten(0, 1), model_cfg.translation_dims))
-    cur.target.fit(log_err[cur_idx].reshape(-1, 1))
+    if init is None:
+        cur = CuriosityModel(model_cfg)
+        cur.inputs.fit(relative_inputs(s_k[cur_idx].flatten(0, 1), model_cfg.translation_dims))
+        cur.target.fit(log_err[cur_idx].reshape(-1, 1))
+    else:
+        cur = _trainable_copy(init.curiosity)
     y = cur.target(log_err.reshape(-1, 1)).reshape(log_err.shape)
     h = space.horizon
     # A tenth of the curiosity set (by scenario) picks the step to keep: with 20 action steps of a

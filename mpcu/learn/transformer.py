@@ -1,0 +1,245 @@
+"""The paper's object-centric dynamics model (Figure 2): per-category encoders, attention between objects, decoders.
+
+Each object is a token, so one model takes any number of objects ``N``: trained on a tower of three
+boxes it predicts a tower of five. One control step, for model states ``[B, N, 15]`` and an action ``[B, A]``:
+
+1. **encode**: each row's state (horizontal position relative to row 0 on the scene's ``translation_dims``,
+   as :func:`mpcu.learn.models.relative_inputs`; height softly capped at ``config.height_cap``, so the
+   floor acts only on what is near it), normalised per category and feature, is concatenated with the
+   scaled action and embedded by its category's MLP (one per category: ball, box, joint...). The action
+   enters every token, and each category's encoder learns what it does to that kind of object (a push
+   moves the ball; a box feels it only through the ball).
+2. **interact**: ``config.layers`` pre-norm transformer blocks of multi-head self-attention over the
+   ``N`` tokens, where object ``i`` attends to every ``j`` with keys and values shifted by an embedding
+   of their relation (:data:`RELATION_FEATURES`; relative-position attention, Shaw et al. 2018) and
+   logits decaying with their distance at a learned rate per head (ALiBi, Press et al. 2022): contact
+   depends on where objects are relative to each other, and far objects matter less, however many.
+3. **decode**: each token's category MLP outputs its row's normalised state change (a residual, like
+   :class:`mpcu.learn.models.DynamicsModel`), un-normalised per category (features constant in the
+   training data stay constant: :class:`CategoryNormaliser`).
+
+Every weight and normaliser is per category or shared, none per row, so which rows a model predicts is
+only a binding (:meth:`TransformerDynamics.bind_rows`), not part of its weights. The action embedding
+is shared by all tokens of a category, so it suits one actuated object (the towers' ball); an arm's
+joints, one torque each, are told apart only by their states. Torch only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from torch import nn
+
+from mpcu.learn.models import MODEL_FEATURES, Dynamics, ModelConfig, Normaliser, _mlp
+
+HEADS = 4
+"""Attention heads of every block (the width must be a multiple)."""
+RELATION_FEATURES = 10
+"""``p_j - p_i (3), v_j - v_i (3), |p_j - p_i|``, and ``p_j - p_i`` in ``i``'s body frame (3)."""
+
+
+class CategoryNormaliser(nn.Module):
+    """Fixed affine normalisation per category and feature, ``[C, F]``, fitted once on training data.
+
+    A feature constant in the training data (``y`` in a planar scene, a joint row's unused slots) keeps
+    unit scale going in and is held at its mean coming out (:meth:`inverse`): its predicted change is
+    exactly the one seen, never a drift. (Measured: without this, a planar tower's boxes drifted 1-2 mm
+    per step in ``y``, more than their whole one-step error in ``x`` and ``z``, since the unit-scale loss
+    barely sees metres-sized errors of a feature that never moves.)
+    """
+
+    mean: torch.Tensor
+    std: torch.Tensor
+    varies: torch.Tensor
+
+    def __init__(self, n_categories: int, size: int) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(n_categories, size))
+        self.register_buffer("std", torch.ones(n_categories, size))
+        self.register_buffer("varies", torch.ones(n_categories, size))
+
+    def fit(self, x: torch.Tensor, slots: torch.Tensor) -> None:
+        """Fit on rows ``x [..., N, F]`` whose category slots are ``slots [N]`` (rows of a category pooled)."""
+        flat = x.reshape(-1, *x.shape[-2:]).double()
+        for k in range(self.mean.shape[0]):
+            rows = flat[:, slots == k].reshape(-1, x.shape[-1])
+            if len(rows) < 2:
+                continue
+            self.mean[k] = rows.mean(0).float()
+            # Constant features (y in a planar scene) keep unit scale instead of dividing by ~0.
+            std = rows.std(0).float()
+            self.std[k] = torch.where(std > 1e-6, std, torch.ones_like(std))
+            self.varies[k] = (std > 1e-6).float()
+
+    def forward(self, x: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        return (x - self.mean[slots]) / self.std[slots]
+
+    def inverse(self, y: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        return y * (self.std * self.varies)[slots] + self.mean[slots]
+
+
+class _Block(nn.Module):
+    """Pre-norm self-attention over object tokens with relation-shifted keys and values, then a feed-forward."""
+
+    def __init__(self, width: int, heads: int, relation_width: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm_attend = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.relation = nn.Linear(relation_width, 2 * width)
+        self.out = nn.Linear(width, width)
+        self.norm_feed = nn.LayerNorm(width)
+        self.feed = nn.Sequential(nn.Linear(width, 2 * width), nn.SiLU(), nn.Linear(2 * width, width))
+        # Per-head decay of attention with distance (ALiBi, Press et al. 2022), learned: softplus of these,
+        # per metre; heads start from a short to a long reach.
+        self.decay = nn.Parameter(torch.log(torch.expm1(torch.logspace(math.log10(40.0), math.log10(5.0), heads))))
+
+    def forward(self, tokens: torch.Tensor, relations: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+        """Tokens ``[B, N, D]`` updated by attention, given relation embeddings ``[B, N (i), N (j), R]``."""
+        b, n, d = tokens.shape
+        h, dh = self.heads, d // self.heads
+        q, k, v = self.qkv(self.norm_attend(tokens)).chunk(3, dim=-1)
+        rk, rv = self.relation(relations).chunk(2, dim=-1)
+        keys = k.view(b, 1, n, h, dh) + rk.view(b, n, n, h, dh)
+        values = v.view(b, 1, n, h, dh) + rv.view(b, n, n, h, dh)
+        logits = (q.view(b, n, 1, h, dh) * keys).sum(-1) / math.sqrt(dh)  # [B, N, N, H]
+        logits = logits - nn.functional.softplus(self.decay) * distance.unsqueeze(-1)
+        weights = torch.softmax(logits, dim=2)
+        message = (weights.unsqueeze(-1) * values).sum(2).reshape(b, n, d)
+        tokens = tokens + self.out(message)
+        return tokens + self.feed(self.norm_feed(tokens))  # type: ignore[no-any-return]
+
+
+class TransformerDynamics(Dynamics):
+    """The object-centric model (the module docstring): ``config.hidden`` wide, ``config.layers`` attention blocks.
+
+    ``inputs`` and ``deltas`` normalise per category and feature (``[C, 15]``) and ``relations`` per relation
+    feature, so they hold for any ``N``; :attr:`category_ids` lists the categories it has encoders for.
+    """
+
+    kind = "transformer"
+    category_ids: torch.Tensor
+    row_slots: torch.Tensor
+
+    def __init__(self, config: ModelConfig) -> None:
+        super().__init__()
+        if config.hidden % HEADS:
+            raise ValueError(f"hidden must be a multiple of {HEADS} (the attention heads), got {config.hidden}")
+        self.config = config
+        ids = sorted(set(config.categories))
+        width, n_in = config.hidden, MODEL_FEATURES + config.action_dim
+        self.register_buffer("category_ids", torch.tensor(ids, dtype=torch.long))
+        self.register_buffer("action_scale", torch.tensor(config.action_scale, dtype=torch.float32))
+        self.inputs = CategoryNormaliser(len(ids), MODEL_FEATURES)
+        self.deltas = CategoryNormaliser(len(ids), MODEL_FEATURES)
+        self.relations = Normaliser(RELATION_FEATURES)
+        self.encoders = nn.ModuleList(_mlp(n_in, width, width, 1) for _ in ids)
+        # Pairs outnumber tokens (N^2 vs N): a narrower relation embedding keeps them from dominating the cost.
+        relation_width = max(8, width // 2)
+        self.relation_encoder = _mlp(RELATION_FEATURES, relation_width, relation_width, 1)
+        self.blocks = nn.ModuleList(_Block(width, HEADS, relation_width) for _ in range(config.layers))
+        self.norm_out = nn.LayerNorm(width)
+        self.decoders = nn.ModuleList(_mlp(width, MODEL_FEATURES, width, 1) for _ in ids)
+        self._bind(config)
+
+    def _bind(self, config: ModelConfig) -> None:
+        """Predict the rows ``config.categories`` names with the encoders of :attr:`category_ids`."""
+        known = [int(c) for c in self.category_ids]
+        self.config = config
+        # Which encoder each row uses: a binding to the scene's rows, not a weight (see bind_rows).
+        self.register_buffer("row_slots", torch.tensor([known.index(c) for c in config.categories]), persistent=False)
+        # Rows grouped by category, and the permutation back to row order.
+        self._groups = [torch.nonzero(self.row_slots == k).flatten() for k in range(len(known))]
+        self._order = torch.argsort(torch.cat(self._groups))
+
+    def bind_rows(self, categories: tuple[int, ...], length_scales: tuple[float, ...]) -> TransformerDynamics:
+        """The same model (the very same parameter tensors) predicting rows of these categories and units.
+
+        Raises:
+            ValueError: a category it has no encoder for, or one length unit per row missing.
+        """
+        known = [int(c) for c in self.category_ids]
+        unknown = sorted(set(categories) - set(known))
+        if unknown:
+            raise ValueError(f"the transformer has no encoder for categories {unknown} (it knows {known})")
+        if len(length_scales) != len(categories):
+            raise ValueError(f"length_scales must give one unit per row, got {len(length_scales)} for "
+                             f"{len(categories)} rows")
+        bound = TransformerDynamics(self.config)  # the same modules, then the same tensors in them
+        bound.load_state_dict(self.state_dict(), assign=True)
+        bound._bind(dataclasses.replace(self.config, n_objects=len(categories), categories=tuple(categories),
+                                        length_scales=tuple(length_scales)))
+        return bound.train(self.training)
+
+    def _check_rows(self, model_state: torch.Tensor) -> None:
+        n = model_state.shape[-2]
+        if n != len(self.row_slots):
+            raise ValueError(f"the transformer is bound to {len(self.row_slots)} rows, got {n}: bind it to the "
+                             "scene's rows first (mpcu.learn.models.adapt_to_scene)")
+
+    def _per_category(self, nets: nn.ModuleList, x: torch.Tensor) -> torch.Tensor:
+        """Apply each category's net to its rows of ``x [B, N, *]``, in row order."""
+        parts = [net(x[:, rows.to(x.device)]) for net, rows in zip(nets, self._groups, strict=True) if len(rows)]
+        return torch.cat(parts, dim=1)[:, self._order.to(x.device)]
+
+    def _relation_features(self, model_state: torch.Tensor) -> torch.Tensor:
+        """``[B, N (i), N (j), 10]``: where ``j`` is and how it moves relative to ``i`` (:data:`RELATION_FEATURES`)."""
+        pos, vel = model_state[..., 0:3], model_state[..., 3:6]
+        dpos = pos.unsqueeze(1) - pos.unsqueeze(2)
+        dvel = vel.unsqueeze(1) - vel.unsqueeze(2)
+        dist = torch.sqrt((dpos**2).sum(-1, keepdim=True) + 1e-12)
+        # Which face of box i that j is near: the offset along i's own axes (R_i^T dp), the columns of R_i
+        # being the rot6d features and their cross product.
+        col0, col1 = model_state[..., 6:9], model_state[..., 9:12]
+        axes = torch.stack([col0, col1, torch.linalg.cross(col0, col1)], dim=-2)  # [B, N, 3 (axis), 3]
+        body = torch.einsum("biac,bijc->bija", axes, dpos)
+        return torch.cat([dpos, dvel, dist, body], dim=-1)
+
+    def _relative(self, model_state: torch.Tensor) -> torch.Tensor:
+        d = self.config.translation_dims
+        out = model_state
+        if d:
+            ref = model_state[..., :1, :d]
+            out = torch.cat([model_state[..., :d] - ref, model_state[..., d:]], dim=-1)
+        cap = self.config.height_cap
+        if cap > 0:
+            # A smooth min(z, cap), soft over the last 15% of it: gradients stay continuous for the planners.
+            soft = 0.15 * cap
+            z = cap - soft * nn.functional.softplus((cap - out[..., 2:3]) / soft)
+            out = torch.cat([out[..., :2], z, out[..., 3:]], dim=-1)
+        return out
+
+    def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Normalised predicted change ``[B, N * 15]`` for states ``[B, N, 15]``, actions ``[B, A]``.
+
+        Raises:
+            ValueError: ``N`` is not the number of rows the model is bound to (:meth:`bind_rows`).
+        """
+        self._check_rows(model_state)
+        b, n = model_state.shape[:2]
+        x = self.inputs(self._relative(model_state), self.row_slots)
+        scaled = (action / self.action_scale).unsqueeze(1).expand(b, n, action.shape[-1])
+        tokens = self._per_category(self.encoders, torch.cat([x, scaled], dim=-1))
+        features = self._relation_features(model_state)
+        relations = self.relation_encoder(self.relations(features))
+        for block in self.blocks:
+            tokens = block(tokens, relations, features[..., 6])
+        out = self._per_category(self.decoders, self.norm_out(tokens))
+        return out.flatten(start_dim=-2)
+
+    def normalised_delta(self, model_state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        delta: torch.Tensor = self.deltas(next_state - model_state, self.row_slots)
+        return delta.flatten(start_dim=-2)
+
+    def integrate(self, model_state: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+        return model_state + self.deltas.inverse(delta.view(model_state.shape), self.row_slots)
+
+    def fit_normalisers(self, model_state: torch.Tensor, next_state: torch.Tensor) -> None:
+        self._check_rows(model_state)
+        self.inputs.fit(self._relative(model_state), self.row_slots)
+        self.deltas.fit(next_state - model_state, self.row_slots)
+        n = model_state.shape[-2]
+        pairs = self._relation_features(model_state)[:, ~torch.eye(n, dtype=torch.bool)]  # i != j
+        self.relations.fit(pairs)

@@ -1,0 +1,173 @@
+"""The object-centric transformer against the MLP on tower2d, at an equal training budget; prints a table, writes JSON.
+
+Every variant (``KIND:ROLLOUT_STEPS``: the model and ``TrainConfig.rollout_steps``) trains on the same
+generated scenarios with the same optimiser steps and transitions per step (only the model, its width and
+the rollout length differ), then is scored on the fixed interaction-rich test set
+(:func:`mpcu.learn.testsets.fixed_cases`, ``aimed``) by :func:`mpcu.learn.errors.model_errors`: the
+20-step open-loop rollout error and the one-step errors of the boxes. The transformer, trained on three
+boxes, is also scored on towers of four and five boxes (the MLP refuses them: its input has a fixed size).
+Each transformer is checked against the best MLP variant.
+
+    OMP_NUM_THREADS=1 .venv/bin/python scripts/transformer_vs_mlp.py --out runs/transformer_vs_mlp
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpcu.data import GenerateConfig, generate
+from mpcu.envs import TowerConfig, TowerEnv, make_env
+from mpcu.envs.base import Env
+from mpcu.learn.errors import model_errors
+from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
+from mpcu.learn.testsets import fixed_cases
+from mpcu.learn.train import TrainConfig, train
+from mpcu.sim import simulate
+from mpcu.storage import load_dataset, save_run
+
+FIGURES = ("rollout_position", "rollout_rotation", "one_step_position", "one_step_rotation", "one_step_pose")
+TARGET_ROLLOUT_RATIO = 0.5
+"""The issue's target: the transformer's 20-step rollout error at most this times the MLP's (3 boxes)."""
+TARGET_GROWTH = 2.0
+"""The issue's target: trained on 3 boxes, its error on 4 and 5 boxes at most this times its error on 3."""
+
+
+def tower(boxes: int) -> Env:
+    """The registered tower2d variant with ``boxes`` boxes, or one built here until it is registered."""
+    if boxes == 3:
+        return make_env("tower2d")
+    name = f"tower2d-boxes{boxes}"
+    try:
+        return make_env(name)
+    except ValueError:
+        return TowerEnv(name, TowerConfig(dims=2, n_boxes=boxes))
+
+
+def score(models: TrainedModels, env: Env, cases: int) -> dict[str, Any]:
+    """``model_errors(...).summary()`` on the scene's aimed test set, or why the model refused it."""
+    try:
+        return model_errors(models, env, fixed_cases(env, "aimed", n=cases), nthread=1).summary()
+    except ValueError as exc:
+        return {"refused": str(exc)}
+
+
+def stay_put(env: Env, cases: int) -> dict[str, float]:
+    """The errors of predicting no motion at all (every box where it started): what a rollout error is worth."""
+    test = fixed_cases(env, "aimed", n=cases)
+    qpos, qvel = env.initial_qpos_qvel(test.layout)
+    action = env.action_space.project(torch.from_numpy(np.asarray(test.action, dtype=float))).numpy()
+    true = to_model_state(torch.from_numpy(simulate(env, qpos, qvel, action, nthread=1).states).float())
+    targets = list(env.targets)
+    sizes = torch.tensor([env.rows[i].size for i in targets])
+    moved = true[:, -1, targets] - true[:, 0, targets]
+    return {"rollout_position": float((moved[..., M_POS].norm(dim=-1) / sizes).mean()),
+            "rollout_rotation": float(moved[..., M_ROT].norm(dim=-1).mean())}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="runs/transformer_vs_mlp", help="folder for the dataset, runs and results.json")
+    p.add_argument("--n", type=int, default=4000, help="training scenarios to generate")
+    p.add_argument("--steps", type=int, default=3000, help="dynamics optimiser steps (every model)")
+    p.add_argument("--batch-size", type=int, default=512, help="transitions per step (every model)")
+    p.add_argument("--variants", default="mlp:1,mlp:4,transformer:1,transformer:4",
+                   help="comma-separated KIND:ROLLOUT_STEPS to train")
+    p.add_argument("--mlp-hidden", type=int, default=256, help="the MLP's width (the shipped models': 256)")
+    p.add_argument("--mlp-layers", type=int, default=3)
+    p.add_argument("--hidden", type=int, default=64, help="the transformer's token width")
+    p.add_argument("--layers", type=int, default=2, help="the transformer's attention blocks")
+    p.add_argument("--cases", type=int, default=300, help="aimed test cases per scene")
+    p.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    data_path = out / f"tower2d-{args.n}-seed{args.seed}.npz"
+    if not data_path.is_file():
+        generate(GenerateConfig(env="tower2d", n=args.n, seed=args.seed), data_path, nthread=1)
+    data = load_dataset(data_path)
+    base = TrainConfig(steps=args.steps, curiosity_steps=200, batch_size=args.batch_size, seed=args.seed,
+                       eval_every=max(1, args.steps // 5))
+    sizes = {"mlp": (args.mlp_hidden, args.mlp_layers), "transformer": (args.hidden, args.layers)}
+    scenes = {boxes: tower(boxes) for boxes in (3, 4, 5)}
+    results: dict[str, Any] = {"args": vars(args), "models": {},
+                               "stay_put": {str(boxes): stay_put(env, args.cases) for boxes, env in scenes.items()}}
+    for variant in args.variants.split(","):
+        kind, k = variant.split(":")
+        hidden, layers = sizes[kind]
+        config = dataclasses.replace(base, model=kind, hidden=hidden, layers=layers, rollout_steps=int(k))
+        t0 = time.perf_counter()
+        trained = train(data, config)
+        dyn_seconds = next(r["elapsed_s"] for r in trained.history if r["step"] == config.steps)
+        label = f"{kind} k={k}"
+        save_run(out / f"run-{kind}-k{k}", trained.models, history=trained.history, summary=trained.summary)
+        row: dict[str, Any] = {
+            "kind": kind, "train_config": dataclasses.asdict(config), "dynamics_train_s": dyn_seconds,
+            "train_s": time.perf_counter() - t0,
+            "parameters": sum(q.numel() for q in trained.models.dynamics.parameters()),
+            "heldout_dynamics_pose_error": trained.summary["heldout_dynamics_pose_error"],
+        }
+        row["scenes"] = {str(boxes): score(trained.models, env, args.cases) for boxes, env in scenes.items()}
+        results["models"][label] = row
+        (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    print(table(results))
+    results["checks"] = checks(results)
+    for line in results["checks"]["lines"]:
+        print(line)
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+
+
+def table(results: dict[str, Any]) -> str:
+    """One line per model and scene: the boxes' errors (positions in box edges, rotations in radians)."""
+    head = f"{'model':<16}{'boxes':>6}{'params':>8}{'train_s':>8}" + "".join(f"{f:>18}" for f in FIGURES)
+    lines = [head, "-" * len(head)]
+    for label, row in results["models"].items():
+        for boxes, s in row["scenes"].items():
+            start = f"{label:<16}{boxes:>6}{row['parameters']:>8}{row['dynamics_train_s']:>8.0f}"
+            if "refused" in s:
+                lines.append(f"{start}  refused: {s['refused']}")
+            else:
+                lines.append(start + "".join(f"{s[f]:>18.4f}" for f in FIGURES))
+    for boxes, s in results["stay_put"].items():
+        lines.append(f"{'no motion':<16}{boxes:>6}{'':>16}" + "".join(f"{s[f]:>18.4f}" for f in FIGURES[:2]))
+    return "\n".join(lines)
+
+
+def checks(results: dict[str, Any]) -> dict[str, Any]:
+    """The issue's two targets, as measured: each transformer against the best MLP (by 3-box rollout position)."""
+    models = results["models"]
+    out: dict[str, Any] = {"lines": []}
+    mlps = [label for label, row in models.items() if row["kind"] == "mlp"]
+    best = min(mlps, key=lambda label: models[label]["scenes"]["3"]["rollout_position"]) if mlps else None
+    for label, row in models.items():
+        if row["kind"] != "transformer":
+            continue
+        scenes = row["scenes"]
+        for f in ("rollout_position", "rollout_rotation"):
+            if best is not None:
+                ratio = scenes["3"][f] / models[best]["scenes"]["3"][f]
+                out[f"{label}: {f} / {best}'s"] = ratio
+                verdict = "met" if ratio <= TARGET_ROLLOUT_RATIO else "MISSED"
+                out["lines"].append(f"{label} / {best}, 3 boxes, {f}: {ratio:.2f} "
+                                    f"(target <= {TARGET_ROLLOUT_RATIO}): {verdict}")
+            for boxes in ("4", "5"):
+                if "refused" in scenes[boxes]:
+                    out["lines"].append(f"{label} {boxes} boxes: refused ({scenes[boxes]['refused']})")
+                    continue
+                growth = scenes[boxes][f] / scenes["3"][f]
+                out[f"{label}: {f}, {boxes} boxes / 3"] = growth
+                verdict = "met" if growth <= TARGET_GROWTH else "MISSED"
+                out["lines"].append(f"{label}, {boxes} boxes / 3 boxes, {f}: {growth:.2f} "
+                                    f"(target <= {TARGET_GROWTH}): {verdict}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
