@@ -64,7 +64,8 @@ class Simulator:
             qpos: ``[B, nq]`` initial positions.
             qvel: ``[B, nv]`` initial velocities.
             action: ``[B, H, A]`` actions (the scene's :class:`~mpcu.envs.base.ActionSpace`); the scene's
-                ``to_ctrl`` turns them into MuJoCo's controls over the whole scenario.
+                ``to_ctrl`` turns them into MuJoCo's controls over the whole scenario, and its
+                ``disturbance`` of ``qpos`` (a shaken distractor; none in the main scenes) is added to them.
 
         Returns:
             :class:`Rollouts` with the action space's ``T`` transitions.
@@ -86,6 +87,9 @@ class Simulator:
             state[:, self._off_qpos : self._off_qpos + m.nq] = qpos[lo:hi]
             state[:, self._off_qvel : self._off_qvel + m.nv] = qvel[lo:hi]
             ctrl[:k] = env.to_ctrl(action[lo:hi])
+            shaking = env.disturbance(qpos[lo:hi])
+            if shaking is not None:
+                ctrl[:k] += shaking
             self._pool.rollout(m, self._datas, state, ctrl[:k], state=out[:k], chunk_size=4)
             sampled = out[:k, steps - 1 :: steps]
             qpos_t[lo:hi, 1:] = sampled[..., self._off_qpos : self._off_qpos + m.nq]

@@ -1,6 +1,7 @@
-"""Scene registry: ``make_env(name)`` builds a registered scene; ``ENV_NAMES`` lists them.
+"""Scene registry: ``make_env(name)`` builds a scene; ``ENV_NAMES`` lists the main ones, ``SCENE_NAMES`` all.
 
-A new scene is one module implementing :class:`mpcu.envs.base.Env` and one line in :data:`REGISTRY`.
+A new scene is one module implementing :class:`mpcu.envs.base.Env` and one line in :data:`REGISTRY`
+(a main scene, which ships a trained model) or :data:`VARIANTS` (a research variant, which does not).
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from mpcu.envs.actions import ActionSpace
 from mpcu.envs.arm2d import make_arm2d
 from mpcu.envs.arm3d import make_arm3d
 from mpcu.envs.base import Env, Layout, Outcome, Row, ViewHints
-from mpcu.envs.tower import TowerConfig, TowerEnv, make_tower2d, make_tower3d
+from mpcu.envs.distractor import DistractorEnv, ShakeConfig, make_tower2d_noise
+from mpcu.envs.tower import TowerConfig, TowerEnv, make_tower2d, make_tower3d, tower_variant
 
 REGISTRY: dict[str, Callable[[int | None], Env]] = {
     "tower2d": make_tower2d,
@@ -20,30 +22,46 @@ REGISTRY: dict[str, Callable[[int | None], Env]] = {
     "arm2d": make_arm2d,
     "arm3d": make_arm3d,
 }
-"""Scene name -> factory of ``horizon`` (``None``: the scene's own; called once per process and
-horizon; scenes are immutable and shared). A torque scene takes any horizon in ``[1, MAX_HORIZON]``;
-a one-push scene only 1."""
+"""The main scenes, each with a shipped model in ``mpcu/presets/`` (the lab lists these): name -> factory
+of ``horizon`` (``None``: the scene's own; called once per process and horizon; scenes are immutable and
+shared). A torque scene takes any horizon in ``[1, MAX_HORIZON]``; a one-push scene only 1."""
+
+VARIANTS: dict[str, Callable[[int | None], Env]] = {
+    "tower2d-boxes4": tower_variant("tower2d-boxes4", TowerConfig(dims=2, n_boxes=4)),
+    "tower2d-boxes5": tower_variant("tower2d-boxes5", TowerConfig(dims=2, n_boxes=5)),
+    "tower3d-boxes4": tower_variant("tower3d-boxes4", TowerConfig(dims=3, n_boxes=4)),
+    "tower3d-boxes5": tower_variant("tower3d-boxes5", TowerConfig(dims=3, n_boxes=5)),
+    "tower2d-noise": make_tower2d_noise,
+}
+"""Research variants of the main scenes, without shipped models, each under its own name (checkpoints
+and datasets record it): taller towers, and ``tower2d`` with a randomly shaken distractor box (the
+white-noise trap, :mod:`mpcu.envs.distractor`). Factories as in :data:`REGISTRY`."""
 
 MAX_HORIZON = 200
-"""Most action steps a scene variant may have (10 s of arm control)."""
+"""Most action steps a scene may have at any horizon (10 s of arm control)."""
 
 ENV_NAMES: tuple[str, ...] = tuple(REGISTRY)
+VARIANT_NAMES: tuple[str, ...] = tuple(VARIANTS)
+SCENE_NAMES: tuple[str, ...] = ENV_NAMES + VARIANT_NAMES
+"""Every scene ``make_env`` builds: the main ones, then the variants."""
+
+_FACTORIES: dict[str, Callable[[int | None], Env]] = {**REGISTRY, **VARIANTS}
 
 
 def check_env_name(name: str) -> None:
-    """Raise ``ValueError`` listing the registered scenes unless ``name`` is one."""
-    if name not in REGISTRY:
-        raise ValueError(f"unknown scene {name!r}; choose one of {', '.join(ENV_NAMES)}")
+    """Raise ``ValueError`` listing every scene (main and variant) unless ``name`` is one."""
+    if name not in _FACTORIES:
+        raise ValueError(f"unknown scene {name!r}; choose one of {', '.join(SCENE_NAMES)}")
 
 
 def make_env(name: str, horizon: int | None = None) -> Env:
-    """Build (or fetch the cached) scene ``name``, with ``horizon`` action steps when given.
+    """Build (or fetch the cached) scene ``name`` (main or variant), with ``horizon`` action steps when given.
 
-    A variant keeps the scene's name (a model trained on the scene plans in every variant of it).
+    Another horizon keeps the scene's name (a model trained on the scene plans at every horizon of it);
+    a variant of :data:`VARIANTS` is another scene, with its own name.
 
     Raises:
-        ValueError: the name is not registered (the message lists the registered ones), or the
-            scene has no such horizon.
+        ValueError: the name is no scene (the message lists every one), or the scene has no such horizon.
     """
     check_env_name(name)
     if horizon is not None and not 1 <= horizon <= MAX_HORIZON:
@@ -53,18 +71,23 @@ def make_env(name: str, horizon: int | None = None) -> Env:
 
 @functools.cache
 def _build(name: str, horizon: int | None) -> Env:
-    return REGISTRY[name](horizon)
+    return _FACTORIES[name](horizon)
 
 
 __all__ = [
     "ENV_NAMES",
     "MAX_HORIZON",
     "REGISTRY",
+    "SCENE_NAMES",
+    "VARIANTS",
+    "VARIANT_NAMES",
     "ActionSpace",
+    "DistractorEnv",
     "Env",
     "Layout",
     "Outcome",
     "Row",
+    "ShakeConfig",
     "TowerConfig",
     "TowerEnv",
     "ViewHints",

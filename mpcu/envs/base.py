@@ -10,6 +10,8 @@ evaluation, the lab) asks it instead of re-deriving one:
 * :class:`Layout`: the scene's own named arrays saying where everything starts.
 * :class:`Outcome`: what a simulated scenario did (objects moved, events), measured in one place.
 * :class:`ViewHints`: how an app should show the scene, so it never guesses.
+* ``Env.disturbance``: controls outside the agent's action (a randomly shaken distractor), a function of the
+  initial ``qpos`` alone, so every simulation (:meth:`mpcu.sim.Simulator.run`) applies them unasked.
 """
 
 from __future__ import annotations
@@ -190,7 +192,8 @@ class Env(Protocol):
     """A MuJoCo scene: model, layouts, state rows, action space, measurement and view.
 
     Every consumer (data generation, training, planning, evaluation, the lab) talks to scenes
-    only through this face. A new scene is one module and one line in :data:`mpcu.envs.REGISTRY`.
+    only through this face. A new scene is one module and one line in :data:`mpcu.envs.REGISTRY` (a main
+    scene) or :data:`mpcu.envs.VARIANTS` (a research variant).
     """
 
     name: str
@@ -248,6 +251,15 @@ class Env(Protocol):
         """MuJoCo's ``ctrl [B, T * steps_per_control, nu]`` over the whole scenario for actions ``[B, H, A]``."""
         ...
 
+    def disturbance(self, qpos: FloatArray) -> FloatArray | None:
+        """Controls ``[B, T * steps_per_control, nu]`` the scene adds to ``to_ctrl``'s, outside the agent's
+        action, for scenarios starting at ``qpos [B, nq]``; ``None``: none (every main scene).
+
+        A function of the initial ``qpos`` only (what it depends on lives in hidden coordinates there), so
+        :meth:`mpcu.sim.Simulator.run` applies it for every caller without a new argument.
+        """
+        ...
+
     def measure(self, states: FloatArray, qpos: FloatArray) -> Outcome:
         """The outcome of simulated scenarios from states ``[B, T + 1, N, F]`` and ``qpos [B, T + 1, nq]``."""
         ...
@@ -285,6 +297,10 @@ class SceneFacts:
     def horizon(self) -> float:
         """Seconds simulated per scenario (``T * control_dt``)."""
         return self.action_space.steps * self.control_dt
+
+    def disturbance(self, qpos: FloatArray) -> FloatArray | None:
+        """No controls outside the agent's action (a scene that shakes something overrides this)."""
+        return None
 
 
 def contact_between(model: mujoco.MjModel, qpos: FloatArray, geoms_a: set[int], geoms_b: set[int]) -> BoolArray:

@@ -2,11 +2,13 @@
 
 ``tower2d`` is the replica of the paper's Box2D scene (every body moves in the vertical x-z
 plane, the action is ``(fx, fz)``); ``tower3d`` is the same objects in 3-D with a 3-D force.
+The variants ``tower2d-boxes4`` ... ``tower3d-boxes5`` (:func:`tower_variant`) stack four or five boxes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import mujoco
@@ -98,7 +100,7 @@ class TowerEnv(SceneFacts):
         self.control_dt = config.control_dt
         self.box_edge = config.box_edge
         self.timestep = config.timestep
-        self.mjcf = _build_mjcf(name, config)
+        self.mjcf = self._build_mjcf()
         self.model = mujoco.MjModel.from_xml_string(self.mjcf)
         self.ball_body = "ball"
         self.box_bodies = tuple(f"box{i}" for i in range(config.n_boxes))
@@ -175,8 +177,9 @@ class TowerEnv(SceneFacts):
     def object_states(self, qpos: FloatArray, qvel: FloatArray) -> FloatArray:
         b, n = qpos.shape[0], self.n_objects
         out = np.zeros((b, n, N_FEATURES))
-        q = qpos.reshape(b, n, self._nq_body)
-        v = qvel.reshape(b, n, self._nv_body)
+        # The rows are the first bodies; a scene may keep hidden coordinates after them.
+        q = qpos[:, : n * self._nq_body].reshape(b, n, self._nq_body)
+        v = qvel[:, : n * self._nv_body].reshape(b, n, self._nv_body)
         if self.dims == 2:
             out[..., 0], out[..., 2] = q[..., 0], q[..., 1]
             out[..., 3], out[..., 5] = v[..., 0], v[..., 1]
@@ -194,7 +197,8 @@ class TowerEnv(SceneFacts):
 
     def box_positions(self, qpos: FloatArray) -> FloatArray:
         """Box centres ``[B, n_boxes, 3]``, bottom to top."""
-        q = qpos.reshape(qpos.shape[0], self.n_objects, self._nq_body)[:, 1:]
+        n = self.config.n_boxes
+        q = qpos[:, self._nq_body : self._nq_body * (1 + n)].reshape(qpos.shape[0], n, self._nq_body)
         if self.dims == 2:
             return np.stack([q[..., 0], np.zeros_like(q[..., 0]), q[..., 1]], axis=-1)
         return np.asarray(q[..., 0:3])
@@ -205,7 +209,7 @@ class TowerEnv(SceneFacts):
 
     def measure(self, states: FloatArray, qpos: FloatArray) -> Outcome:
         """Boxes moved; ``toppled``: the top box ended below half its starting height; ``contact``: ball on a box."""
-        top_z = states[:, :, self.n_objects - 1, 2]
+        top_z = states[:, :, self.targets[-1], 2]
         events = {"toppled": top_z[:, -1] < 0.5 * top_z[:, 0],
                   "contact": contact_between(self.model, qpos, self._ball_geoms, self._box_geoms)}
         return displacement_outcome(self.rows, self.targets, states, events)
@@ -236,10 +240,22 @@ class TowerEnv(SceneFacts):
         }
 
     # -- internals -----------------------------------------------------------------------
+    def _build_mjcf(self) -> str:
+        """The scene's MJCF (a variant with more bodies extends it)."""
+        return _build_mjcf(self.name, self.config)
+
     def _settle(self) -> FloatArray:
         """Let the canonical layout (tower at 0, ball far away) come to rest; layouts translate it."""
-        c = self.config
         data = mujoco.MjData(self.model)
+        data.qpos[:] = self._canonical_qpos()
+        mujoco.mj_forward(self.model, data)
+        for _ in range(int(1.0 / self.config.timestep)):
+            mujoco.mj_step(self.model, data)
+        return self._rest_from(data.qpos.copy())
+
+    def _canonical_qpos(self) -> FloatArray:
+        """``[nq]`` the tower stacked at the origin, the ball 5 m away (zeros after the tower's bodies)."""
+        c = self.config
         h = c.box_edge / 2
         q = np.zeros(self.model.nq)
         if self.dims == 2:
@@ -250,11 +266,12 @@ class TowerEnv(SceneFacts):
             q[0:7] = [-5.0, 0.0, c.ball_radius, 1, 0, 0, 0]
             for i in range(c.n_boxes):
                 q[7 * (i + 1) : 7 * (i + 2)] = [0.0, 0.0, h + 2 * h * i, 1, 0, 0, 0]
-        data.qpos[:] = q
-        mujoco.mj_forward(self.model, data)
-        for _ in range(int(1.0 / c.timestep)):
-            mujoco.mj_step(self.model, data)
-        rest = data.qpos.copy()
+        return q
+
+    def _rest_from(self, settled: FloatArray) -> FloatArray:
+        """The rest ``qpos [nq]`` layouts translate, from the settled canonical one."""
+        c = self.config
+        rest = settled
         rest[0] += 5.0  # the ball's horizontal offset is added per layout
         if self.dims == 2:
             for i in range(c.n_boxes):
@@ -282,7 +299,10 @@ def _distance_for_gap(direction: FloatArray, half: float, clearance: FloatArray)
     return np.asarray(hi, dtype=float)
 
 
-def _build_mjcf(name: str, c: TowerConfig) -> str:
+def _build_mjcf(name: str, c: TowerConfig, *, extra_bodies: str = "", extra_actuators: str = "",
+                extra_sections: str = "") -> str:
+    """The tower's MJCF; ``extra_bodies`` and ``extra_actuators`` (MJCF lines) follow the tower's own,
+    ``extra_sections`` (a ``<tendon>``...) the world body."""
     h = c.box_edge / 2
     box_density = c.box_mass / c.box_edge**3
 
@@ -319,10 +339,10 @@ def _build_mjcf(name: str, c: TowerConfig) -> str:
     <geom name="floor" type="plane" size="0 0 0.05" rgba="0.8 0.8 0.8 1"/>
     <body name="ball">{joints("ball")}<geom name="ball" type="sphere" size="{c.ball_radius}" mass="{c.ball_mass}"
       condim="6" friction="{c.friction} 0.005 {c.rolling_friction}" rgba="0.2 0.4 0.9 1"/></body>
-{boxes}
-  </worldbody>
+{boxes}{extra_bodies}
+  </worldbody>{extra_sections}
   <actuator>
-    {actuators}
+    {actuators}{extra_actuators}
   </actuator>
 </mujoco>
 """
@@ -343,3 +363,17 @@ def make_tower3d(horizon: int | None = None) -> TowerEnv:
     """The same objects in 3-D (one push: ``horizon`` may only be 1)."""
     _one_push("tower3d", horizon)
     return TowerEnv("tower3d", TowerConfig(dims=3))
+
+
+def tower_variant(name: str, config: TowerConfig) -> Callable[[int | None], TowerEnv]:
+    """A factory of ``horizon`` for the tower scene variant ``name`` (``tower2d-boxes5``: five boxes).
+
+    Same action space, rows of the same categories (one more box row per box), its own name.
+    """
+
+    def make(horizon: int | None = None) -> TowerEnv:
+        _one_push(name, horizon)
+        return TowerEnv(name, config)
+
+    make.__doc__ = f"The tower variant {name!r} (one push: ``horizon`` may only be 1)."
+    return make
