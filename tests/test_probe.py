@@ -12,7 +12,7 @@ import torch
 
 from mpcu.envs import ENV_NAMES, Layout, make_env
 from mpcu.learn.models import to_model_state
-from mpcu.learn.train import scenario_errors
+from mpcu.learn.targets import scenario_errors
 from mpcu.plan.planners import gradient_budget
 from mpcu.plan.probe import NonFiniteError, Probe, ProbeConfig, model_to_object_states
 from mpcu.sim import simulate

@@ -15,7 +15,8 @@ import torch
 from mpcu.checks import NonFiniteError
 from mpcu.envs import ENV_NAMES, TowerEnv, make_env
 from mpcu.learn.models import Normaliser, pose_error, relative_inputs, to_model_state
-from mpcu.learn.train import TrainConfig, planning_inputs, scenario_errors, train, window_errors
+from mpcu.learn.targets import planning_inputs, scenario_errors, window_errors
+from mpcu.learn.train import TrainConfig, train
 from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress
 from mpcu.storage import CheckpointError, load_dataset, load_run, save_run
@@ -212,7 +213,7 @@ def test_progress_callback_and_stop(tiny: TinyRuns) -> None:
 @pytest.mark.parametrize("field", ["steps", "curiosity_steps", "batch_size", "hidden", "eval_every"])
 def test_config_rejects_non_positive(field: str) -> None:
     with pytest.raises(ValueError, match=field):
-        dataclasses.replace(TrainConfig(), **{field: 0})
+        TrainConfig(**{field: 0})  # type: ignore[arg-type]  # an int field, whatever mypy infers from the dict
 
 
 @pytest.mark.parametrize("env_name", ENV_NAMES)

@@ -36,7 +36,8 @@ from mpcu.data import GenerateConfig, generate, sample_actions
 from mpcu.envs import make_env
 from mpcu.evaluate import EvalConfig, evaluate, held_out_cases, measure
 from mpcu.learn.models import to_model_state
-from mpcu.learn.train import default_preset, heldout_calibration, train
+from mpcu.learn.targets import heldout_calibration
+from mpcu.learn.train import default_preset, train
 from mpcu.plan.objectives import curiosity_cost
 from mpcu.plan.planners import PLANNERS
 from mpcu.sim import Simulator, default_threads, engine_scenario_rate, simulate

@@ -26,7 +26,7 @@ import torch
 from mpcu.envs.base import Env, Outcome
 from mpcu.evaluate import Cases
 from mpcu.learn.models import M_POS, M_ROT, TrainedModels, adapt_to_scene, to_model_state
-from mpcu.learn.train import scenario_errors
+from mpcu.learn.targets import scenario_errors
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray
 

@@ -27,8 +27,7 @@ import torch
 
 from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import check_env_name, make_env
-from mpcu.envs.actions import ActionSpace
-from mpcu.envs.base import Env, displacement_outcome
+from mpcu.envs.base import Env
 from mpcu.learn.models import (
     MODEL_KINDS,
     CuriosityModel,
@@ -41,7 +40,13 @@ from mpcu.learn.models import (
     row_scales,
     to_model_state,
 )
-from mpcu.plan.objectives import predicted_log_error
+from mpcu.learn.targets import (
+    Transitions,
+    heldout_calibration,
+    planning_inputs,
+    transitions,
+    window_errors,
+)
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.storage import Dataset
 
@@ -155,99 +160,6 @@ class TrainState:
 
 
 CheckpointFn = Callable[[TrainState], None]
-
-
-@dataclasses.dataclass(frozen=True)
-class _Transitions:
-    state: torch.Tensor  # [M, N, 15]
-    action: torch.Tensor  # [M, A]
-    next_state: torch.Tensor  # [M, N, 15]
-
-
-def _transitions(model_states: torch.Tensor, per_step: torch.Tensor) -> _Transitions:
-    """Every (s_t, a_t, s_t+1) of scenarios ``[S, T+1, N, 15]`` with control-step actions ``[S, T, A]``."""
-    s, t1 = model_states.shape[:2]
-    return _Transitions(
-        state=model_states[:, :-1].reshape(s * (t1 - 1), *model_states.shape[2:]),
-        action=per_step.reshape(s * (t1 - 1), -1),
-        next_state=model_states[:, 1:].reshape(s * (t1 - 1), *model_states.shape[2:]),
-    )
-
-
-def window_errors(
-    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
-    chunk: int = 4096,
-) -> torch.Tensor:
-    """The dynamics model's mean one-step pose error over each action step's window, ``[S, H]``.
-
-    Args:
-        model_states: ``[S, T + 1, N, 15]`` true states (each step predicted from the true one before).
-        action: ``[S, H, A]``.
-
-    Returns:
-        ``[S, H]``: the curiosity model's targets (before the log).
-    """
-    out = []
-    scales = row_scales(dynamics.config)
-    windows = space.windows()
-    with torch.no_grad():  # targets only; the planners' path never comes through here
-        for lo in range(0, model_states.shape[0], chunk):
-            states = model_states[lo : lo + chunk]
-            tr = _transitions(states, space.per_step(action[lo : lo + chunk]))
-            pred = dynamics.step(tr.state, tr.action)
-            err = pose_error(pred, tr.next_state, length_scale=scales).mean(-1).reshape(states.shape[0], -1)
-            out.append(torch.stack([err[:, a:b].mean(-1) for a, b in windows], dim=-1))
-    return torch.cat(out)
-
-
-def scenario_errors(
-    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor
-) -> torch.Tensor:
-    """Mean one-step pose error of ``dynamics`` over each whole scenario, ``[S]``."""
-    weights = torch.tensor([(b - a) / space.steps for a, b in space.windows()])
-    return (window_errors(dynamics, space, model_states, action) * weights).sum(-1)
-
-
-def planning_inputs(dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, per_step: torch.Tensor,
-                    *, chunk: int = 4096) -> torch.Tensor:
-    """The states the curiosity model sees where each action step begins, ``[S, H, N, 15]``.
-
-    At planning time MPCu feeds it the dynamics model's own open-loop prediction from the first
-    state (:func:`mpcu.plan.objectives.predicted_log_error`), so it trains on the same: the rollout of
-    ``dynamics`` under the scenario's actions, not MuJoCo's true states. Trained on true states, it
-    would meet predicted ones only when planning, and gradient ascent finds where the two differ
-    (predicted states no true scenario reaches, scored as curious) rather than where the dynamics
-    model is wrong. For a one-step action (the towers) this is exactly the true first state.
-    """
-    starts = [a for a, _ in space.windows()]
-    if starts == [0]:
-        return model_states[:, :1]
-    out = []
-    with torch.no_grad():
-        for lo in range(0, model_states.shape[0], chunk):
-            traj = dynamics.rollout(model_states[lo : lo + chunk, 0], per_step[lo : lo + chunk, : starts[-1]])
-            out.append(traj[:, starts])
-    return torch.cat(out)
-
-
-def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
-    """Spearman rank correlation of two ``[M]`` samples (NaN below 3 points)."""
-    if len(x) < 3:
-        return math.nan
-    rx = torch.argsort(torch.argsort(x)).double()
-    ry = torch.argsort(torch.argsort(y)).double()
-    return float(torch.corrcoef(torch.stack([rx, ry]))[0, 1])
-
-
-def calibration(predicted: torch.Tensor, actual: torch.Tensor, hit: torch.Tensor) -> dict[str, float]:
-    """How well predicted log errors ``[M]`` match the actual ones: Spearman and bias (mean predicted - actual),
-    overall and on hits (an object moved) and misses apart."""
-    out: dict[str, float] = {}
-    for name, mask in (("", torch.ones_like(hit)), ("_hits", hit), ("_misses", ~hit)):
-        p, a = predicted[mask], actual[mask]
-        out[f"curiosity_spearman{name}"] = spearman(p, a)
-        out[f"curiosity_bias{name}"] = float((p - a).mean()) if len(p) else math.nan
-    return out
 
 
 HEIGHT_CAP_SIZES = 1.5
@@ -391,8 +303,8 @@ def train(
             raise ValueError("split needs at least one held-out and one curiosity scenario")
     if len(train_idx) == 0:
         raise ValueError("dataset too small: no scenarios left for training after the holdout")
-    tr = _transitions(states[train_idx], per_step[train_idx])
-    ho = _transitions(states[hold_idx], per_step[hold_idx])
+    tr = transitions(states[train_idx], per_step[train_idx])
+    ho = transitions(states[hold_idx], per_step[hold_idx])
     if init is None:
         dyn = make_dynamics(model_cfg)
         dyn.fit_normalisers(tr.state, tr.next_state)
@@ -409,17 +321,17 @@ def train(
         if on_progress is not None:
             on_progress(Progress(step=step, total=total, metrics=metrics, phase=phase))
 
-    def dyn_loss(batch: _Transitions) -> torch.Tensor:
+    def dyn_loss(batch: Transitions) -> torch.Tensor:
         target = dyn.normalised_delta(batch.state, batch.next_state)
         mse: torch.Tensor = ((dyn(batch.state, batch.action) - target) ** 2).mean()
         return mse
 
-    def dyn_pose(batch: _Transitions) -> float:
+    def dyn_pose(batch: Transitions) -> float:
         pred = dyn.step(batch.state, batch.action)
         return float(pose_error(pred, batch.next_state, length_scale=scales).mean())
 
     eval_n = min(len(ho.state), 50_000)
-    ho_eval = _Transitions(ho.state[:eval_n], ho.action[:eval_n], ho.next_state[:eval_n])
+    ho_eval = Transitions(ho.state[:eval_n], ho.action[:eval_n], ho.next_state[:eval_n])
     opt = torch.optim.Adam(dyn.parameters(), lr=config.lr)
     first = 0
     if resume is not None:
@@ -437,12 +349,12 @@ def train(
             group["lr"] = _lr_at(step, config.steps, config.lr)
         if config.rollout_steps == 1:
             idx = torch.randint(len(tr.state), (config.batch_size,), generator=gen)
-            batch = _Transitions(tr.state[idx], tr.action[idx], tr.next_state[idx])
+            batch = Transitions(tr.state[idx], tr.action[idx], tr.next_state[idx])
             loss = dyn_loss(batch)
         else:
             true, acts = windows.sample(max(1, config.batch_size // config.rollout_steps), generator=gen)
             loss = rollout_loss(dyn, true, acts)
-            batch = _Transitions(true[:, 0], acts[:, 0], true[:, 1])
+            batch = Transitions(true[:, 0], acts[:, 0], true[:, 1])
         _check_loss(loss, "dynamics", step, config)
         opt.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
@@ -533,20 +445,3 @@ def train(
     }
     meta: dict[str, Any] = {"env": env.name, "dataset": dict(data.meta), "train": dataclasses.asdict(config)}
     return TrainResult(models=dataclasses.replace(models, meta=meta), history=history, summary=summary)
-
-
-def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
-                        object_states: Any) -> dict[str, float]:
-    """Calibration of what MPCu ascends on scenarios neither model trained on.
-
-    Predicted: the objective over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`, along the
-    dynamics model's own rollout); actual: ``log`` of the dynamics model's mean one-step error on
-    MuJoCo's trajectory; hits: an object moved (``object_states [S, T + 1, N, F]``).
-    """
-    with torch.no_grad():
-        predicted = torch.cat([predicted_log_error(models, env.action_space, model_states[lo : lo + 1024, 0],
-                                                   action[lo : lo + 1024])
-                               for lo in range(0, len(action), 1024)])
-        actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
-    hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
-    return calibration(predicted, actual, hit)

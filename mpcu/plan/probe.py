@@ -19,7 +19,7 @@ from mpcu.checks import NonFiniteError as NonFiniteError  # re-exported: the sce
 from mpcu.envs import Layout, make_env
 from mpcu.envs.base import Env, Outcome
 from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
-from mpcu.learn.train import scenario_errors
+from mpcu.learn.targets import scenario_errors
 from mpcu.plan.objectives import curiosity_objective, predicted_log_error
 from mpcu.plan.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, gradient_budget, make_planner
 from mpcu.sim import Simulator

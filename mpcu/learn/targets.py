@@ -1,0 +1,130 @@
+"""What the curiosity model learns and how well it learns it: the dynamics model's per-window errors, the
+states planning feeds the curiosity model, and calibration (Spearman, bias) of predicted against actual log errors.
+
+Shared by training (:mod:`mpcu.learn.train`), the error report (:mod:`mpcu.learn.errors`), the explore loop, the
+3-D scene's probe and the benchmarks.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import numpy as np
+import torch
+
+from mpcu.envs.actions import ActionSpace
+from mpcu.envs.base import Env, displacement_outcome
+from mpcu.learn.models import Dynamics, TrainedModels, pose_error, row_scales
+from mpcu.plan.objectives import predicted_log_error
+
+
+@dataclasses.dataclass(frozen=True)
+class Transitions:
+    state: torch.Tensor  # [M, N, 15]
+    action: torch.Tensor  # [M, A]
+    next_state: torch.Tensor  # [M, N, 15]
+
+
+def transitions(model_states: torch.Tensor, per_step: torch.Tensor) -> Transitions:
+    """Every (s_t, a_t, s_t+1) of scenarios ``[S, T+1, N, 15]`` with control-step actions ``[S, T, A]``."""
+    s, t1 = model_states.shape[:2]
+    return Transitions(
+        state=model_states[:, :-1].reshape(s * (t1 - 1), *model_states.shape[2:]),
+        action=per_step.reshape(s * (t1 - 1), -1),
+        next_state=model_states[:, 1:].reshape(s * (t1 - 1), *model_states.shape[2:]),
+    )
+
+
+def window_errors(
+    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
+    chunk: int = 4096,
+) -> torch.Tensor:
+    """The dynamics model's mean one-step pose error over each action step's window, ``[S, H]``.
+
+    Args:
+        model_states: ``[S, T + 1, N, 15]`` true states (each step predicted from the true one before).
+        action: ``[S, H, A]``.
+
+    Returns:
+        ``[S, H]``: the curiosity model's targets (before the log).
+    """
+    out = []
+    scales = row_scales(dynamics.config)
+    windows = space.windows()
+    with torch.no_grad():  # targets only; the planners' path never comes through here
+        for lo in range(0, model_states.shape[0], chunk):
+            states = model_states[lo : lo + chunk]
+            tr = transitions(states, space.per_step(action[lo : lo + chunk]))
+            pred = dynamics.step(tr.state, tr.action)
+            err = pose_error(pred, tr.next_state, length_scale=scales).mean(-1).reshape(states.shape[0], -1)
+            out.append(torch.stack([err[:, a:b].mean(-1) for a, b in windows], dim=-1))
+    return torch.cat(out)
+
+
+def scenario_errors(
+    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor
+) -> torch.Tensor:
+    """Mean one-step pose error of ``dynamics`` over each whole scenario, ``[S]``."""
+    weights = torch.tensor([(b - a) / space.steps for a, b in space.windows()])
+    return (window_errors(dynamics, space, model_states, action) * weights).sum(-1)
+
+
+def planning_inputs(dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, per_step: torch.Tensor,
+                    *, chunk: int = 4096) -> torch.Tensor:
+    """The states the curiosity model sees where each action step begins, ``[S, H, N, 15]``.
+
+    At planning time MPCu feeds it the dynamics model's own open-loop prediction from the first
+    state (:func:`mpcu.plan.objectives.predicted_log_error`), so it trains on the same: the rollout of
+    ``dynamics`` under the scenario's actions, not MuJoCo's true states. Trained on true states, it
+    would meet predicted ones only when planning, and gradient ascent finds where the two differ
+    (predicted states no true scenario reaches, scored as curious) rather than where the dynamics
+    model is wrong. For a one-step action (the towers) this is exactly the true first state.
+    """
+    starts = [a for a, _ in space.windows()]
+    if starts == [0]:
+        return model_states[:, :1]
+    out = []
+    with torch.no_grad():
+        for lo in range(0, model_states.shape[0], chunk):
+            traj = dynamics.rollout(model_states[lo : lo + chunk, 0], per_step[lo : lo + chunk, : starts[-1]])
+            out.append(traj[:, starts])
+    return torch.cat(out)
+
+
+def spearman(x: torch.Tensor, y: torch.Tensor) -> float:
+    """Spearman rank correlation of two ``[M]`` samples (NaN below 3 points)."""
+    if len(x) < 3:
+        return math.nan
+    rx = torch.argsort(torch.argsort(x)).double()
+    ry = torch.argsort(torch.argsort(y)).double()
+    return float(torch.corrcoef(torch.stack([rx, ry]))[0, 1])
+
+
+def calibration(predicted: torch.Tensor, actual: torch.Tensor, hit: torch.Tensor) -> dict[str, float]:
+    """How well predicted log errors ``[M]`` match the actual ones: Spearman and bias (mean predicted - actual),
+    overall and on hits (an object moved) and misses apart."""
+    out: dict[str, float] = {}
+    for name, mask in (("", torch.ones_like(hit)), ("_hits", hit), ("_misses", ~hit)):
+        p, a = predicted[mask], actual[mask]
+        out[f"curiosity_spearman{name}"] = spearman(p, a)
+        out[f"curiosity_bias{name}"] = float((p - a).mean()) if len(p) else math.nan
+    return out
+
+
+def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
+                        object_states: Any) -> dict[str, float]:
+    """Calibration of what MPCu ascends on scenarios neither model trained on.
+
+    Predicted: the objective over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`, along the
+    dynamics model's own rollout); actual: ``log`` of the dynamics model's mean one-step error on
+    MuJoCo's trajectory; hits: an object moved (``object_states [S, T + 1, N, F]``).
+    """
+    with torch.no_grad():
+        predicted = torch.cat([predicted_log_error(models, env.action_space, model_states[lo : lo + 1024, 0],
+                                                   action[lo : lo + 1024])
+                               for lo in range(0, len(action), 1024)])
+        actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
+    hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
+    return calibration(predicted, actual, hit)
