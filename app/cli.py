@@ -1,4 +1,4 @@
-"""The ``mpcu`` console script: the core's commands plus ``mpcu serve`` (the lab server).
+"""The ``mpcu`` console script: the core's commands, ``mpcu serve`` (the lab server), ``explore``'s rerun recording.
 
 The core's CLI (``python -m mpcu``) never imports the web layer; this wrapper adds ``serve``.
 """
@@ -65,7 +65,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if args[:1] == ["serve"]:
         return serve(args[1:])
-    return core_cli.main(args)
+    rc = core_cli.main(args)
+    if rc == 0 and args[:1] == ["explore"] and not {"-h", "--help"} & set(args):
+        from app.explore_record import record_explore
+
+        print(f"wrote {record_explore(core_cli.build_parser().parse_args(args).out)} (rerun recording)")
+    return rc
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""The ``mpcu`` command line: env, generate, train, evaluate, error, mpc, bench, demo.
+"""The ``mpcu`` command line: env, generate, train, evaluate, error, mpc, explore, bench, demo.
 
 Every failure the user can cause ends as one line on stderr (``mpcu: error: ...``) and exit
 status 2; files are written atomically, so a failed command leaves no partial output.
@@ -17,7 +17,9 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.envs import ENV_NAMES, make_env
+from mpcu.envs import ENV_NAMES, SCENE_NAMES, make_env
+from mpcu.explore.config import STRATEGY_NAMES
+from mpcu.learn.models import MODEL_KINDS
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -69,12 +71,13 @@ def _positive(text: str) -> int:
 
 def _env_cmd(args: argparse.Namespace) -> None:
     if args.env_command == "list":
-        for name in ENV_NAMES:
+        for name in SCENE_NAMES:
             env = make_env(name)
             space = env.action_space
             bound = f"|a| <= {space.limit[0]:g}" if space.shape == "ball" else f"|a_i| <= {max(space.limit):g}"
+            kind = "" if name in ENV_NAMES else "\tvariant (no shipped model)"
             print(f"{name}\trows={env.n_objects}\taction=[H={space.horizon}, A={space.dim}] ({space.size} numbers, "
-                  f"{bound} {space.unit})")
+                  f"{bound} {space.unit}){kind}")
         return
     env = make_env(args.env)
     doc = env.export()
@@ -120,7 +123,8 @@ def _train_cmd(args: argparse.Namespace) -> None:
         if args.data is None or args.out is None:
             raise CliError("train needs --data FILE and --out RUN_DIR (or --preset default --env ENV)")
         data, out = load_dataset(args.data), Path(args.out)
-        overrides = {k: getattr(args, k) for k in ("steps", "curiosity_steps", "batch_size", "seed", "hidden")
+        overrides = {k: getattr(args, k) for k in ("steps", "curiosity_steps", "batch_size", "seed", "hidden",
+                                                   "model", "rollout_steps")
                      if getattr(args, k) is not None}
         config = dataclasses.replace(TrainConfig(), **overrides)
     if args.env is not None and data.meta["env"] != args.env:
@@ -237,8 +241,38 @@ def _mpc_cmd(args: argparse.Namespace) -> None:
 def _bench_cmd(args: argparse.Namespace) -> None:
     from mpcu import bench
 
+    if args.section and "explore" in args.section:
+        from mpcu.bench.explore import bench_explore
+
+        bench_explore(args.env or ["tower2d"], print, root=args.runs, strategies=args.strategy or STRATEGY_NAMES,
+                      seeds=args.seeds, workers=args.workers, rounds=args.rounds,
+                      plot_path=args.plot or "bench-explore.png")
+        args.section = [s for s in args.section if s != "explore"]
+        if not args.section:
+            return
     bench.run(sections=args.section, episodes=args.episodes, envs=args.env or list(ENV_NAMES),
-              data=args.data, out=print, plot=args.plot)
+              data=args.data, out=print, plot=args.plot or "bench-dimension.png")
+
+
+def _explore_cmd(args: argparse.Namespace) -> None:
+    from mpcu.explore.config import ExploreConfig
+    from mpcu.explore.loop import explore
+
+    fields = ("rounds", "per_round", "initial", "steps", "curiosity_steps", "budget", "model", "test_n")
+    overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+    config = ExploreConfig(env=args.env, strategy=args.strategy, seed=args.seed, **overrides)
+    with progress_bar(f"explore {config.strategy}", unit="round") as on_progress:
+        result = explore(config, args.out, on_progress=on_progress)
+    last = result.rows[-1]
+    print(f"explored {config.env} with {config.strategy}: {last['scenarios']} scenarios in "
+          f"{last['elapsed_s']:.0f} s over {len(result.rows) - 1} rounds")
+    for kind in ("uniform", "aimed"):
+        print(f"  {kind:7s} test set: one-step pose error {last[f'{kind}_one_step_pose']:.4f}, rollout at the end: "
+              f"position {last[f'{kind}_rollout_position']:.3f} sizes, "
+              f"rotation {last[f'{kind}_rollout_rotation']:.3f} rad")
+    print(f"  curiosity calibration: Spearman {last['curiosity_spearman']:.3f}, bias {last['curiosity_bias']:+.3f}")
+    print(f"  collected interaction {last['collected_interaction_rate']:.2f} in the last round")
+    print(f"wrote {args.out}/curves.json")
 
 
 def _demo_cmd(args: argparse.Namespace) -> None:
@@ -253,14 +287,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("env", help="list scenes or export one for plain-MuJoCo replay")
     esub = e.add_subparsers(dest="env_command", required=True, parser_class=_Parser)
-    esub.add_parser("list", help="registered scenes")
+    esub.add_parser("list", help="every scene: the main ones, then the research variants")
     ex = esub.add_parser("export", help="the scene's MJCF and every constant a plain-MuJoCo replay needs")
-    ex.add_argument("env", choices=ENV_NAMES)
+    ex.add_argument("env", choices=SCENE_NAMES)
     ex.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=_env_cmd)
 
     g = sub.add_parser("generate", help="simulate random layouts x random actions")
-    g.add_argument("--env", required=True, choices=ENV_NAMES)
+    g.add_argument("--env", required=True, choices=SCENE_NAMES)
     g.add_argument("--n", type=_positive, required=True, help="scenarios")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", required=True, help="output .npz file")
@@ -271,12 +305,14 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--data", help="dataset from `mpcu generate`")
     t.add_argument("--out", help="run directory to write")
     t.add_argument("--preset", choices=["default"], help="make the shipped default model")
-    t.add_argument("--env", choices=ENV_NAMES, help="scene (with --preset default)")
+    t.add_argument("--env", choices=SCENE_NAMES, help="scene (with --preset default)")
     t.add_argument("--steps", type=_positive, help="dynamics optimiser steps")
     t.add_argument("--curiosity-steps", type=_positive, help="curiosity optimiser steps")
     t.add_argument("--batch-size", type=_positive)
-    t.add_argument("--hidden", type=_positive, help="dynamics hidden width")
+    t.add_argument("--hidden", type=_positive, help="dynamics hidden width (the transformer's token width: try 64)")
     t.add_argument("--seed", type=int)
+    t.add_argument("--model", choices=MODEL_KINDS, help="dynamics model: mlp (a fixed N) or transformer (any N)")
+    t.add_argument("--rollout-steps", type=_positive, help="train on k-step open-loop rollouts (default 1: one step)")
     t.set_defaults(func=_train_cmd)
 
     v = sub.add_parser("evaluate", help="plan actions and measure interaction in MuJoCo")
@@ -297,17 +333,24 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="the issue's figures, compared side by side")
     b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "calibration", "scenes",
                                                          "generate", "train", "dimension", "mpc",
-                                                         "privileged"],
+                                                         "privileged", "explore"],
                    help="repeatable; default: planners, calibration, scenes, budget, trap")
-    b.add_argument("--env", action="append", choices=ENV_NAMES, help="repeatable; default: every scene")
+    b.add_argument("--env", action="append", choices=SCENE_NAMES,
+                   help="repeatable; default: every main scene (explore: tower2d)")
+    b.add_argument("--runs", default="bench-explore", help="explore: root of the run directories (resumed; default "
+                   "bench-explore)")
+    b.add_argument("--strategy", action="append", choices=STRATEGY_NAMES, help="explore: repeatable; default: all")
+    b.add_argument("--seeds", type=_positive, default=5, help="explore: seeds per strategy (default 5)")
+    b.add_argument("--workers", type=_positive, default=2, help="explore: runs at once (default 2)")
+    b.add_argument("--rounds", type=_positive, help="explore: rounds per run (default 5)")
     b.add_argument("--episodes", type=_positive, default=500)
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")
-    b.add_argument("--plot", default="bench-dimension.png",
-                   help="PNG the dimension section writes (and PNG.json with every cell)")
+    b.add_argument("--plot", help="PNG the dimension section writes, and PNG.json with every cell (default "
+                   "bench-dimension.png); explore: its learning curves (default bench-explore.png)")
     b.set_defaults(func=_bench_cmd)
 
     r = sub.add_parser("error", help="a model's one-step and rollout errors against MuJoCo on given cases")
-    r.add_argument("--env", required=True, choices=ENV_NAMES)
+    r.add_argument("--env", required=True, choices=SCENE_NAMES)
     r.add_argument("--run", help="run directory (default: the shipped model)")
     r.add_argument("--cases", help="cases file, as for evaluate (each case's action is simulated and predicted)")
     r.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
@@ -340,6 +383,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--export", help="write every episode (layout, initial qpos/qvel, goal, executed controls, "
                    "qpos after each chunk, final position, success) to this JSON file")
     c.set_defaults(func=_mpc_cmd)
+
+    x = sub.add_parser("explore", help="the self-supervised loop: choose actions by a strategy, simulate, retrain, "
+                       "score on the fixed test sets")
+    x.add_argument("--env", required=True, choices=SCENE_NAMES)
+    x.add_argument("--strategy", required=True, choices=STRATEGY_NAMES)
+    x.add_argument("--out", required=True, help="run directory (resumed when it holds the same run)")
+    x.add_argument("--seed", type=int, default=0, help="seed of the data, layouts, planners and training")
+    x.add_argument("--rounds", type=_positive, help="rounds after the initial random data (default 5)")
+    x.add_argument("--per-round", type=_positive, help="scenarios added per round (default 300)")
+    x.add_argument("--initial", type=_positive, help="random scenarios of round 0 (default 500)")
+    x.add_argument("--steps", type=_positive, help="dynamics optimiser steps per round (default 2000)")
+    x.add_argument("--curiosity-steps", type=_positive, help="curiosity optimiser steps per round (default 600)")
+    x.add_argument("--budget", type=_positive, help="model transitions per decision (default 256 candidates' worth)")
+    x.add_argument("--model", choices=MODEL_KINDS, help="dynamics model kind (default mlp)")
+    x.add_argument("--test-n", type=_positive, help="cases per fixed test set (default 300)")
+    x.set_defaults(func=_explore_cmd)
 
     d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate")
     d.add_argument("--env", choices=ENV_NAMES, default="tower2d")

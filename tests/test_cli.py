@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from mpcu.data import GenerateConfig, generate
-from mpcu.envs import ENV_NAMES, make_env
+from mpcu.envs import ENV_NAMES, SCENE_NAMES, make_env
 from mpcu.storage import load_dataset, load_run
 from tests.support import TinyRuns, run_cli
 
@@ -53,8 +53,9 @@ def _short_action_doc(env_name: str) -> str:
 def test_env_list() -> None:
     proc = run_cli("env", "list")
     assert proc.returncode == 0, proc.stderr
-    names = [line.split("\t")[0] for line in proc.stdout.splitlines()]
-    assert names == list(ENV_NAMES)
+    lines = proc.stdout.splitlines()
+    assert [line.split("\t")[0] for line in lines] == list(SCENE_NAMES)
+    assert [line.split("\t")[0] for line in lines if "variant" not in line] == list(ENV_NAMES)
 
 
 @pytest.mark.parametrize("env_name", ENV_NAMES)

@@ -1,0 +1,297 @@
+"""``mpcu bench --section explore``: which exploration strategy trains the better dynamics model per scenario.
+
+Every strategy x seed runs ``mpcu explore`` (:mod:`mpcu.explore.loop`) into ``RUNS/ENV/STRATEGY-sSEED``;
+runs already finished are read back and unfinished ones resume, so the benchmark can run in parts and
+``python -m mpcu.bench.explore RUNS`` rebuilds every table and plot from the run directories alone.
+
+The figures, each a mean over seeds with its 95% interval:
+
+* **sample efficiency** on the interaction-rich (``aimed``) test set: the scenarios ``random`` needs to
+  reach its final one-step pose error (its first crossing, linear between rounds), divided by what a
+  strategy needs to reach the same error (a curve that never reaches it needs ``final + per_round``, and
+  scores below 1). Target: >= 2 for the best curiosity strategy.
+* **uniform** test set: each strategy's error over ``random``'s at equal scenarios, at the end and at
+  worst along the curve. Target: <= 1.10 for that strategy.
+* **calibration**: the curiosity's held-out Spearman, its minimum over rounds. Target: >= 0.6 in every round.
+* **distractor** (a scene with a white-noise distractor): the share of chosen actions aimed at it and the
+  share that touched it. Target: the shipped strategy within 2x ``random``'s share.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
+from mpcu.explore.store import read_curves
+
+Printer = Callable[[str], None]
+SEEDS = 5
+PRIMARY = "aimed_one_step_pose"
+"""The error sample efficiency is measured on: the one-step pose error (the loss curiosity predicts)."""
+CURVE_METRICS = ("aimed_one_step_pose", "aimed_rollout_position", "uniform_one_step_pose", "uniform_rollout_position",
+                 "collected_interaction_rate", "curiosity_spearman")
+SHIPPED = "progress"
+"""The strategy this lab ships as its answer (the distractor target is held to it)."""
+
+
+def run_dir(root: str | Path, env: str, strategy: str, seed: int) -> Path:
+    return Path(root) / env / f"{strategy}-s{seed}"
+
+
+def _one(args: tuple[ExploreConfig, str]) -> str:
+    from mpcu.explore.loop import explore
+
+    config, out = args
+    explore(config, out)
+    return out
+
+
+def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *, workers: int = 1,
+            out: Printer = print, **overrides: Any) -> None:
+    """Run (or resume) every strategy x seed of ``env`` under ``root``, ``workers`` processes at once."""
+    jobs = [(ExploreConfig(env=env, strategy=s, seed=seed, **overrides), str(run_dir(root, env, s, seed)))
+            for seed in range(seeds) for s in strategies]
+    todo = [j for j in jobs if not _finished(j[1], j[0])]
+    out(f"explore runs of {env}: {len(jobs) - len(todo)} finished, {len(todo)} to run ({workers} at once)")
+    if workers <= 1:
+        for job in todo:
+            out(f"  done {_one(job)}")
+        return
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        for done in pool.map(_one, todo):
+            out(f"  done {done}")
+
+
+def _finished(path: str, config: ExploreConfig) -> bool:
+    try:
+        return len(read_curves(path)["rows"]) == config.rounds + 1
+    except ValueError:
+        return False
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Runs:
+    """The finished runs of one scene: ``curves[strategy][seed]`` is the list of round rows."""
+
+    env: str
+    curves: dict[str, dict[int, list[dict[str, Any]]]]
+
+
+def load_runs(root: str | Path, env: str) -> Runs:
+    """Every finished run of ``env`` under ``root``."""
+    curves: dict[str, dict[int, list[dict[str, Any]]]] = {}
+    for path in sorted((Path(root) / env).glob("*-s*")):
+        try:
+            blob = read_curves(path)
+        except ValueError:
+            continue
+        config = blob["config"]
+        if len(blob["rows"]) != config["rounds"] + 1:
+            continue
+        curves.setdefault(config["strategy"], {})[int(config["seed"])] = blob["rows"]
+    return Runs(env=env, curves=curves)
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and 95% half-width (normal approximation; NaN half-width for one value)."""
+    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
+    if len(v) == 0:
+        return math.nan, math.nan
+    half = 1.96 * float(v.std(ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else math.nan
+    return float(v.mean()), half
+
+
+def _fmt(pair: tuple[float, float], digits: int = 3) -> str:
+    mean, half = pair
+    if math.isnan(mean):
+        return "-"
+    return f"{mean:.{digits}f}" if math.isnan(half) else f"{mean:.{digits}f} ± {half:.{digits}f}"
+
+
+def scenarios_to_reach(rows: list[dict[str, Any]], target: float, metric: str = PRIMARY) -> float:
+    """Scenarios at which the curve first reaches ``target`` (linear between rounds); ``inf`` if never."""
+    xs = [float(r["scenarios"]) for r in rows]
+    ys = [float(r[metric]) for r in rows]
+    if ys[0] <= target:
+        return xs[0]
+    for (x0, y0), (x1, y1) in zip(zip(xs, ys, strict=True), zip(xs[1:], ys[1:], strict=True), strict=False):
+        if y1 <= target:
+            return x0 + (x1 - x0) * (y0 - target) / (y0 - y1)
+    return math.inf
+
+
+def efficiency(runs: Runs, strategy: str, metric: str = PRIMARY) -> list[float]:
+    """Per seed: the scenarios ``random`` needs to reach its final error over those ``strategy`` needs for it.
+
+    ``random`` needs its final count unless its curve got there earlier (a curve that flattens: the models'
+    training budget, not the data, limits it); a strategy that never gets there needs ``final + per_round``.
+    """
+    out = []
+    for seed, rows in runs.curves.get(strategy, {}).items():
+        base = runs.curves.get("random", {}).get(seed)
+        if base is None:
+            continue
+        final = float(base[-1]["scenarios"])
+        target = float(base[-1][metric])
+        step = float(rows[-1]["scenarios"] - rows[-2]["scenarios"]) if len(rows) > 1 else final
+        needed = scenarios_to_reach(rows, target, metric)
+        out.append(scenarios_to_reach(base, target, metric) / (needed if math.isfinite(needed) else final + step))
+    return out
+
+
+def uniform_ratio(runs: Runs, strategy: str, metric: str = "uniform_one_step_pose") -> tuple[list[float], list[float]]:
+    """Per seed: ``strategy``'s error over ``random``'s at the final round, and the worst over rounds 1..R."""
+    final, worst = [], []
+    for seed, rows in runs.curves.get(strategy, {}).items():
+        base = runs.curves.get("random", {}).get(seed)
+        if base is None:
+            continue
+        ratios = [float(a[metric]) / float(b[metric]) for a, b in zip(rows[1:], base[1:], strict=True)]
+        final.append(ratios[-1])
+        worst.append(max(ratios))
+    return final, worst
+
+
+def report(runs: Runs, out: Printer) -> dict[str, Any]:
+    """Print the tables of one scene's runs; returns the figures."""
+    strategies = [s for s in STRATEGY_NAMES if s in runs.curves]
+    seeds = {s: len(runs.curves[s]) for s in strategies}
+    out(f"\n## explore on {runs.env}: {', '.join(f'{s} ({n} seeds)' for s, n in seeds.items())}")
+    figures: dict[str, Any] = {}
+    header = ["strategy", "aimed one-step @end", "aimed rollout @end", "uniform one-step @end", "uniform rollout @end",
+              "efficiency (aimed)", "uniform / random @end", "uniform / random worst", "min Spearman",
+              "collected interaction", "wall s"]
+    rows = []
+    for s in strategies:
+        per_seed = list(runs.curves[s].values())
+        last = [r[-1] for r in per_seed]
+        eff = efficiency(runs, s)
+        fin, worst = uniform_ratio(runs, s)
+        min_sp = [min(float(x["curiosity_spearman"]) for x in r) for r in per_seed]
+        collected = [float(np.mean([x["collected_interaction_rate"] for x in r[1:]])) for r in per_seed]
+        wall = [float(r[-1]["elapsed_s"]) for r in per_seed]
+        figures[s] = {"efficiency": mean_ci(eff), "uniform_final": mean_ci(fin), "uniform_worst": mean_ci(worst),
+                      "min_spearman": mean_ci(min_sp), "min_spearman_any_seed": min(min_sp),
+                      "collected_interaction": mean_ci(collected), "wall_s": mean_ci(wall),
+                      **{k: mean_ci([float(x[k]) for x in last]) for k in CURVE_METRICS}}
+        if "collected_aimed_at_distractor" in per_seed[0][-1]:
+            for key in ("collected_aimed_at_distractor", "collected_distractor_rate"):
+                if key in per_seed[0][-1]:
+                    figures[s][key] = mean_ci([float(np.mean([x[key] for x in r[1:]])) for r in per_seed])
+        f = figures[s]
+        rows.append([s, _fmt(f["aimed_one_step_pose"], 4), _fmt(f["aimed_rollout_position"]),
+                     _fmt(f["uniform_one_step_pose"], 4), _fmt(f["uniform_rollout_position"]),
+                     _fmt(f["efficiency"], 2), _fmt(f["uniform_final"]), _fmt(f["uniform_worst"]),
+                     _fmt(f["min_spearman"]), _fmt(f["collected_interaction"], 2), _fmt(f["wall_s"], 0)])
+    _table(out, header, rows)
+    curious = [s for s in strategies if s != "random"]
+    if curious and "random" in figures:
+        best = max(curious, key=lambda s: figures[s]["efficiency"][0])
+        eff, uni = figures[best]["efficiency"][0], figures[best]["uniform_final"][0]
+        out(f"best curiosity strategy by sample efficiency: {best} ({eff:.2f}x random): target >= 2 "
+            f"{_pass(eff >= 2)}; uniform at equal samples {uni:.3f} x random: target <= 1.10 {_pass(uni <= 1.10)}")
+        for s in curious:
+            if s.startswith("disagreement"):
+                continue  # no curiosity model is trained for these runs' choices; its calibration is still reported
+            sp = figures[s]["min_spearman_any_seed"]
+            out(f"calibration {s}: lowest held-out Spearman over every round and seed {sp:.3f}: target >= 0.6 "
+                f"{_pass(sp >= 0.6)}")
+        if "collected_aimed_at_distractor" in figures["random"]:
+            base = figures["random"]["collected_aimed_at_distractor"][0]
+            out("distractor: share of chosen actions aimed at it, rounds 1..R (random: "
+                f"{base:.3f}; target for {SHIPPED}: <= {2 * base:.3f})")
+            for s in strategies:
+                share = figures[s]["collected_aimed_at_distractor"][0]
+                touched = figures[s].get("collected_distractor_rate", (math.nan, math.nan))
+                out(f"  {s:18s} aimed {_fmt(figures[s]['collected_aimed_at_distractor'])}  touched {_fmt(touched)}  "
+                    f"{share / base:.2f}x random" + (f" {_pass(share <= 2 * base)}" if s == SHIPPED else ""))
+    return figures
+
+
+def _pass(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
+
+
+def _table(out: Printer, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
+    from mpcu.bench import _table as table
+
+    table(out, header, rows)
+
+
+def plot(runs: Runs, path: str | Path) -> None:
+    """Learning curves of every strategy, mean over seeds with a 95% band, one panel per metric."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for ax, metric in zip(axes.flat, CURVE_METRICS, strict=True):
+        for s in (s for s in STRATEGY_NAMES if s in runs.curves):
+            per_seed = list(runs.curves[s].values())
+            xs = np.asarray([r["scenarios"] for r in per_seed[0]], dtype=float)
+            ys = np.asarray([[float(r[metric]) for r in rows] for rows in per_seed])
+            mean = ys.mean(0)
+            half = 1.96 * ys.std(0, ddof=1) / math.sqrt(len(ys)) if len(ys) > 1 else np.zeros_like(mean)
+            line = ax.plot(xs, mean, marker="o", ms=3, label=s)[0]
+            ax.fill_between(xs, mean - half, mean + half, color=line.get_color(), alpha=0.15)
+        ax.set_title(metric.replace("_", " "))
+        ax.set_xlabel("scenarios collected")
+        if "pose" in metric or "position" in metric:
+            ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes.flat[0].legend()
+    fig.suptitle(f"explore on {runs.env}: learning curves, mean and 95% band over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "bench-explore",
+                  strategies: Sequence[str] = STRATEGY_NAMES, seeds: int = SEEDS, workers: int = 2,
+                  plot_path: str | None = "bench-explore.png", rounds: int | None = None) -> None:
+    """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given), then print and
+    plot them."""
+    overrides = {} if rounds is None else {"rounds": rounds}
+    for env in envs:
+        run_all(root, env, strategies, seeds, workers=workers, out=out, **overrides)
+        runs = load_runs(root, env)
+        report(runs, out)
+        if plot_path:
+            path = Path(plot_path)
+            target = path if len(envs) == 1 else path.with_name(f"{path.stem}-{env}{path.suffix}")
+            plot(runs, target)
+            out(f"learning curves: {target}")
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """``python -m mpcu.bench.explore RUNS [--env ENV] [--plot FILE]``: the tables (and plot) from run directories."""
+    parser = argparse.ArgumentParser(prog="python -m mpcu.bench.explore")
+    parser.add_argument("root")
+    parser.add_argument("--env", action="append")
+    parser.add_argument("--plot")
+    args = parser.parse_args(argv)
+    envs = args.env or sorted(p.name for p in Path(args.root).iterdir() if p.is_dir())
+    for env in envs:
+        runs = load_runs(args.root, env)
+        report(runs, print)
+        if args.plot:
+            plot_path = Path(args.plot)
+            target = plot_path if len(envs) == 1 else plot_path.with_name(f"{plot_path.stem}-{env}.png")
+            plot(runs, target)
+            print(f"learning curves: {target}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

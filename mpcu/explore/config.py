@@ -1,0 +1,101 @@
+"""What ``mpcu explore`` runs: the loop's sizes, budgets and strategy (one frozen dataclass)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from mpcu.checks import LR_LIMIT, check_seed
+from mpcu.envs import check_env_name
+from mpcu.learn.models import MODEL_KINDS
+
+STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local")
+"""Registered exploration strategies (:mod:`mpcu.explore.strategies` documents each)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ExploreConfig:
+    """One exploration run. The defaults are the tower2d benchmark's settings (``mpcu bench --section explore``):
+    about 2-4 minutes a run on one core."""
+
+    env: str = "tower2d"
+    """Scene name (a main scene or a research variant such as ``tower2d-noise``)."""
+    strategy: str = "random"
+    """How each round's actions are chosen: one of :data:`STRATEGY_NAMES`."""
+    rounds: int = 5
+    """Rounds of choose -> simulate -> retrain after the initial random data."""
+    per_round: int = 300
+    """Scenarios (layouts, each with one chosen action) added per round."""
+    initial: int = 500
+    """Random scenarios the first models train on (round 0; the same for every strategy of a seed)."""
+    seed: int = 0
+    """Seed of the initial data, every round's layouts, the planners and training."""
+    model: str = "mlp"
+    """Dynamics model kind (``mlp`` or ``transformer``)."""
+    steps: int = 3000
+    """Dynamics optimiser steps of every round's training."""
+    warm_start: bool = False
+    """Continue each round from the last round's models instead of training afresh. Off by default: a warm
+    start keeps the round-0 normalisers, fitted on random data, so data that a strategy shifts (more contact)
+    trains worse than it would from scratch, and the comparison would judge the optimiser, not the data
+    (the closing note of issue 12 has the figures)."""
+    curiosity_steps: int = 600
+    """Curiosity optimiser steps per round."""
+    batch_size: int = 256
+    """Transitions (dynamics) or scenarios (curiosity) per optimiser step."""
+    hidden: int = 128
+    """Hidden width of the dynamics model."""
+    lr: float = 2e-3
+    """Peak learning rate of a training from scratch."""
+    warm_lr: float = 5e-4
+    """Peak learning rate of a warm-started round (``warm_start``): restarting at ``lr`` knocks the models back
+    out of the minimum they reached."""
+    budget: int | None = None
+    """Model transitions per decision (:mod:`mpcu.plan.base`'s convention); ``None``: 256 candidates' worth of
+    the strategy's objective (256 transitions for a tower's curiosity); 32 candidates' worth for the disagreement
+    strategies (32 x 5 x 20 transitions on a tower: their objective costs 100x more, see
+    :data:`mpcu.explore.strategies.ENSEMBLE_CANDIDATES`)."""
+    ensemble: int = 5
+    """Dynamics models of the disagreement strategies' ensemble: member 0 is the scored model; the others are the
+    strategy's own machinery, warm-started every round with a quarter of ``steps`` and no curiosity model."""
+    temperature: float = 0.5
+    """``haber``: Boltzmann temperature over the candidates' predicted log errors."""
+    mix: float = 0.5
+    """``progress``: share of each round's actions drawn at random (coverage); the rest ascend learning progress."""
+    radius: float = 0.3
+    """``local``: the trust region around each random anchor action, as a share of the action bound."""
+    test_n: int = 300
+    """Cases in each of the two fixed test sets (:func:`mpcu.learn.testsets.fixed_cases`)."""
+
+    def __post_init__(self) -> None:
+        check_env_name(self.env)
+        if self.strategy not in STRATEGY_NAMES:
+            raise ValueError(f"strategy must be one of {', '.join(STRATEGY_NAMES)}, got {self.strategy!r}")
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
+        for name in ("rounds", "per_round", "initial", "steps", "curiosity_steps", "batch_size", "hidden",
+                     "test_n"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.initial < 20:
+            raise ValueError(f"initial must be at least 20 scenarios (the models' splits need them), "
+                             f"got {self.initial}")
+        if self.ensemble < 2:
+            raise ValueError(f"ensemble must be at least 2 models, got {self.ensemble}")
+        if self.budget is not None and self.budget <= 0:
+            raise ValueError(f"budget must be positive, got {self.budget}")
+        if not (math.isfinite(self.temperature) and self.temperature > 0):
+            raise ValueError(f"temperature must be positive, got {self.temperature}")
+        if not (0.0 < self.radius <= 2.0):
+            raise ValueError(f"radius must be in (0, 2], got {self.radius}")
+        if not (0.0 <= self.mix <= 1.0):
+            raise ValueError(f"mix must be in [0, 1], got {self.mix}")
+        for name in ("lr", "warm_lr"):
+            if not (math.isfinite(getattr(self, name)) and 0 < getattr(self, name) <= LR_LIMIT):
+                raise ValueError(f"{name} must be in (0, {LR_LIMIT:g}], got {getattr(self, name)}")
+        check_seed(self.seed)
+
+    @property
+    def total(self) -> int:
+        """Scenarios collected by the end of the run."""
+        return self.initial + self.rounds * self.per_round

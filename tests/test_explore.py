@@ -1,0 +1,173 @@
+"""The explore loop on tiny budgets: every strategy runs, curves are finite and reproducible, a killed run resumes."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mpcu.bench.explore import Runs, efficiency, load_runs, report, scenarios_to_reach, uniform_ratio
+from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
+from mpcu.explore.loop import explore
+from mpcu.explore.store import read_curves
+from mpcu.learn.models import MODEL_KINDS
+from tests.support import run_cli
+
+TINY = {"rounds": 2, "per_round": 8, "initial": 30, "steps": 20, "curiosity_steps": 10, "batch_size": 64,
+        "hidden": 32, "test_n": 20, "budget": 48, "ensemble": 2}
+TIMES = ("choose_s", "simulate_s", "train_s", "metrics_s", "elapsed_s")
+
+
+def _tiny(**overrides: Any) -> ExploreConfig:
+    return ExploreConfig(**{"env": "tower2d", **TINY, **overrides})
+
+
+def _science(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The rows without their wall times (the only figures that may differ between identical runs)."""
+    return [{k: v for k, v in r.items() if k not in TIMES} for r in rows]
+
+
+@pytest.mark.parametrize("model", MODEL_KINDS)
+@pytest.mark.parametrize("strategy", STRATEGY_NAMES)
+def test_every_strategy_runs_two_rounds_with_finite_monotone_curves(strategy: str, model: str, tmp_path: Path) -> None:
+    config = _tiny(strategy=strategy, model=model, budget=400 if strategy.startswith("disagreement") else 48)
+    result = explore(config, tmp_path / "run")
+    rows = result.rows
+    assert [r["scenarios"] for r in rows] == [30, 38, 46]
+    assert [r["round"] for r in rows] == [0, 1, 2]
+    for row in rows:
+        for key in ("aimed_one_step_pose", "uniform_one_step_pose", "aimed_rollout_position",
+                    "uniform_rollout_rotation", "curiosity_spearman", "collected_interaction_rate"):
+            assert math.isfinite(row[key]), (key, row[key])
+        assert row["aimed_cases"] == row["uniform_cases"] == 20
+    assert rows[0]["decision_evaluations"] == 0  # round 0 is random for every strategy
+    searched = rows[1]["collected_curious"]
+    assert searched == {"random": 0.0, "progress": 0.5}.get(strategy, 1.0)
+    if strategy != "random":
+        assert config.budget is not None and 0 < rows[1]["decision_evaluations"] <= config.budget
+    # The aimed test set is interaction-rich, the uniform one mostly free motion.
+    assert rows[-1]["aimed_hits"] > rows[-1]["uniform_hits"]
+    assert read_curves(tmp_path / "run")["rows"] == json.loads(json.dumps(rows))
+    assert result.models.config.kind == model
+
+
+def test_the_same_seed_gives_the_same_curves_and_another_seed_other_ones(tmp_path: Path) -> None:
+    a = explore(_tiny(strategy="mpcu"), tmp_path / "a").rows
+    b = explore(_tiny(strategy="mpcu"), tmp_path / "b").rows
+    c = explore(_tiny(strategy="mpcu", seed=1), tmp_path / "c").rows
+    assert _science(a) == _science(b)
+    assert _science(a) != _science(c)
+
+
+def test_every_strategy_of_a_seed_starts_from_the_same_random_round(tmp_path: Path) -> None:
+    a = explore(_tiny(strategy="random", rounds=1), tmp_path / "a").rows
+    b = explore(_tiny(strategy="haber", rounds=1), tmp_path / "b").rows
+    assert _science(a)[0] == _science(b)[0]
+    with np.load(tmp_path / "a" / "data.npz") as da, np.load(tmp_path / "b" / "data.npz") as db:
+        np.testing.assert_array_equal(da["layout.tower"], db["layout.tower"])  # the same layouts every round
+        assert not np.array_equal(da["action"][30:], db["action"][30:])  # chosen differently
+
+
+def test_a_killed_run_resumes_from_its_last_round_and_gives_the_same_curves(tmp_path: Path) -> None:
+    config = _tiny(strategy="progress", rounds=3)
+    whole = explore(config, tmp_path / "whole").rows
+    calls = {"n": 0}
+
+    def stop_in_round_two() -> bool:
+        calls["n"] += 1
+        return calls["n"] > 2  # asked once per round: rounds 0 and 1 finish, round 2 is killed
+
+    with pytest.raises(InterruptedError):
+        explore(config, tmp_path / "part", should_stop=stop_in_round_two)
+    assert len(read_curves(tmp_path / "part")["rows"]) == 2
+    resumed = explore(config, tmp_path / "part").rows
+    assert _science(resumed) == _science(whole)
+    assert explore(config, tmp_path / "part").rows == resumed  # a finished run only reads back
+
+
+def test_a_run_directory_of_another_config_is_refused(tmp_path: Path) -> None:
+    explore(_tiny(strategy="random", rounds=1), tmp_path / "run")
+    with pytest.raises(ValueError, match=r"another config.*strategy"):
+        explore(_tiny(strategy="mpcu", rounds=1), tmp_path / "run")
+
+
+@pytest.mark.parametrize(("field", "value"), [("strategy", "telepathy"), ("per_round", 0), ("model", "rnn"),
+                                              ("mix", 1.5), ("env", "tower9d"), ("initial", 5)])
+def test_bad_config_names_the_field(field: str, value: Any) -> None:
+    with pytest.raises(ValueError, match=field if field != "env" else "unknown scene"):
+        _tiny(**{field: value})
+
+
+def test_cli_explores_resumes_and_refuses_bad_input(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    args: list[str | Path] = ["explore", "--env", "tower2d", "--strategy", "haber", "--out", out, "--rounds", "1",
+                              "--per-round", "6", "--initial", "24", "--steps", "10", "--curiosity-steps", "5",
+                              "--test-n", "10", "--budget", "32"]
+    proc = run_cli(*args)
+    assert proc.returncode == 0, proc.stderr
+    assert "aimed   test set" in proc.stdout and f"wrote {out}/curves.json" in proc.stdout
+    assert len(read_curves(out)["rows"]) == 2
+    for bad, message in ((["--strategy", "telepathy"], "invalid choice"), (["--per-round", "0"], "positive integer"),
+                         (["--rounds", "2"], "another config")):
+        changed: list[str | Path] = list(args)
+        changed[changed.index(bad[0]) + 1] = bad[1]
+        proc = run_cli(*changed)
+        assert proc.returncode == 2
+        lines = proc.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("mpcu: error:") and message in lines[0], proc.stderr
+    assert len(read_curves(out)["rows"]) == 2  # the finished run is untouched
+
+
+def _rows(errors: list[float], scenarios: list[int]) -> list[dict[str, Any]]:
+    return [{"scenarios": n, "aimed_one_step_pose": e, "uniform_one_step_pose": e, "round": i}
+            for i, (n, e) in enumerate(zip(scenarios, errors, strict=True))]
+
+
+def test_sample_efficiency_interpolates_the_curve_and_caps_a_curve_that_never_gets_there() -> None:
+    xs = [100, 200, 300, 400]
+    assert scenarios_to_reach(_rows([1.0, 0.6, 0.4, 0.3], xs), 0.5) == pytest.approx(250)
+    assert scenarios_to_reach(_rows([0.2, 0.1, 0.1, 0.1], xs), 0.5) == 100
+    assert math.isinf(scenarios_to_reach(_rows([1.0, 0.9, 0.8, 0.7], xs), 0.5))
+    runs = Runs(env="tower2d", curves={"random": {0: _rows([1.0, 0.7, 0.5, 0.4], xs)},
+                                       "mpcu": {0: _rows([1.0, 0.5, 0.4, 0.35], xs)},
+                                       "haber": {0: _rows([1.0, 0.9, 0.8, 0.7], xs)}})
+    assert efficiency(runs, "mpcu") == [pytest.approx(400 / 300)]
+    assert efficiency(runs, "haber") == [pytest.approx(400 / 500)]  # never reached: below 1
+    flat = Runs(env="tower2d", curves={"random": {0: _rows([1.0, 0.5, 0.5, 0.5], xs)},
+                                       "mpcu": {0: _rows([1.0, 0.4, 0.3, 0.3], xs)}})
+    # random got to its final error at 200 scenarios: that, not 400, is what it needed.
+    assert efficiency(flat, "mpcu") == [pytest.approx(200 / (100 + 100 * 0.5 / 0.6))]
+    final, worst = uniform_ratio(runs, "haber")
+    assert final == [pytest.approx(0.7 / 0.4)] and worst == [pytest.approx(0.7 / 0.4)]
+
+
+def test_bench_tables_are_rebuilt_from_run_directories(tmp_path: Path) -> None:
+    for strategy in ("random", "mpcu"):
+        for seed in (0, 1):
+            explore(_tiny(strategy=strategy, seed=seed, rounds=1), tmp_path / "tower2d" / f"{strategy}-s{seed}")
+    runs = load_runs(tmp_path, "tower2d")
+    assert {s: sorted(v) for s, v in runs.curves.items()} == {"random": [0, 1], "mpcu": [0, 1]}
+    lines: list[str] = []
+    figures = report(runs, lines.append)
+    assert any(line.startswith("best curiosity strategy by sample efficiency: mpcu") for line in lines)
+    assert figures["random"]["efficiency"][0] == pytest.approx(1.0)
+    assert dataclasses.is_dataclass(runs)
+
+
+def test_the_console_script_writes_a_rerun_recording_of_the_run(tmp_path: Path,
+                                                                capsys: pytest.CaptureFixture[str]) -> None:
+    from app.cli import main
+    from app.recording import verify_rrd
+
+    out = tmp_path / "run"
+    rc = main(["explore", "--env", "tower2d", "--strategy", "local", "--out", str(out), "--rounds", "1",
+               "--per-round", "6", "--initial", "24", "--steps", "10", "--curiosity-steps", "5", "--test-n", "10"])
+    assert rc == 0
+    assert f"wrote {out / 'explore.rrd'} (rerun recording)" in capsys.readouterr().out
+    verify_rrd(out / "explore.rrd")
+    assert (out / "explore.rrd").stat().st_size > 10_000  # the curves and the collected scenarios in 3-D
