@@ -171,3 +171,15 @@ def test_the_console_script_writes_a_rerun_recording_of_the_run(tmp_path: Path,
     assert f"wrote {out / 'explore.rrd'} (rerun recording)" in capsys.readouterr().out
     verify_rrd(out / "explore.rrd")
     assert (out / "explore.rrd").stat().st_size > 10_000  # the curves and the collected scenarios in 3-D
+
+
+@pytest.mark.parametrize("env_name", ["tower3d", "arm2d", "arm3d", "tower2d-noise"])
+def test_the_loop_runs_in_every_kind_of_scene(env_name: str, tmp_path: Path) -> None:
+    config = _tiny(env=env_name, strategy="mpcu", rounds=1, per_round=6, initial=24, test_n=10, budget=2000)
+    rows = explore(config, tmp_path / "run").rows
+    assert [r["scenarios"] for r in rows] == [24, 30]
+    assert all(math.isfinite(rows[-1][k]) for k in ("aimed_one_step_pose", "uniform_rollout_position",
+                                                    "curiosity_spearman"))
+    # The trap scene reports where the chosen pushes went; the others have no distractor.
+    assert ("collected_aimed_at_distractor" in rows[-1]) == (env_name == "tower2d-noise")
+    assert ("collected_distractor_rate" in rows[-1]) == (env_name == "tower2d-noise")

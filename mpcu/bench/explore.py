@@ -201,9 +201,11 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
         eff, uni = figures[best]["efficiency"][0], figures[best]["uniform_final"][0]
         out(f"best curiosity strategy by sample efficiency: {best} ({eff:.2f}x random): target >= 2 "
             f"{_pass(eff >= 2)}; uniform at equal samples {uni:.3f} x random: target <= 1.10 {_pass(uni <= 1.10)}")
-        for s in curious:
-            if s.startswith("disagreement"):
-                continue  # no curiosity model is trained for these runs' choices; its calibration is still reported
+        if SHIPPED in figures:
+            eff, uni = figures[SHIPPED]["efficiency"][0], figures[SHIPPED]["uniform_final"][0]
+            out(f"shipped strategy {SHIPPED}: {eff:.2f}x random: target >= 2 {_pass(eff >= 2)}; uniform at equal "
+                f"samples {uni:.3f} x random: target <= 1.10 {_pass(uni <= 1.10)}")
+        for s in curious:  # every run trains a curiosity model, whether or not its strategy uses it
             sp = figures[s]["min_spearman_any_seed"]
             out(f"calibration {s}: lowest held-out Spearman over every round and seed {sp:.3f}: target >= 0.6 "
                 f"{_pass(sp >= 0.6)}")
