@@ -13,8 +13,9 @@ The figures, each a mean over seeds with its 95% interval:
 * **uniform** test set: each strategy's error over ``random``'s at equal scenarios, at the end and at
   worst along the curve. Target: <= 1.10 for that strategy.
 * **calibration**: the curiosity's held-out Spearman, its minimum over rounds. Target: >= 0.6 in every round.
-* **distractor** (a scene with a white-noise distractor): the share of chosen actions aimed at it and the
-  share that touched it. Target: the shipped strategy within 2x ``random``'s share.
+* **distractor** (a scene with a white-noise distractor): the share of chosen actions that touched it (and
+  that were aimed at it: half of random pushes by symmetry). Target: the shipped strategy's touch share within
+  2x ``random``'s.
 """
 
 from __future__ import annotations
@@ -209,14 +210,15 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
             sp = figures[s]["min_spearman_any_seed"]
             out(f"calibration {s}: lowest held-out Spearman over every round and seed {sp:.3f}: target >= 0.6 "
                 f"{_pass(sp >= 0.6)}")
-        if "collected_aimed_at_distractor" in figures["random"]:
-            base = figures["random"]["collected_aimed_at_distractor"][0]
-            out("distractor: share of chosen actions aimed at it, rounds 1..R (random: "
-                f"{base:.3f}; target for {SHIPPED}: <= {2 * base:.3f})")
+        if "collected_distractor_rate" in figures["random"]:
+            # Aimed (the push points at it) is half of random pushes by symmetry; touched is the stricter share.
+            base = figures["random"]["collected_distractor_rate"][0]
+            out("distractor: share of chosen actions that touched it (and that were aimed at it), rounds 1..R "
+                f"(random touched {base:.3f}; target for {SHIPPED}: <= {2 * base:.3f})")
             for s in strategies:
-                share = figures[s]["collected_aimed_at_distractor"][0]
-                touched = figures[s].get("collected_distractor_rate", (math.nan, math.nan))
-                out(f"  {s:18s} aimed {_fmt(figures[s]['collected_aimed_at_distractor'])}  touched {_fmt(touched)}  "
+                share = figures[s]["collected_distractor_rate"][0]
+                aimed = figures[s].get("collected_aimed_at_distractor", (math.nan, math.nan))
+                out(f"  {s:18s} touched {_fmt(figures[s]['collected_distractor_rate'])}  aimed {_fmt(aimed)}  "
                     f"{share / base:.2f}x random" + (f" {_pass(share <= 2 * base)}" if s == SHIPPED else ""))
     return figures
 
@@ -283,16 +285,23 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("root")
     parser.add_argument("--env", action="append")
     parser.add_argument("--plot")
+    parser.add_argument("--json", help="also write every finished run's curves (the rows per round) to this file")
     args = parser.parse_args(argv)
     envs = args.env or sorted(p.name for p in Path(args.root).iterdir() if p.is_dir())
+    curves = {}
     for env in envs:
         runs = load_runs(args.root, env)
+        curves[env] = runs.curves
         report(runs, print)
         if args.plot:
             plot_path = Path(args.plot)
             target = plot_path if len(envs) == 1 else plot_path.with_name(f"{plot_path.stem}-{env}.png")
             plot(runs, target)
             print(f"learning curves: {target}")
+    if args.json:
+        from mpcu.storage import write_json
+
+        write_json(args.json, curves)
 
 
 if __name__ == "__main__":
