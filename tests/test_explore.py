@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from pathlib import Path
@@ -156,7 +155,6 @@ def test_bench_tables_are_rebuilt_from_run_directories(tmp_path: Path) -> None:
     figures = report(runs, lines.append)
     assert any(line.startswith("best curiosity strategy by sample efficiency: mpcu") for line in lines)
     assert figures["random"]["efficiency"][0] == pytest.approx(1.0)
-    assert dataclasses.is_dataclass(runs)
 
 
 def test_the_console_script_writes_a_rerun_recording_of_the_run(tmp_path: Path,

@@ -179,8 +179,12 @@ def _boltzmann(ctx: Context, objective: Objective, generator: torch.Generator) -
     return cands[pick], n * (objective.cost if isinstance(objective, CostedObjective) else 1)
 
 
+LOCAL_STEPS = 8
+"""Steps of the ``local`` strategy's trust-region ascent."""
+
+
 def local_ascent(objective: Objective, anchor: torch.Tensor, space: ActionSpace, *, radius: float,
-                 steps: int = 8) -> torch.Tensor:
+                 steps: int = LOCAL_STEPS) -> torch.Tensor:
     """Gradient ascent on ``objective`` within ``radius`` (a share of the action bound) of ``anchor [H, A]``.
 
     Normalised gradient steps of a quarter of the radius, each projected back onto the trust region and the
@@ -248,7 +252,7 @@ def choose(strategy: str, ctx: Context, layout: Any, *, generator: torch.Generat
         elif strategy == "local":
             objective = curiosity_objective(ctx.models, space, state)
             action = local_ascent(objective, torch.from_numpy(randoms[i]).float(), space, radius=ctx.radius)
-            spent = 22 * space.horizon
+            spent = (3 * (LOCAL_STEPS - 1) + 1) * objective.cost
         elif strategy == "progress":
             objective = (curiosity_objective(ctx.models, space, state) if ctx.previous is None
                          else progress_objective(ctx.models, ctx.previous, env, state))
