@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 import rerun as rr
 
+from app.palette import geom_rgba
 from mpcu.state import JOINT_Q, POS, RPY, quat_to_matrix, rpy_to_quat
 
 if TYPE_CHECKING:
@@ -67,10 +68,11 @@ _GEOM_KINDS = {int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere", int(mujoco.mjtGeom.m
 
 def _geoms(model: mujoco.MjModel, body: int) -> tuple[GeomShape, ...]:
     out = []
+    colours = geom_rgba(model)
     for g in range(model.ngeom):
         if int(model.geom_bodyid[g]) != body:
             continue
-        rgba = np.clip(np.round(np.asarray(model.geom_rgba[g], dtype=float) * 255), 0, 255).astype(int)
+        rgba = colours[g]
         out.append(GeomShape(
             name=mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}",
             kind=_GEOM_KINDS.get(int(model.geom_type[g]), "other"),

@@ -82,7 +82,7 @@ def wait(client: httpx.Client, job_id: str, ok: Callable[[dict[str, Any]], bool]
     deadline = time.monotonic() + timeout
     job: dict[str, Any] = {}
     while time.monotonic() < deadline:
-        job = client.get(f"/api/jobs/{job_id}").json()
+        job = dict(client.get(f"/api/jobs/{job_id}").json())
         if ok(job):
             return job
         time.sleep(0.1)

@@ -18,8 +18,8 @@ import numpy as np
 import torch
 import viser
 
+from app.palette import curiosity_colours
 from app.scene.geometry import BodySet, Style, add_static
-from app.scene.record import curiosity_colours
 from mpcu.envs import ENV_NAMES, Env, make_env
 from mpcu.evaluate import world_force
 from mpcu.plan.planners import Plan

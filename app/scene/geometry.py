@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import viser
 
+from app.palette import geom_rgba
 from mpcu.envs import Env
 from mpcu.state import POS, RPY, FloatArray, rpy_to_quat
 
@@ -26,8 +27,9 @@ class Style:
     wireframe: bool = False
 
 
-def _colour(rgba: FloatArray, tint: RGB | None) -> RGB:
-    rgb = np.asarray(rgba[:3], dtype=float) * 255.0
+def _colour(rgba: np.ndarray, tint: RGB | None) -> RGB:
+    """``rgba``: uint8, from :func:`app.palette.geom_rgba`."""
+    rgb = np.asarray(rgba[:3], dtype=float)
     if tint is not None:
         rgb = 0.5 * rgb + 0.5 * np.asarray(tint, dtype=float)
     r, g, b = (round(float(c)) for c in np.clip(rgb, 0, 255))
@@ -42,7 +44,7 @@ def add_static(scene: viser.SceneApi, model: mujoco.MjModel, *, extent: float = 
             continue
         if model.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE:
             z = float(model.geom_pos[g][2])
-            scene.add_box("/world/floor", color=_colour(model.geom_rgba[g], None),
+            scene.add_box("/world/floor", color=_colour(geom_rgba(model)[g], None),
                           dimensions=(2 * extent, 2 * extent, 0.002), position=(0.0, 0.0, z - 0.001),
                           cast_shadow=False)
             scene.add_grid("/world/grid", width=2 * extent, height=2 * extent, cell_size=0.1,
@@ -82,7 +84,7 @@ class BodySet:
     def _add_geom(scene: viser.SceneApi, model: mujoco.MjModel, g: int, parent: str, style: Style) -> Any:
         gname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
         kind, size = mujoco.mjtGeom(int(model.geom_type[g])), np.asarray(model.geom_size[g], dtype=float)
-        colour = _colour(model.geom_rgba[g], style.tint)
+        colour = _colour(geom_rgba(model)[g], style.tint)
         position = np.asarray(model.geom_pos[g], dtype=float)
         wxyz = np.asarray(model.geom_quat[g], dtype=float)
         if kind == mujoco.mjtGeom.mjGEOM_SPHERE:

@@ -30,6 +30,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings as bindings
 
+from app.palette import curiosity_colours
 from app.recording import _accepts_connections
 from app.trajectories import SceneShapes, send_trajectory
 from mpcu.envs.actions import ActionSpace
@@ -77,18 +78,6 @@ class PlanRecord:
     shapes: SceneShapes
     """How the scene's rows are drawn (:func:`app.trajectories.scene_shapes`)."""
     control_dt: float
-
-
-def curiosity_colours(scores: FloatArray) -> np.ndarray:
-    """``[K, 3]`` uint8 colours from blue (least curious iterate) to red (most)."""
-    s = np.asarray(scores, dtype=float)
-    finite = np.isfinite(s)
-    if not finite.any():
-        return np.tile(np.array([128, 128, 128], np.uint8), (len(s), 1))
-    lo, hi = float(s[finite].min()), float(s[finite].max())
-    t = np.where(finite, (s - lo) / (hi - lo) if hi > lo else 1.0, 0.0)[:, None]
-    cold, warm = np.array([40.0, 90.0, 230.0]), np.array([235.0, 50.0, 35.0])
-    return np.asarray(np.round(cold * (1 - t) + warm * t), dtype=np.uint8)
 
 
 def release_streams() -> None:

@@ -318,8 +318,9 @@ class _TwoLink:
         if feasible:
             # The joints turn at once, so the largest turn sets how soon the arm gets there.
             return min(feasible, key=lambda c: float(np.max(np.abs(c - q_now))))
-        clipped = [np.clip(c, self.low, self.high) for c in candidates]
-        return min(clipped, key=lambda c: float(np.linalg.norm(self.forward(c) - goal[:2])))
+        clipped: list[FloatArray] = [np.clip(c, self.low, self.high) for c in candidates]
+        best: FloatArray = min(clipped, key=lambda c: float(np.linalg.norm(self.forward(c) - goal[:2])))
+        return best
 
     def forward(self, q: FloatArray) -> FloatArray:
         """``[2]`` the end effector's ``(x, y)`` at joint angles ``q``."""
