@@ -5,26 +5,68 @@ The core's CLI (``python -m mpcu``) never imports the web layer; this wrapper ad
 
 from __future__ import annotations
 
+import argparse
 import contextlib
+import socket
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+from urllib.parse import quote
 
 from mpcu import cli as core_cli
 
+if TYPE_CHECKING:
+    import uvicorn
 
-def serve(argv: Sequence[str]) -> int:
-    """``mpcu serve [--host H] [--port P]``: run the lab with uvicorn (settings from ``MPCU_*``)."""
+    from app.lab import Lab
+
+STARTUP_FAILURE = 3
+"""Exit status when the server did not start (uvicorn's)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The console script's parser: the core's commands (:func:`mpcu.cli.build_parser`) plus ``serve``."""
+    parser = core_cli.build_parser()
+    # argparse has no public handle on a parser's subcommands, nor a second add_subparsers: take its own.
+    commands = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    s = commands.add_parser("serve", help="start the lab: dashboard, 3-D scene, rerun, API",
+                            description="Start the lab server (FastAPI + uvicorn): the dashboard and its API, the 3-D "
+                            "scene and the live rerun viewer, each on its port; settings from MPCU_* (README). It "
+                            "prints every page's URL once it is up.")
+    s.add_argument("--host", help="bind address (default MPCU_HOST, else 127.0.0.1)")
+    s.add_argument("--port", type=_port, help="the dashboard's and the API's port (default MPCU_PORT, else 8000)")
+    return parser
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port from 1 to 65535, got {value}")
+    return value
+
+
+def serve(args: argparse.Namespace) -> int:
+    """``mpcu serve [--host H] [--port P]``: run the lab with uvicorn (settings from ``MPCU_*``); once it is up,
+    print the URL of every page (:func:`ready_lines`)."""
     import os
 
     import uvicorn
+    from pydantic import ValidationError
 
     from app.settings import get_settings, is_loopback
 
-    settings = get_settings()
-    parser = core_cli._Parser(prog="mpcu serve", description="Start the lab server (FastAPI + uvicorn).")
-    parser.add_argument("--host", default=settings.host, help="bind address (default MPCU_HOST or 127.0.0.1)")
-    parser.add_argument("--port", type=int, default=settings.port, help="port (default MPCU_PORT or 8000)")
-    args = parser.parse_args(list(argv))
+    try:
+        settings = get_settings()
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        name = "MPCU_" + "_".join(str(part) for part in first["loc"]).upper()
+        sys.stderr.write(f"mpcu: error: {name}: {first['msg']}\n")
+        return core_cli.EXIT_USAGE
+    args.host = settings.host if args.host is None else args.host
+    args.port = settings.port if args.port is None else args.port
     if not is_loopback(args.host) and not settings.token and not settings.allow_open:
         sys.stderr.write("mpcu: error: binding beyond loopback needs MPCU_TOKEN (mutating requests require it)"
                          " or MPCU_ALLOW_OPEN=1 for a local demo\n")
@@ -40,8 +82,50 @@ def serve(argv: Sequence[str]) -> int:
         sys.stderr.write(f"mpcu: error: {exc}; stop it first, or set MPCU_DATA_DIR to another directory\n")
         return core_cli.EXIT_USAGE
     _tune_allocators()
-    uvicorn.run("app.main:app", host=args.host, port=args.port, log_level="info", http="app.http:Protocol")
-    return 0
+    from app.main import app  # after the environment above: the module builds its app from the settings
+
+    server = _ready_server(uvicorn.Config(app, host=args.host, port=args.port, log_level="info",
+                                          http="app.http:Protocol"),
+                           on_ready=lambda: print("\n".join(ready_lines(app.state.lab)), flush=True))
+    with contextlib.suppress(KeyboardInterrupt):  # Ctrl+C: uvicorn has shut the lab down already
+        server.run()
+    return 0 if server.started else STARTUP_FAILURE
+
+
+def _ready_server(config: uvicorn.Config, *, on_ready: Callable[[], None]) -> uvicorn.Server:
+    """uvicorn's server, calling ``on_ready`` once the lifespan is up (the lab started) and the port listens."""
+    import uvicorn
+
+    class ReadyServer(uvicorn.Server):
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets)
+            if self.started and not self.should_exit:
+                on_ready()
+
+    return ReadyServer(config)
+
+
+def ready_lines(lab: Lab) -> list[str]:
+    """What ``mpcu serve`` prints when the lab is up: one line per page (dashboard, 3-D scene, rerun viewer, API
+    docs), each URL carrying ``?token=`` when the lab has a token (the first visit trades it for a cookie)."""
+    from app.security import TOKEN_PARAM
+
+    s = lab.settings
+    host = f"[{s.link_host}]" if ":" in s.link_host else s.link_host
+    pages: dict[str, str | None] = {
+        "dashboard": f"http://{host}:{s.port}/",
+        "3-D scene": lab.scene_url or ("off (MPCU_SCENE_ENABLED=false)" if not s.scene_enabled else None),
+        "rerun viewer": lab.rerun_web_url or ("off (MPCU_RERUN_ENABLED=false)" if not s.rerun_enabled else None),
+        "API docs": f"http://{host}:{s.port}/docs",
+    }
+    lines = ["MPCu Lab is ready:"]
+    for name, url in pages.items():
+        if url is None:
+            url = "unavailable (the reason is above)"
+        elif url.startswith("http") and s.token:
+            url += f"{'&' if '?' in url else '?'}{TOKEN_PARAM}={quote(s.token, safe='')}"
+        lines.append(f"  {name + ':':<14}{url}")
+    return lines
 
 
 def _tune_allocators() -> None:
@@ -63,13 +147,14 @@ def _tune_allocators() -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mpcu`` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
-    if args[:1] == ["serve"]:
-        return serve(args[1:])
+    parsed = build_parser().parse_args(args)  # --help and usage errors: every command, serve included
+    if parsed.command == "serve":
+        return serve(parsed)
     rc = core_cli.main(args)
-    if rc == 0 and args[:1] == ["explore"] and not {"-h", "--help"} & set(args):
+    if rc == 0 and parsed.command == "explore":
         from app.explore_record import record_explore
 
-        print(f"wrote {record_explore(core_cli.build_parser().parse_args(args).out)} (rerun recording)")
+        print(f"wrote {record_explore(parsed.out)} (rerun recording)")
     return rc
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import json
 import multiprocessing
 import multiprocessing.process
 import os
@@ -27,7 +28,8 @@ from pydantic import ConfigDict, TypeAdapter
 from app.db import JobStore, Status, StoreFullError, TransitionError, is_disk_full
 from mpcu.data import GenerateConfig
 from mpcu.evaluate import EvalJobConfig
-from mpcu.learn.train import TrainJobConfig
+from mpcu.explore.config import ExploreConfig
+from mpcu.learn.train import HeldoutPairs, TrainJobConfig
 from mpcu.storage import remove_scratch
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=256, strict=True)
@@ -46,11 +48,19 @@ class EvaluateSchema(EvalJobConfig):
     __pydantic_config__ = _STRICT
 
 
+class ExploreSchema(ExploreConfig):
+    __pydantic_config__ = _STRICT
+
+
 KINDS: dict[str, TypeAdapter[Any]] = {
     "generate": TypeAdapter(GenerateSchema),
     "train": TypeAdapter(TrainSchema),
     "evaluate": TypeAdapter(EvaluateSchema),
+    "explore": TypeAdapter(ExploreSchema),
 }
+
+RESUMES_FROM = {"train": "the last checkpoint", "explore": "the last finished round"}
+"""Where ``resume`` continues a job of each kind (any other kind runs again from the start)."""
 
 
 def has_shipped_model(env: str) -> bool:
@@ -197,14 +207,24 @@ class _Reporter:
         self.moved_on = False
         """The job is no longer this attempt's (interrupted by a restart, or resumed): stop without writing."""
         self.on_metrics: Callable[[int, dict[str, float]], None] | None = None
+        self.stages: list[str] = []
+        """The job's phases in order, as its progress names them (``phase`` is one of them), when known."""
+        self._phase_start: tuple[str, int, float] | None = None
 
-    def progress(self, *, step: int, total: int, phase: str, metrics: dict[str, float]) -> None:
-        elapsed = time.time() - self.started
-        eta = elapsed * (total - step) / step if step > 0 else None
-        # A report without figures (generation, evaluation) keeps the latest ones on show.
-        self._metrics = metrics or self._metrics
+    def progress(self, *, step: int, total: int, phase: str, metrics: dict[str, float], unit: str = "") -> None:
+        """Record one report: ``step`` of ``total`` ``unit`` of ``phase`` (each phase counts its own units)."""
+        now = time.time()
+        if self._phase_start is None or self._phase_start[0] != phase:
+            self._phase_start = (phase, step, now)
+        # The phase's remaining time at its own pace (a resumed phase starts past 0).
+        _, first, since = self._phase_start
+        eta = (now - since) * (total - step) / (step - first) if step > first and total >= step else None
+        # The latest value of every figure stays on show: a training report (loss, lr every few steps) does not
+        # hide the held-out figures of the last evaluation, and a report without figures keeps them all.
+        self._metrics = {**self._metrics, **metrics}
         ok = self.store.set_progress(self.spec.job_id, self.spec.attempt, {
-            "step": step, "total": total, "phase": phase, "metrics": self._metrics, "eta_s": eta,
+            "step": step, "total": total, "phase": phase, "unit": unit, "stages": self.stages,
+            "metrics": self._metrics, "eta_s": eta,
         })
         if not ok:  # the job moved on without us (cancelled, interrupted): stop
             self._stop = True
@@ -229,9 +249,14 @@ def _run_kind(
 ) -> dict[str, Any]:
     from mpcu.progress import Progress
 
-    def on_progress(p: Progress) -> None:
-        rep.progress(step=p.step, total=p.total, phase=p.phase or kind, metrics=dict(p.metrics))
+    stage = {"generate": "generating", "evaluate": "evaluating"}.get(kind, kind)
 
+    def on_progress(p: Progress) -> None:
+        rep.progress(step=p.step, total=p.total, phase=stage, unit=p.unit, metrics=dict(p.metrics))
+
+    if kind in ("generate", "evaluate"):
+        rep.stages = [stage]
+        rep.progress(step=0, total=0, phase=stage, metrics={})
     if kind == "generate":
         from mpcu.data import generate
 
@@ -240,6 +265,8 @@ def _run_kind(
         return {"scenarios": meta["n"], "env": meta["env"]}
     if kind == "train":
         return _run_train(TrainJobConfig(**config), job_dir, rep, store, spec)
+    if kind == "explore":
+        return _run_explore(ExploreConfig(**config), job_dir, rep, spec)
     if kind == "evaluate":
         from mpcu.evaluate import EvalConfig, evaluate, export_records
         from mpcu.storage import load_run, write_json
@@ -252,12 +279,50 @@ def _run_kind(
 
         write_json(job_dir / "export.json", export_records(result, make_env(cfg.env)))
         write_json(job_dir / "summary.json", result.summary)
-        return dict(result.summary)
+        return {**result.summary, **_dataset_size(models.meta)}
     raise ValueError(f"unknown job kind {kind!r}")
+
+
+EXPLORE_HEADLINE = ("scenarios", "aimed_one_step_pose", "uniform_one_step_pose", "aimed_rollout_position",
+                    "uniform_rollout_position", "curiosity_spearman", "collected_interaction_rate", "elapsed_s")
+"""An explore round's figures shown first in the job's progress, and kept in its result (of the last round)."""
+
+
+def _run_explore(cfg: ExploreConfig, job_dir: Path, rep: _Reporter, spec: WorkerSpec) -> dict[str, Any]:
+    """The loop into the job's folder (its run directory): progress in rounds, each finished round's metrics in the
+    progress and in ``explore.rrd``. A resumed job continues from its last finished round (``curves.json``)."""
+    from app.explore_record import ExploreRecorder
+    from mpcu.explore.loop import explore
+    from mpcu.explore.store import read_curves
+    from mpcu.progress import Progress
+
+    # One stage counted in rounds (the loop's own phases, choose -> simulate -> train, turn over within a round:
+    # as stages they would give no pace to estimate the rest from).
+    rep.stages = ["exploring"]
+
+    def on_progress(p: Progress) -> None:
+        metrics = {**{k: p.metrics[k] for k in EXPLORE_HEADLINE if k in p.metrics}, **p.metrics}
+        rep.progress(step=p.step, total=p.total, phase="exploring", unit="rounds", metrics=metrics)
+
+    with contextlib.suppress(ValueError):  # no round finished yet
+        print(f"resuming after round {len(read_curves(job_dir)['rows']) - 1}")
+    recorder = ExploreRecorder(job_dir, recording_id=spec.job_id, live_url=spec.rerun_url)
+    print(f"recording to {recorder.path}; live viewer: {spec.rerun_url if recorder.live else 'off'}")
+    with recorder:
+        recorder.round_finished()  # the rounds an earlier attempt finished, when resumed
+        rep.on_metrics = lambda _step, _metrics: recorder.round_finished()
+        try:
+            rows = explore(cfg, job_dir, on_progress=on_progress, should_stop=rep.should_stop).rows
+        finally:
+            rep.on_metrics = None
+    last = rows[-1]
+    return {"rounds": len(rows) - 1, **{k: last[k] for k in EXPLORE_HEADLINE if k in last}}
 
 
 EVAL_EPISODES = 50
 """Held-out layouts of the evaluation that ends every train job."""
+RECORDED_CHOICES = 3
+"""Of those, the first few whose start action and MPCu's choice the job's recording shows in 3-D."""
 
 
 def _run_train(
@@ -266,8 +331,8 @@ def _run_train(
     from app.recording import TrainRecorder
     from mpcu.data import generate
     from mpcu.envs import make_env
-    from mpcu.evaluate import EvalConfig, evaluate
-    from mpcu.learn.train import train
+    from mpcu.evaluate import EvalConfig, evaluate, held_out_cases
+    from mpcu.learn.train import PHASES, train
     from mpcu.progress import Progress
     from mpcu.storage import (
         load_dataset,
@@ -278,14 +343,17 @@ def _run_train(
     )
 
     env = make_env(cfg.env)
-    # One bar over the job's stages: scenarios generated, optimiser steps, evaluation episodes.
+    # Each stage reports in its own units (scenarios, each phase's optimiser steps, evaluation episodes).
     generating = cfg.data is None and not (job_dir / "dataset.npz").exists()
-    n_gen = cfg.n if generating else 0
-    grand_total = n_gen + cfg.steps + cfg.curiosity_steps + EVAL_EPISODES
+    rep.stages = [*(["generating"] if generating else []), *PHASES, "evaluating"]
+    rep.progress(step=0, total=0, phase=rep.stages[0], metrics={})
+    losses: LossLog | None = None
 
-    def staged(offset: int, phase: str | None = None) -> Callable[[Progress], None]:
+    def staged(phase: str | None = None) -> Callable[[Progress], None]:
         def on_progress(p: Progress) -> None:
-            rep.progress(step=offset + p.step, total=grand_total, phase=phase or p.phase, metrics=dict(p.metrics))
+            if p.metrics and losses is not None:
+                losses.add(phase or p.phase, p.step, dict(p.metrics))
+            rep.progress(step=p.step, total=p.total, phase=phase or p.phase, unit=p.unit, metrics=dict(p.metrics))
 
         return on_progress
 
@@ -297,8 +365,8 @@ def _run_train(
     else:
         data_path = job_dir / "dataset.npz"
         if not data_path.exists():
-            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path,
-                     on_progress=staged(0, "generate"), should_stop=rep.should_stop)
+            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed, chunk=progress_chunk(cfg.n)), data_path,
+                     on_progress=staged("generating"), should_stop=rep.should_stop)
     data = load_dataset(data_path)
     if data.meta["env"] != cfg.env:
         raise ValueError(f"dataset is for {data.meta['env']}, not {cfg.env}")
@@ -306,27 +374,97 @@ def _run_train(
     resume = load_train_state(state_path) if state_path.exists() else None
     if resume is not None:
         print(f"resuming from step {resume.step}")
+    # What an earlier attempt logged past its checkpoint is trained again; the rest is kept.
+    losses = LossLog(job_dir / "losses.json", keep=(PHASES[0], resume.step) if resume is not None else None)
     recorder = TrainRecorder(job_dir / "recording.rrd", recording_id=f"{spec.job_id}-{spec.attempt}",
                              live_url=spec.rerun_url)
     print(f"recording to {job_dir / 'recording.rrd'}; live viewer: "
           f"{spec.rerun_url if recorder.live else 'off'}")
+
+    def recorded(on_progress: Callable[[Progress], None]) -> Callable[[Progress], None]:
+        """``on_progress`` that also records every report with figures, at the phase's own optimiser step."""
+
+        def both(p: Progress) -> None:
+            on_progress(p)
+            if p.metrics:
+                recorder.log_metrics(p.step, dict(p.metrics), phase=p.phase)
+
+        return both
+
     with recorder:
-        rep.on_metrics = recorder.log_metrics
-        if resume is not None:
+        if resume is not None:  # checkpoints are taken in the dynamics phase: every row is the dynamics model's
             for row in resume.history:
-                recorder.log_metrics(int(row["step"]), {k: v for k, v in row.items() if k not in ("step",)})
-        recorder.log_trajectories(data.states[:3], env)
-        result = train(data, cfg.train_config(), on_progress=staged(n_gen), should_stop=rep.should_stop,
-                       on_checkpoint=lambda s: save_train_state(state_path, s), resume=resume)
+                recorder.log_metrics(int(row["step"]), {k: v for k, v in row.items() if k not in ("step", "elapsed_s")},
+                                     phase=PHASES[0])
+        try:
+            result = train(data, cfg.train_config(), on_progress=recorded(staged()),
+                           should_stop=rep.should_stop,
+                           on_checkpoint=lambda s: save_train_state(state_path, s), resume=resume)
+        finally:
+            losses.flush()
         save_run(job_dir, result.models, history=result.history, summary=result.summary)
-        rep.on_metrics = None
-        eval_stage = staged(n_gen + cfg.steps + cfg.curiosity_steps, "evaluate")
-        summary = evaluate(EvalConfig(env=cfg.env, planner="gradient", episodes=EVAL_EPISODES, seed=1),
-                           result.models, on_progress=eval_stage).summary
+        if result.heldout is not None:
+            write_json(job_dir / "calibration.json", calibration_artifact(result.heldout))
+            recorder.log_calibration(result.heldout.predicted.numpy(), result.heldout.actual.numpy(),
+                                     hit=result.heldout.hit.numpy(), figures=result.summary)
+        cases = held_out_cases(env, EVAL_EPISODES, seed=1)
+        evaluation = evaluate(EvalConfig(env=cfg.env, planner="gradient", episodes=EVAL_EPISODES, seed=1),
+                              result.models, cases, on_progress=staged("evaluating"))
+        summary = evaluation.summary
         recorder.log_evaluation(summary)
+        shown = slice(0, RECORDED_CHOICES)  # the first few cases, as they come: no cherry-picking
+        recorder.log_choices(env, result.models, cases.layout.take(shown), evaluation.initial_action[shown],
+                             evaluation.action[shown])
         write_json(job_dir / "evaluation.json", summary)
     return {**result.summary, "interaction_rate": summary["interaction_rate"],
-            "pre_interaction_rate": summary["pre_interaction_rate"]}
+            "pre_interaction_rate": summary["pre_interaction_rate"], **_dataset_size(result.models.meta)}
+
+
+def progress_chunk(n: int) -> int:
+    """Scenarios per generated chunk in a train job: about ten progress reports, in chunks of 256 to 2048."""
+    return max(256, min(2048, -(-n // 10)))
+
+
+def _dataset_size(meta: dict[str, Any]) -> dict[str, int]:
+    """``dataset_scenarios``: the size of the dataset a model trained on (all its splits), from its provenance."""
+    n = meta.get("dataset", {}).get("n") if isinstance(meta.get("dataset"), dict) else None
+    return {"dataset_scenarios": int(n)} if isinstance(n, int) else {}
+
+
+def calibration_artifact(pairs: HeldoutPairs) -> dict[str, Any]:
+    """``calibration.json``: per held-out scenario, predicted and actual log error and whether an object moved
+    (the job's result holds their Spearman and bias)."""
+    return {"predicted": [round(float(v), 5) for v in pairs.predicted.tolist()],
+            "actual": [round(float(v), 5) for v in pairs.actual.tolist()],
+            "hit": [bool(v) for v in pairs.hit.tolist()]}
+
+
+class LossLog:
+    """A train job's loss history as its reports arrive, in ``losses.json`` (``{"history": [{"phase", "step",
+    metric: value, ...}]}``, ``step`` counted within its phase), rewritten atomically at most every ``every_s``:
+    the dashboard draws it while the job runs and after a reload."""
+
+    def __init__(self, path: Path, *, keep: tuple[str, int] | None = None, every_s: float = 1.0) -> None:
+        """``keep=(phase, step)``: a resumed run keeps an earlier attempt's rows of ``phase`` up to ``step``."""
+        from mpcu.storage import write_json
+
+        self.path, self.every_s, self._write = path, every_s, write_json
+        self.rows: list[dict[str, Any]] = []
+        if keep is not None and path.is_file():
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                old = json.loads(path.read_text()).get("history", [])
+                self.rows = [r for r in old if isinstance(r, dict) and r.get("phase") == keep[0]
+                             and isinstance(r.get("step"), int) and r["step"] <= keep[1]]
+        self._written = 0.0
+
+    def add(self, phase: str, step: int, metrics: dict[str, float]) -> None:
+        self.rows.append({"phase": phase, "step": step, **metrics})
+        if time.monotonic() - self._written >= self.every_s:
+            self.flush()
+
+    def flush(self) -> None:
+        self._write(self.path, {"history": self.rows})
+        self._written = time.monotonic()
 
 
 # ---------------------------------------------------------------------------------------
@@ -448,5 +586,6 @@ def _death(exitcode: int | None, job: dict[str, Any]) -> str:
         why = f"the worker was killed by {name}" + (" (out of memory?)" if name == "SIGKILL" else "")
     else:
         why = f"the worker exited with code {exitcode}"
-    hint = "resume continues from its last checkpoint" if job["kind"] == "train" else "resume runs it again"
+    hint = {"train": "resume continues from its last checkpoint",
+            "explore": "resume continues from its last finished round"}.get(job["kind"], "resume runs it again")
     return f"{why}; {hint}"

@@ -42,7 +42,8 @@ class Lab:
                 # The CLI listens on loopback only; the public port checks access and lets reads out.
                 self.viewer = GuardedViewer(self.policy, port=settings.rerun_web_port, grpc_port=settings.rerun_port,
                                             host=settings.host, url_host=settings.link_host,
-                                            log_path=settings.data_dir / "rerun-viewer.log", die_with_parent=True)
+                                            log_path=settings.data_dir / "rerun-viewer.log", die_with_parent=True,
+                                            recordings_dir=settings.jobs_dir)
                 self.viewer.start()
                 self.rerun_web_url, rerun_grpc = self.viewer.web_url, self.viewer.grpc_url
             except Exception as exc:  # the lab works without the live viewer; recordings still land

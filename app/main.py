@@ -19,7 +19,7 @@ from app import lock
 from app.db import StoreFullError
 from app.feed import JobFeed
 from app.lab import Lab
-from app.routes import artifacts, jobs, meta
+from app.routes import artifacts, docs, explore, jobs, meta
 from app.routes.meta import STATIC_DIR
 from app.security import AccessMiddleware, AccessPolicy
 from app.settings import Settings, get_settings
@@ -52,7 +52,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             lock.release(held)
 
     app = FastAPI(title="MPCu Lab", version=mpcu.__version__, lifespan=lifespan,
-                  description="Model Predictive Curiosity lab: data generation, training and evaluation jobs.")
+                  description="Model Predictive Curiosity lab: data generation, training and evaluation jobs.",
+                  docs_url=None, redoc_url=None)  # served from vendored files by app/routes/docs.py
     s0 = settings or get_settings()
     if s0.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=s0.cors_origins, allow_methods=["GET", "POST"],
@@ -76,8 +77,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     if STATIC_DIR.is_dir():
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
-    for module in (meta, jobs, artifacts):
+    for module in (meta, jobs, artifacts, docs):
         app.include_router(module.router)
+    app.include_router(explore.router)  # the exploration board's data (app/routes/explore.py)
     return app
 
 

@@ -1,9 +1,23 @@
-"""Rerun recordings of training jobs (``.rrd`` file plus an optional live stream) and the local live viewer."""
+"""Rerun recordings of training jobs (``.rrd`` file plus an optional live stream) and the local live viewer.
+
+What a train job's recording holds, and on which timeline:
+
+- ``step`` (sequence): **each model's own optimiser step**. The dynamics model's losses sit at its steps
+  ``1..steps``, the curiosity model's at its steps ``1..curiosity_steps`` (one axis, two models: each has its own
+  plot, so the axis never mixes them): the training loss every few steps (:func:`mpcu.learn.train.report_every`),
+  the held-out losses at every evaluation (drawn with markers, so a single evaluation still shows). What comes
+  after training (the evaluation, MPCu's chosen scenarios) sits at the axis' end, the larger of the two step
+  counts, where the viewer opens (the blueprint follows the end of ``step``).
+- ``time`` (duration, simulated seconds): MPCu's chosen scenarios playing in 3-D. On ``step`` the same bodies
+  stand where MuJoCo left them, beside their paths, so the default view shows them with the plots.
+- static: the legend (:mod:`app.palette`), the calibration scatter and its figures, each choice's readout.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import re
 import subprocess
 import threading
@@ -19,14 +33,27 @@ import numpy.typing as npt
 import rerun as rr
 import rerun.blueprint as rrb
 
-from app.trajectories import scene_shapes, send_trajectory
-from app.viewer import RecordingError, port_open, rerun_cli
+from app import palette
+from app.palette import LegendEntry
+from app.trajectories import (
+    GHOST_STYLE,
+    POST_STYLE,
+    PRE_STYLE,
+    log_legend,
+    scene_shapes,
+    send_trajectory,
+)
+from app.viewer import JOB_RECORDING, RecordingError, port_open, rerun_cli
 from mpcu.state import rpy_to_quat
 
 if TYPE_CHECKING:
-    from mpcu.envs import Env
+    from mpcu.envs import Env, Layout
+    from mpcu.learn.models import TrainedModels
+    from mpcu.plan.probe import Trial
 
 __all__ = [
+    "JOB_RECORDING",
+    "TRAIN_LEGEND",
     "RecordingError",
     "TrainRecorder",
     "metric_entity_path",
@@ -37,23 +64,50 @@ __all__ = [
 FloatArray = npt.NDArray[np.floating[Any]]
 
 STEP_TIMELINE = "step"
-"""Sequence timeline of the training metrics (optimiser steps)."""
+"""Sequence timeline of the training metrics: each model's own optimiser step (see the module docstring)."""
+ARROW_METRES = 0.5
+"""Arrow length of the largest action (the 3-D scene's ``ARROW_LENGTH``)."""
+DYNAMICS_LOSSES = ("+ /loss/**", "- /loss/curiosity", "- /loss/curiosity_val", "- /loss/heldout_curiosity")
+"""The dynamics model's plot: every loss but the curiosity model's."""
+CURIOSITY_LOSSES = ("+ /loss/curiosity", "+ /loss/curiosity_val", "+ /loss/heldout_curiosity")
+TRAIN_LEGEND: tuple[LegendEntry, ...] = (
+    LegendEntry("start action", palette.USER_RGB, "where MPCu's ascent started: the held-out case's random action"),
+    LegendEntry("MPCu's choice", palette.CHOSEN_RGB, "the action the gradient ascent ended at"),
+    LegendEntry("pre-MPCu", palette.PRE_RGB, "MuJoCo with the start action (grey, translucent)"),
+    LegendEntry("post-MPCu", palette.POST_PATH_RGB, "MuJoCo with MPCu's choice: its paths (bodies in their own "
+                "colours); in the calibration scatter, a held-out scenario where an object moved"),
+    LegendEntry("model's ghost", palette.GHOST_RGB, "the dynamics model's prediction of MPCu's choice "
+                "(magenta wireframe)"),
+)
+"""The train recording's legend: :data:`app.palette.LEGEND`'s colours, worded for what this recording draws."""
 
 _ENTITY_PART = re.compile(r"[^A-Za-z0-9_.\-]+")
 _log = logging.getLogger(__name__)
 
 
-def metric_entity_path(key: str) -> str:
+def metric_entity_path(key: str, *, phase: str | None = None) -> str:
     """Entity path of one progress metric.
 
     ``*_loss`` goes under ``loss/`` (``heldout_dynamics_loss`` -> ``loss/heldout_dynamics``), ``*_pose_error``
-    under ``pose_error/``, ``lr`` stays ``lr`` and any other key lands under ``metrics/`` so it is still recorded.
+    under ``pose_error/``, ``lr`` is ``lr/<phase>`` (each model has its own schedule; ``lr`` without a phase) and
+    any other key lands under ``metrics/`` so it is still recorded.
     """
     name = _ENTITY_PART.sub("_", key).strip("_") or "unnamed"
     for suffix, group in (("_loss", "loss"), ("_pose_error", "pose_error")):
         if name.endswith(suffix) and len(name) > len(suffix):
             return f"{group}/{name.removesuffix(suffix)}"
-    return "lr" if name == "lr" else f"metrics/{name}"
+    if name == "lr":
+        return "lr" if phase is None else f"lr/{_ENTITY_PART.sub('_', phase).strip('_') or 'unnamed'}"
+    return f"metrics/{name}"
+
+
+EVERY_FEW_STEPS = frozenset({"dynamics_loss", "curiosity_loss", "lr"})
+"""The figures of :func:`mpcu.learn.train.train`'s training reports (every few steps); the others are measured at
+evaluations only and are drawn with markers too, so that one evaluation still shows."""
+
+
+def _measured_at_evaluations(key: str) -> bool:
+    return key not in EVERY_FEW_STEPS
 
 
 def rpy_to_quaternion(rpy: FloatArray) -> FloatArray:
@@ -64,35 +118,73 @@ def rpy_to_quaternion(rpy: FloatArray) -> FloatArray:
     return np.roll(rpy_to_quat(rpy), -1, axis=-1)
 
 
-def _blueprint(n_scenarios: int, *, joints: bool = False) -> rrb.Blueprint:
-    """Default layout: metric plots on the left, one 3-D view per scenario (with a plot of its joint angles when
-    the scene has joint rows) and the evaluation text on the right."""
-    if n_scenarios > 0:
-        def tab(k: int) -> rrb.Container | rrb.Spatial3DView:
-            view = rrb.Spatial3DView(origin=f"scenarios/{k}", name=f"scenario {k}")
-            if not joints:
-                return view
-            return rrb.Vertical(view, rrb.TimeSeriesView(origin=f"scenarios/{k}/joints", name="joint angles (rad)"),
-                                row_shares=[3, 1], name=f"scenario {k}")
-
-        scenes: rrb.Container | rrb.Spatial3DView = rrb.Tabs(*(tab(k) for k in range(n_scenarios)))
-    else:
-        scenes = rrb.Spatial3DView(origin="scenarios", name="scenarios")
+def _blueprint(tabs: list[rrb.Container | rrb.View]) -> rrb.Blueprint:
+    """Default layout: each model's losses (by its own optimiser step) and the learning rates on the left; on the
+    right MPCu's chosen scenarios and the calibration (a tab each), the legend and the evaluation."""
+    scenes: rrb.Container | rrb.View = (rrb.Tabs(*tabs, active_tab=0) if tabs else
+                                        rrb.Spatial3DView(origin="choices", name="MPCu's choices (after training)"))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="loss", name="losses"),
-                rrb.TimeSeriesView(origin="pose_error", name="pose error"),
-                rrb.TimeSeriesView(origin="/", contents=["+ /lr", "+ /metrics/**"], name="learning rate"),
+                rrb.TimeSeriesView(origin="/", contents=list(DYNAMICS_LOSSES),
+                                   name="dynamics model: loss by its optimiser step"),
+                rrb.TimeSeriesView(origin="/", contents=list(CURIOSITY_LOSSES),
+                                   name="curiosity model: loss by its optimiser step"),
+                rrb.TimeSeriesView(origin="pose_error", name="dynamics model: pose error"),
+                rrb.TimeSeriesView(origin="/", contents=["+ /lr/**", "+ /metrics/**"], name="learning rates"),
             ),
-            rrb.Vertical(scenes, rrb.TextDocumentView(origin="evaluation", name="evaluation"), row_shares=[3, 1]),
+            rrb.Vertical(
+                scenes,
+                rrb.Horizontal(rrb.TextDocumentView(origin="legend", name="legend"),
+                               rrb.TextDocumentView(origin="evaluation", name="evaluation")),
+                row_shares=[5, 2],
+            ),
+            column_shares=[2, 3],
         ),
-        # Open on the `step` timeline, where the loss curves live; the time panel stays visible so
-        # the `time` timeline (the 3-D trajectories) is one click away.
-        rrb.TimePanel(timeline="step", state="expanded"),
+        # Open on `step` at its end: every curve drawn, MPCu's choices standing where MuJoCo left them; the
+        # `time` timeline (the choices playing) is one click away in the time panel's timeline menu.
+        rrb.TimePanel(timeline=STEP_TIMELINE, state="collapsed", play_state="following"),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
     )
+
+
+def _choice_tab(k: int, *, joints: bool) -> rrb.Container:
+    view = rrb.Spatial3DView(origin=f"choices/{k}", name=f"choice {k}")
+    parts: list[rrb.Container | rrb.View] = [view]
+    shares = [3]
+    if joints:
+        parts.append(rrb.TimeSeriesView(origin=f"choices/{k}/post/joints", name="joint angles (rad; time)"))
+        shares.append(1)
+    parts.append(rrb.TextDocumentView(origin=f"choices/{k}/readout", name="readout"))
+    shares.append(1)
+    return rrb.Vertical(*parts, row_shares=shares, name=f"MPCu's choice {k}")
+
+
+def _scenario_tab(k: int, *, joints: bool) -> rrb.Container | rrb.View:
+    view = rrb.Spatial3DView(origin=f"scenarios/{k}", name=f"scenario {k}")
+    if not joints:
+        return view
+    return rrb.Vertical(view, rrb.TimeSeriesView(origin=f"scenarios/{k}/joints", name="joint angles (rad)"),
+                        row_shares=[3, 1], name=f"scenario {k}")
+
+
+def _readout(pre: Trial, post: Trial, env: Env) -> str:
+    """Markdown table of one choice: its start and chosen actions, as the curiosity model and MuJoCo saw them."""
+    space = env.action_space
+
+    def action(t: Trial) -> str:
+        a = np.asarray(t.action)
+        return np.array2string(a.reshape(-1) if space.horizon == 1 else a, precision=2)
+
+    rows = [("action (" + ", ".join(space.names) + f"; {space.unit})", action),
+            ("predicted curiosity (log error)", lambda t: f"{t.predicted_log_error:.3f}"),
+            ("dynamics model's actual log error", lambda t: f"{t.actual_log_error:.3f}"),
+            ("interaction in MuJoCo", lambda t: "yes" if t.interacted else "no"),
+            ("objects moved", lambda t: f"{t.objects_moved} of {len(t.outcome.targets)}")]
+    lines = ["| | start (pre-MPCu) | MPCu's choice (post) |", "|---|---|---|"]
+    lines += [f"| {name} | {get(pre)} | {get(post)} |" for name, get in rows]
+    return "\n".join(lines)
 
 
 class TrainRecorder:
@@ -144,7 +236,9 @@ class TrainRecorder:
         self._steps: dict[str, list[int]] = {}
         self._values: dict[str, list[float]] = {}
         self._named: set[str] = set()
-        self._last_step = 0
+        self._end_step = 0
+        self._tabs: dict[str, list[rrb.Container | rrb.View]] = {"choices": [], "scenarios": [], "calibration": []}
+        """The 3-D tabs logged so far, by kind (shown in this order, the first one open)."""
         self._last_flush = time.monotonic()
         self._stream = rr.RecordingStream(application_id, recording_id=recording_id)
         sinks: list[rr.FileSink | rr.GrpcSink] = [rr.FileSink(self.path)]
@@ -153,7 +247,8 @@ class TrainRecorder:
             _log.warning("rerun live server %s is unreachable; recording to %s only", live_url, self.path)
         if self._live and live_url is not None:
             sinks.append(rr.GrpcSink(live_url))
-        self._stream.set_sinks(*sinks, default_blueprint=_blueprint(0))
+        self._stream.set_sinks(*sinks, default_blueprint=_blueprint([]))
+        log_legend(self._stream, "legend", TRAIN_LEGEND)
 
     @property
     def live(self) -> bool:
@@ -165,24 +260,35 @@ class TrainRecorder:
         """Whether :meth:`close` has run."""
         return self._closed
 
-    def log_metrics(self, step: int, metrics: Mapping[str, float]) -> None:
+    @property
+    def end_step(self) -> int:
+        """The largest optimiser step reported so far: where the evaluation and MPCu's choices are placed."""
+        return self._end_step
+
+    def log_metrics(self, step: int, metrics: Mapping[str, float], *, phase: str | None = None) -> None:
         """Buffer one progress report; flush the buffer if the last flush is ``flush_interval_s`` old.
 
         Args:
-            step: the optimiser step of the report (timeline ``step``).
+            step: the optimiser step of the model the report is about, counted in its own phase (timeline
+                ``step``: the dynamics model's step for ``dynamics_*``, the curiosity model's for ``curiosity_*``).
             metrics: figures by name (``dynamics_loss``, ``heldout_curiosity_loss``, ``lr``, ...); see
                 :func:`metric_entity_path` for where each lands.
+            phase: the phase reporting (``dynamics``, ``curiosity``): whose learning rate ``lr`` is.
         """
         with self._lock:
             self._check_open()
-            self._last_step = int(step)
+            self._end_step = max(self._end_step, int(step))
             for key, value in metrics.items():
-                path = metric_entity_path(key)
+                path = metric_entity_path(key, phase=phase)
                 self._steps.setdefault(path, []).append(int(step))
                 self._values.setdefault(path, []).append(float(value))
                 if path not in self._named:
                     self._named.add(path)
-                    self._stream.log(path, rr.SeriesLines(names=key), static=True)
+                    name = f"lr ({phase})" if path.startswith("lr/") else key
+                    styles: list[Any] = [rr.SeriesLines(names=name)]
+                    if _measured_at_evaluations(key):
+                        styles.append(rr.SeriesPoints(names=name, marker_sizes=3.0))
+                    self._stream.log(path, *styles, static=True)
             due = time.monotonic() - self._last_flush >= self.flush_interval_s
         if due:
             self.flush()
@@ -196,13 +302,13 @@ class TrainRecorder:
     def log_evaluation(self, summary: Mapping[str, float | int | str], *, step: int | None = None) -> None:
         """Record an evaluation summary.
 
-        Numbers become scalars ``evaluation/<key>`` at ``step`` (default: the last metric report's step); the whole
-        summary, strings included, also becomes the markdown table ``evaluation/summary``.
+        Numbers become scalars ``evaluation/<key>`` at ``step`` (default: :attr:`end_step`); the whole summary,
+        strings included, also becomes the markdown table ``evaluation/summary``.
         """
         rows = ["| metric | value |", "|---|---|"]
         with self._lock:
             self._check_open()
-            at = self._last_step if step is None else int(step)
+            at = self._end_step if step is None else int(step)
             for key, value in summary.items():
                 shown = f"{value:.6g}" if isinstance(value, float) else str(value)
                 rows.append(f"| {key} | {shown} |")
@@ -216,6 +322,130 @@ class TrainRecorder:
             self._stream.log(
                 "evaluation/summary", rr.TextDocument("\n".join(rows), media_type=rr.MediaType.MARKDOWN), static=True
             )
+
+    def log_choices(self, env: Env, models: TrainedModels, layout: Layout, initial: FloatArray, chosen: FloatArray,
+                    *, step: int | None = None) -> list[tuple[Trial, Trial]]:
+        """Record MPCu's choices on held-out layouts in 3-D: each start action and MPCu's choice simulated in MuJoCo
+        (:meth:`mpcu.plan.probe.Probe.trials`), with the dynamics model's prediction of the choice.
+
+        Per layout ``k`` under ``choices/{k}``: ``post/`` MuJoCo with the choice (:data:`POST_STYLE`, the floor
+        too), ``ghost/`` the model's free-running prediction of it (:data:`GHOST_STYLE`), ``pre/`` MuJoCo with the
+        start action (:data:`PRE_STYLE`), ``force/start`` and ``force/chosen`` (scenes whose action is a force),
+        ``readout`` (a markdown table). Poses play on ``time`` and stand at their last frame on ``step`` = ``step``
+        (default :attr:`end_step`); colours from :mod:`app.palette`.
+
+        Args:
+            layout: ``K`` held-out layouts of ``env``.
+            initial: ``[K, H, A]`` the start actions (pre-MPCu).
+            chosen: ``[K, H, A]`` MPCu's choices from them.
+
+        Returns:
+            ``(pre, post)`` trials per layout.
+
+        Raises:
+            ValueError: the models are of another scene, or the shapes disagree.
+        """
+        from mpcu.evaluate import world_force
+        from mpcu.plan.probe import Probe
+
+        initial, chosen = np.asarray(initial, dtype=float), np.asarray(chosen, dtype=float)
+        if initial.shape != chosen.shape or len(initial) != len(layout):
+            raise ValueError(f"initial {initial.shape} and chosen {chosen.shape} must be [K, H, A] for the "
+                             f"{len(layout)} layouts")
+        shapes = scene_shapes(env)
+        trials: list[tuple[Trial, Trial]] = []
+        with self._lock:
+            self._check_open()
+            at = (STEP_TIMELINE, self._end_step if step is None else int(step))
+            for k in range(len(layout)):
+                with Probe(env, models, layout.take(k)) as probe:
+                    pre, post = probe.trials(np.stack([initial[k], chosen[k]]))
+                    origin = probe.actuated_position
+                trials.append((pre, post))
+                root = f"choices/{k}"
+                for part, states, style in (("post", post.true_states, POST_STYLE),
+                                            ("ghost", post.predicted_states, GHOST_STYLE),
+                                            ("pre", pre.true_states, PRE_STYLE)):
+                    send_trajectory(self._stream, f"{root}/{part}", states, shapes=shapes, control_dt=env.control_dt,
+                                    world=part == "post", style=style, at=at)
+                forces = world_force(env, np.stack([pre.action, post.action]))
+                if forces is not None:
+                    scale = ARROW_METRES / float(env.action_space.limit[0])
+                    for name, force, rgb in (("start", forces[0], palette.USER_RGB),
+                                             ("chosen", forces[1], palette.CHOSEN_RGB)):
+                        self._stream.log(f"{root}/force/{name}", rr.Arrows3D(
+                            origins=[origin], vectors=[force * scale], colors=[rgb], radii=[shapes.size / 12]),
+                            static=True)
+                self._stream.log(f"{root}/readout", rr.TextDocument(_readout(pre, post, env),
+                                                                    media_type=rr.MediaType.MARKDOWN), static=True)
+                self._tabs["choices"].append(_choice_tab(k, joints=bool(shapes.joints)))
+            self._send_layout()
+        return trials
+
+    def log_calibration(self, predicted: FloatArray, actual: FloatArray, *, hit: FloatArray | None = None,
+                        figures: Mapping[str, float] | None = None) -> None:
+        """Record the curiosity model's held-out calibration: predicted against actual log error, and its figures.
+
+        ``calibration/points``: one point per held-out scenario at ``(predicted, 0, actual)`` in a 3-D view that
+        looks along ``+y`` (``x`` right: predicted, ``z`` up: actual; rerun's 2-D views point ``y`` down), a hit
+        (an object moved) in the post-MPCu colour, a miss in the pre-MPCu grey; ``calibration/diagonal``: where
+        prediction equals truth; ``calibration/summary``: the figures (Spearman, bias; :func:`mpcu.learn.targets.
+        calibration`) as markdown. All static.
+
+        Args:
+            predicted: ``[S]`` the curiosity objective (predicted log error) per held-out scenario.
+            actual: ``[S]`` the log of the dynamics model's actual mean one-step error on it.
+            hit: ``[S]`` bool, an object moved; ``None``: unknown (every point a miss's colour).
+            figures: e.g. the train summary; its ``*curiosity_spearman*`` and ``*curiosity_bias*`` entries are shown.
+
+        Raises:
+            ValueError: the arrays are not ``[S]`` of one length.
+        """
+        p, a = np.asarray(predicted, dtype=float).reshape(-1), np.asarray(actual, dtype=float).reshape(-1)
+        hits = np.zeros(len(p), dtype=bool) if hit is None else np.asarray(hit, dtype=bool).reshape(-1)
+        if len(p) != len(a) or len(p) != len(hits):
+            raise ValueError(f"predicted ({len(p)}), actual ({len(a)}) and hit ({len(hits)}) must be one length")
+        finite = np.isfinite(p) & np.isfinite(a)
+        p, a, hits = p[finite], a[finite], hits[finite]
+        shown = {k: float(v) for k, v in (figures or {}).items()
+                 if ("curiosity_spearman" in k or "curiosity_bias" in k) and isinstance(v, int | float)}
+        lines = ["### Calibration on held-out scenarios", "",
+                 f"{len(p)} scenarios neither model trained on: x = predicted log error (what MPCu ascends), "
+                 "z = the dynamics model's actual log error. Orange: an object moved; grey: nothing moved. "
+                 "On the diagonal the prediction is exact.", "", "| figure | value |", "|---|---|"]
+        lines += [f"| {k} | {'—' if math.isnan(v) else f'{v:.3f}'} |" for k, v in shown.items()]
+        with self._lock:
+            self._check_open()
+            stream = self._stream
+            stream.log("calibration", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            if len(p):
+                lo, hi = float(min(p.min(), a.min())), float(max(p.max(), a.max()))
+                span = max(hi - lo, 1e-3)
+                colours = np.where(hits[:, None], np.asarray(palette.POST_PATH_RGB), np.asarray(palette.PRE_RGB))
+                stream.log("calibration/points", rr.Points3D(np.stack([p, np.zeros_like(p), a], axis=1),
+                                                             colors=colours.astype(np.uint8), radii=[span / 80]),
+                           static=True)
+                stream.log("calibration/diagonal", rr.LineStrips3D([[[lo, 0, lo], [hi, 0, hi]]],
+                                                                    colors=[palette.USER_RGB], radii=[span / 300]),
+                           static=True)
+                stream.log("calibration/axes", rr.Arrows3D(
+                    origins=[[lo, 0, lo], [lo, 0, lo]], vectors=[[span, 0, 0], [0, 0, span]],
+                    colors=[palette.USER_RGB, palette.USER_RGB], radii=[span / 300],
+                    labels=["predicted log error", "actual log error"], show_labels=True), static=True)
+                centre = (lo + hi) / 2
+                eye = rrb.archetypes.EyeControls3D(kind=rrb.components.Eye3DKind.Orbital,
+                                                   position=[centre, -1.6 * span, centre],
+                                                   look_target=[centre, 0, centre], eye_up=[0, 0, 1])
+            else:
+                eye = None
+            stream.log("calibration/summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN),
+                       static=True)
+            self._tabs["calibration"] = [rrb.Vertical(
+                rrb.Spatial3DView(origin="calibration", name="predicted vs actual log error", eye_controls=eye,
+                                  line_grid=rrb.archetypes.LineGrid3D(visible=False)),
+                rrb.TextDocumentView(origin="calibration/summary", name="calibration"),
+                row_shares=[3, 1], name="calibration")]
+            self._send_layout()
 
     def log_trajectories(self, states: FloatArray, env: Env) -> None:
         """Record scenario trajectories of scene ``env`` in 3-D over the ``time`` timeline (simulated seconds).
@@ -239,7 +469,8 @@ class TrainRecorder:
             self._check_open()
             for k in range(arr.shape[0]):
                 send_trajectory(self._stream, f"scenarios/{k}", arr[k], shapes=shapes, control_dt=env.control_dt)
-            self._stream.send_blueprint(_blueprint(arr.shape[0], joints=bool(shapes.joints)))
+                self._tabs["scenarios"].append(_scenario_tab(k, joints=bool(shapes.joints)))
+            self._send_layout()
 
     def close(self) -> None:
         """Flush the buffer and close the sinks, leaving a complete ``.rrd`` (idempotent).
@@ -267,6 +498,10 @@ class TrainRecorder:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+    def _send_layout(self) -> None:
+        """The blueprint with every tab logged so far (under ``_lock``)."""
+        self._stream.send_blueprint(_blueprint([tab for tabs in self._tabs.values() for tab in tabs]))
 
     def _check_open(self) -> None:
         if self._closed:

@@ -1,4 +1,5 @@
-"""How a scene's rows are drawn in rerun: shapes from the scene's MjModel, then trajectories of poses.
+"""How a scene's rows are drawn in rerun: shapes from the scene's MjModel, then trajectories of poses, in the
+colours of :mod:`app.palette` (the viser scene's), and the legend of those colours.
 
 Shared by the training recording (:mod:`app.recording`) and the 3-D scene's recorder
 (:mod:`app.scene.record`).
@@ -15,7 +16,8 @@ import numpy as np
 import numpy.typing as npt
 import rerun as rr
 
-from app.palette import geom_rgba
+from app import palette
+from app.palette import RGB, geom_rgba
 from mpcu.state import JOINT_Q, POS, RPY, quat_to_matrix, rpy_to_quat
 
 if TYPE_CHECKING:
@@ -25,6 +27,43 @@ FloatArray = npt.NDArray[np.floating[Any]]
 
 TIME_TIMELINE = "time"
 """Duration timeline of the scenario trajectories, in seconds of simulated time."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrajectoryStyle:
+    """How one trajectory's bodies are coloured: their own colours, or one colour of the palette for a role."""
+
+    tint: RGB | None = None
+    """Every geom in this colour; ``None``: each geom's own (:func:`app.palette.geom_rgba`)."""
+    alpha: int = 255
+    """Opacity of every geom and path (0-255)."""
+    path: RGB | None = None
+    """The colour of each body's path; ``None``: the body's (or the tint)."""
+    wireframe: bool = False
+    """Draw the geoms as wireframes (the model's ghost)."""
+
+
+OWN_STYLE = TrajectoryStyle()
+"""Bodies in their own colours."""
+POST_STYLE = TrajectoryStyle(path=palette.POST_PATH_RGB)
+"""MuJoCo with MPCu's choice: bodies in their own colours, paths in the post-MPCu colour."""
+PRE_STYLE = TrajectoryStyle(tint=palette.PRE_RGB, alpha=90)
+"""MuJoCo with the starting action (pre-MPCu): grey, translucent."""
+GHOST_STYLE = TrajectoryStyle(tint=palette.GHOST_RGB, alpha=140, wireframe=True)
+"""The dynamics model's free-running prediction: a translucent magenta wireframe."""
+
+
+def legend_markdown(entries: tuple[palette.LegendEntry, ...] = palette.LEGEND, *, title: str = "Colours") -> str:
+    """The palette's legend as a markdown table (label, colour in hex, meaning), :data:`app.palette.LEGEND` order."""
+    rows = [f"### {title}", "", "| | colour | meaning |", "|---|---|---|"]
+    rows += [f"| **{e.label}** | `{palette.hex_colour(e.rgb)}` | {e.meaning} |" for e in entries]
+    return "\n".join(rows)
+
+
+def log_legend(stream: rr.RecordingStream, path: str = "legend",
+               entries: tuple[palette.LegendEntry, ...] = palette.LEGEND) -> None:
+    """Log :func:`legend_markdown` as a static markdown document at ``path`` (give it a ``TextDocumentView``)."""
+    stream.log(path, rr.TextDocument(legend_markdown(entries), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -133,35 +172,37 @@ def _xyzw(wxyz: FloatArray) -> FloatArray:
     return np.roll(np.asarray(wxyz, dtype=float), -1, axis=-1)
 
 
-def _shape(shape: GeomShape, alpha: int) -> Any:
+def _shape(shape: GeomShape, style: TrajectoryStyle) -> Any:
     """A static rerun archetype of one geom in its body's frame (``None`` for a plane: see :func:`_log_world`)."""
-    rgba = [(*shape.rgba[:3], round(shape.rgba[3] * alpha / 255))]
+    rgb = shape.rgba[:3] if style.tint is None else style.tint
+    rgba = [(*rgb, round(shape.rgba[3] * style.alpha / 255))]
+    modes = rr.components.FillMode
+    solid = modes.MajorWireframe if style.wireframe else modes.Solid
     pos, quat, (a, b, c) = np.asarray(shape.pos), _xyzw(np.asarray(shape.quat)), shape.size
     if shape.kind in ("sphere", "ellipsoid"):
         half = [a, a, a] if shape.kind == "sphere" else [a, b, c]
-        return rr.Ellipsoids3D(centers=[pos], half_sizes=[half], quaternions=[quat], colors=rgba,
-                               fill_mode=rr.components.FillMode.Solid)
+        return rr.Ellipsoids3D(centers=[pos], half_sizes=[half], quaternions=[quat], colors=rgba, fill_mode=solid)
     if shape.kind == "box":
         return rr.Boxes3D(centers=[pos], half_sizes=[[a, b, c]], quaternions=[quat], colors=rgba,
-                          fill_mode=rr.components.FillMode.TransparentFillMajorWireframe)
+                          fill_mode=modes.MajorWireframe if style.wireframe else modes.TransparentFillMajorWireframe)
     axis = quat_to_matrix(np.asarray(shape.quat, dtype=float))[:, 2]
     if shape.kind == "capsule":  # rerun's capsule starts at its translation and runs along +z
         return rr.Capsules3D(lengths=[2 * b], radii=[a], translations=[pos - b * axis], quaternions=[quat],
-                             colors=rgba, fill_mode=rr.components.FillMode.Solid)
+                             colors=rgba, fill_mode=solid)
     if shape.kind == "cylinder":
         return rr.Cylinders3D(lengths=[2 * b], radii=[a], centers=[pos], quaternions=[quat], colors=rgba,
-                              fill_mode=rr.components.FillMode.Solid)
+                              fill_mode=solid)
     return rr.Points3D([pos], colors=rgba, radii=[max(a, 0.005)])
 
 
-def _send_posed(stream: rr.RecordingStream, path: str, times: rr.TimeColumn, pos: FloatArray, wxyz: FloatArray,
-                geoms: tuple[GeomShape, ...], alpha: int) -> None:
+def _send_posed(stream: rr.RecordingStream, path: str, times: list[rr.TimeColumn], pos: FloatArray,
+                wxyz: FloatArray, geoms: tuple[GeomShape, ...], style: TrajectoryStyle) -> None:
     """A body's pose over time at ``path`` and its geoms, static, under it."""
-    stream.send_columns(path, indexes=[times],
+    stream.send_columns(path, indexes=times,
                         columns=rr.Transform3D.columns(translation=pos, quaternion=_xyzw(wxyz)))
     for shape in geoms:
         if shape.kind != "plane":
-            stream.log(f"{path}/{shape.name}", _shape(shape, alpha), static=True)
+            stream.log(f"{path}/{shape.name}", _shape(shape, style), static=True)
 
 
 def _link_poses(shapes: SceneShapes, states: FloatArray) -> tuple[FloatArray, FloatArray]:
@@ -190,6 +231,8 @@ def send_trajectory(
     control_dt: float,
     world: bool = True,
     alpha: int = 255,
+    style: TrajectoryStyle | None = None,
+    at: tuple[str, int] | None = None,
 ) -> None:
     """Send one trajectory under ``root`` over the ``time`` timeline.
 
@@ -201,7 +244,11 @@ def send_trajectory(
     Args:
         states: object states ``[T+1, N, 13]`` (layout of ``mpcu/state.py``).
         shapes: the scene's drawing (:func:`scene_shapes`).
-        alpha: opacity of every body's colour (a model's prediction is drawn translucent).
+        alpha: opacity of every body's colour (a model's prediction is drawn translucent); ``style`` replaces it.
+        style: the trajectory's colours (:data:`PRE_STYLE`, :data:`POST_STYLE`, :data:`GHOST_STYLE`); default:
+            the bodies' own, at ``alpha``.
+        at: ``(timeline, value)``: pose the bodies on that sequence timeline too, every frame at ``value``, so a
+            view on it (a training recording's ``step``) shows where the trajectory ended, paths included.
 
     Raises:
         ValueError: ``states`` has another number of rows than the scene.
@@ -210,12 +257,15 @@ def send_trajectory(
         raise ValueError(f"states has {states.shape[1] if states.ndim == 3 else '?'} rows; the scene has "
                          f"{len(shapes.row_names)} rows ({', '.join(shapes.row_names)})")
     n_times = states.shape[0]
+    style = style or TrajectoryStyle(alpha=alpha)
     times = rr.TimeColumn(TIME_TIMELINE, duration=np.arange(n_times, dtype=np.float64) * control_dt)
+    posed = [times] if at is None else [times, rr.TimeColumn(at[0], sequence=np.full(n_times, at[1]))]
     moving = [states[:, i, POS] for i, _ in shapes.bodies]
     for (i, geoms), pos in zip(shapes.bodies, moving, strict=True):
         name = shapes.row_names[i]
-        _send_posed(stream, f"{root}/{name}", times, pos, rpy_to_quat(states[:, i, RPY]), geoms, alpha)
-        rgba = (*(geoms[0].rgba[:3] if geoms else (150, 150, 150)), alpha)
+        _send_posed(stream, f"{root}/{name}", posed, pos, rpy_to_quat(states[:, i, RPY]), geoms, style)
+        own = geoms[0].rgba[:3] if geoms else palette.PRE_RGB
+        rgba = (*(style.path or style.tint or own), style.alpha)
         stream.log(f"{root}/{name}_path", rr.LineStrips3D([pos], colors=[rgba], radii=[shapes.size / 20]),
                    static=True)
     if shapes.joints:
@@ -224,7 +274,7 @@ def send_trajectory(
                                 columns=rr.Scalars.columns(scalars=states[:, row, JOINT_Q]))
         link_pos, link_quat = _link_poses(shapes, states)
         for k, (body, geoms) in enumerate(shapes.links):
-            _send_posed(stream, f"{root}/links/{body}", times, link_pos[k], link_quat[k], geoms, alpha)
+            _send_posed(stream, f"{root}/links/{body}", posed, link_pos[k], link_quat[k], geoms, style)
         moving.extend(link_pos)
     if world:
         _log_world(stream, root, shapes, np.concatenate(moving) if moving else np.zeros((1, 3)))
@@ -235,7 +285,7 @@ def _log_world(stream: rr.RecordingStream, root: str, shapes: SceneShapes, posit
     margin = 4 * shapes.size
     for shape in shapes.world:
         if shape.kind != "plane":
-            stream.log(f"{root}/world/{shape.name}", _shape(shape, 255), static=True)
+            stream.log(f"{root}/world/{shape.name}", _shape(shape, OWN_STYLE), static=True)
             continue
         low = positions[:, :2].min(axis=0) - margin
         high = positions[:, :2].max(axis=0) + margin

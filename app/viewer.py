@@ -1,33 +1,80 @@
-"""The live rerun web viewer: the rerun CLI serving its gRPC proxy and web viewer, and the lab's guarded front."""
+"""The rerun web viewer: the rerun CLI serving its gRPC proxy and web viewer, the lab's guarded front, and each
+train job's own recording served beside the viewer (:func:`job_viewer_url`)."""
 
 from __future__ import annotations
 
 import contextlib
 import ctypes
+import hashlib
+import hmac
+import http.server
 import importlib.util
 import os
+import re
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import IO
-from urllib.parse import quote
+from urllib.parse import parse_qs, quote
 
 import rerun as rr
 
 from app.gateway import Gateway, GatewayError, RequestHead, Route, Upstream
-from app.security import AccessPolicy, Decision
+from app.security import AccessPolicy, Decision, Headers
 
 PROXY_READS = frozenset({
     "/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadMessages",
     "/rerun.sdk_comms.v1alpha1.MessageProxyService/ReadTables",
 })
 """The gRPC methods of rerun 0.41's message proxy that only read (``WriteMessages`` and ``WriteTable`` write)."""
+JOB_RECORDING = "recording.rrd"
+"""A train job's recording, in its folder (``jobs/<id>/recording.rrd``)."""
+RECORDINGS_PATH = "/recordings/"
+"""Where the viewer's port serves job recordings: ``/recordings/<job id>.rrd``."""
+_RECORDING_TARGET = re.compile(r"^/recordings/([A-Za-z0-9][A-Za-z0-9_-]{0,63})\.rrd$")
+RECORDING_KEY = "key"
+"""The query parameter of a recording's URL that carries its signature (:class:`ViewerPolicy`)."""
+
+
+class ViewerPolicy(AccessPolicy):
+    """The lab's access rules for the viewer's port, plus one: a job recording's signed URL is its own credential.
+
+    Rerun's web viewer fetches an ``.rrd`` with ``credentials: "omit"``, so the lab's cookie never reaches the
+    recording it is told to open. Each job's link therefore names its file with ``?key=``: an HMAC of the job id
+    under a key derived from the lab's token (stable across restarts). It opens that one file, read-only (``GET``,
+    ``HEAD``), and only under a ``Host`` the lab answers to; every other request needs the cookie or the token as
+    before. The key is handed out only in the API's job links, which need the token themselves.
+    """
+
+    def __init__(self, lab: AccessPolicy) -> None:
+        super().__init__(lab.token, lab.allowed_hosts, trusted_origins=lab.trusted_origins)
+        secret = f"mpcu-recording\0{lab.token}" if lab.token else os.urandom(32).hex()
+        self._key = hashlib.sha256(secret.encode("utf-8", "surrogateescape")).digest()
+
+    def signature(self, job_id: str) -> str:
+        """The ``key`` that opens job ``job_id``'s recording."""
+        return hmac.new(self._key, job_id.encode(), hashlib.sha256).hexdigest()[:32]
+
+    def signed(self, target: str) -> bool:
+        """Whether ``target`` is a recording's path with that recording's valid ``key``."""
+        path, _, query = target.partition("?")
+        match = _RECORDING_TARGET.match(path)
+        keys = parse_qs(query).get(RECORDING_KEY, [])
+        return match is not None and len(keys) == 1 and hmac.compare_digest(keys[0], self.signature(match[1]))
+
+    def check(self, method: str, target: str, headers: Headers, *, upgrade: bool = False, open_path: bool = False,
+              any_host: bool = False) -> Decision:
+        signed = not upgrade and method.upper() in ("GET", "HEAD") and self.signed(target)
+        return super().check(method, target, headers, upgrade=upgrade, open_path=open_path or signed,
+                             any_host=any_host)
 
 
 class RecordingError(RuntimeError):
@@ -257,14 +304,96 @@ def _die_with_parent_hook() -> Callable[[], None]:
     return hook
 
 
-def viewer_route(*, web: Upstream, grpc: Upstream) -> Route:
-    """The public viewer port's route: page files to the web server, the proxy's read methods to the gRPC server.
+class RecordingFiles:
+    """Job recordings over HTTP on 127.0.0.1: ``GET /recordings/<id>.rrd`` answers ``<folder>/<id>/recording.rrd``.
+
+    It sits behind the viewer's gateway, which has checked the request's access, so the web viewer loads a job's
+    file from its own origin with the lab's cookie (``?url=`` of a same-origin ``.rrd``: no CORS). Read-only, one
+    fixed file name per job folder, and only for a ``Host`` the lab answers to (no DNS-rebinding page reads it on
+    loopback); nothing is served until :attr:`folder` is set.
+    """
+
+    def __init__(self, policy: AccessPolicy, folder: Path | None = None) -> None:
+        self.policy = policy
+        self.folder = folder
+        """The jobs folder (``None``: every request is a 404)."""
+        self._server: http.server.ThreadingHTTPServer | None = None
+        self._thread: threading.Thread | None = None
+
+    @property
+    def port(self) -> int:
+        """The loopback port (after :meth:`start`)."""
+        return int(self._server.server_address[1]) if self._server is not None else 0
+
+    def path_of(self, target: str) -> Path | None:
+        """The file a request target names, or ``None`` (not a recording's path, no folder, no such file)."""
+        match = _RECORDING_TARGET.match(target.partition("?")[0])
+        if match is None or self.folder is None:
+            return None
+        path = self.folder / match[1] / JOB_RECORDING
+        return path if path.is_file() else None
+
+    def start(self) -> RecordingFiles:
+        files = self
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def do_GET(self) -> None:
+                self._answer(body=True)
+
+            def do_HEAD(self) -> None:
+                self._answer(body=False)
+
+            def _answer(self, *, body: bool) -> None:
+                if not files.policy.host_allowed(self.headers.get("Host")):
+                    self.send_error(403, "this lab does not answer to that Host")
+                    return
+                path = files.path_of(self.path)
+                if path is None:
+                    self.send_error(404, "no such recording")
+                    return
+                with path.open("rb") as source:
+                    size = os.fstat(source.fileno()).st_size
+                    self.send_response(200)
+                    self.send_header("Content-Type", "application/octet-stream")
+                    self.send_header("Content-Length", str(size))
+                    self.send_header("Cache-Control", "no-store")  # a resumed job writes its file again
+                    self.end_headers()
+                    if body:
+                        shutil.copyfileobj(source, self.wfile, 64 * 1024)
+
+            def log_message(self, format: str, *args: object) -> None:
+                pass
+
+        self._server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self._server.daemon_threads = True
+        self._thread = threading.Thread(target=self._server.serve_forever, name="rerun-recordings", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Close the port (idempotent)."""
+        server, self._server = self._server, None
+        if server is not None:
+            server.shutdown()
+            server.server_close()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+            self._thread = None
+
+
+def viewer_route(*, web: Upstream, grpc: Upstream, files: Upstream | None = None) -> Route:
+    """The public viewer port's route: page files to the web server, the proxy's read methods to the gRPC server,
+    ``/recordings/...`` to the job recordings (``files``).
 
     gRPC-web calls are POSTs to ``/<package>.<Service>/<Method>`` with a ``application/grpc-web*`` body; only
     :data:`PROXY_READS` pass, so nobody outside the machine writes into the live stream.
     """
 
     def route(head: RequestHead) -> Upstream | Decision:
+        if head.path.startswith(RECORDINGS_PATH):
+            if files is None:
+                return Decision(404, "no recordings are served here")
+            return files if head.method in ("GET", "HEAD") else Decision(405, f"{head.method} is not served here")
         content_type = (head.header("content-type") or "").lower()
         if head.path.startswith(("/rerun.", "/grpc.")) or content_type.startswith("application/grpc"):
             if head.method == "POST" and head.path in PROXY_READS:
@@ -290,22 +419,28 @@ class GuardedViewer:
     The CLI's web server and gRPC proxy listen on 127.0.0.1 only. One :class:`~app.gateway.Gateway` on the public
     port serves both, so the browser's gRPC-web calls are same-origin and carry the lab's cookie, and lets only the
     proxy's read methods through. Writers on this machine (train workers, the scene) stream to :attr:`grpc_url`.
+    The same port serves each train job's finished recording (:class:`RecordingFiles`, under
+    :class:`ViewerPolicy`), so :meth:`job_web_url` opens the viewer on that job's own ``.rrd``.
     """
 
     def __init__(self, policy: AccessPolicy, *, port: int, grpc_port: int, host: str = "127.0.0.1",
-                 url_host: str | None = None, log_path: Path | None = None, die_with_parent: bool = False) -> None:
+                 url_host: str | None = None, log_path: Path | None = None, die_with_parent: bool = False,
+                 recordings_dir: Path | None = None) -> None:
         """Args:
             policy: the lab's access rules.
-            port: the public port (web viewer and its read-only stream).
+            port: the public port (web viewer, its read-only stream, the job recordings).
             grpc_port: the proxy's port on 127.0.0.1, for writers on this machine (0: a free one).
             host: the public bind address.
             url_host: the host name in :attr:`web_url` (default ``host``).
             log_path, die_with_parent: as for :class:`LiveViewer`.
+            recordings_dir: the jobs folder whose recordings ``/recordings/<job id>.rrd`` serves (or later,
+                :meth:`share_recordings`).
         """
-        self.policy, self.port, self.host = policy, port, host
+        self.policy, self.port, self.host = ViewerPolicy(policy), port, host
         self.url_host = url_host or host
         self.live = LiveViewer(grpc_port=grpc_port, web_port=0, host="127.0.0.1", log_path=log_path,
                                die_with_parent=die_with_parent)
+        self.files = RecordingFiles(policy, recordings_dir)
         self.gateway: Gateway | None = None
 
     @property
@@ -316,9 +451,28 @@ class GuardedViewer:
     @property
     def web_url(self) -> str:
         """The public viewer page, told to read the live stream through the same port."""
+        stream = f"rerun+http://{self._netloc}/proxy"
+        return f"http://{self._netloc}/?url={quote(stream, safe='')}"
+
+    def recording_url(self, job_id: str) -> str:
+        """Where the public port serves job ``job_id``'s recording (same origin as the viewer), signed: the URL alone
+        opens that file (:class:`ViewerPolicy`)."""
+        name = quote(job_id, safe="")
+        return f"http://{self._netloc}{RECORDINGS_PATH}{name}.rrd?{RECORDING_KEY}={self.policy.signature(job_id)}"
+
+    def job_web_url(self, job_id: str) -> str:
+        """The public viewer page, told to open job ``job_id``'s own recording."""
+        return f"http://{self._netloc}/?url={quote(self.recording_url(job_id), safe='')}"
+
+    def share_recordings(self, jobs_dir: Path) -> None:
+        """Serve the recordings of ``jobs_dir`` (when no folder was given at construction)."""
+        if self.files.folder is None:
+            self.files.folder = jobs_dir
+
+    @property
+    def _netloc(self) -> str:
         host = f"[{self.url_host}]" if ":" in self.url_host else self.url_host
-        stream = f"rerun+http://{host}:{self.port}/proxy"
-        return f"http://{host}:{self.port}/?url={quote(stream, safe='')}"
+        return f"{host}:{self.port}"
 
     @property
     def running(self) -> bool:
@@ -341,20 +495,24 @@ class GuardedViewer:
             except RecordingError:
                 if attempt == 2 or self.live.running:
                     raise
+        self.files.start()
         route = viewer_route(web=Upstream("127.0.0.1", self.live.web_port),
-                             grpc=Upstream("127.0.0.1", self.live.grpc_port))
+                             grpc=Upstream("127.0.0.1", self.live.grpc_port),
+                             files=Upstream("127.0.0.1", self.files.port))
         try:
             self.gateway = Gateway(self.policy, route, host=self.host, port=self.port, name="rerun viewer").start()
         except GatewayError as exc:
+            self.files.stop()
             self.live.stop()
             raise RecordingError(str(exc)) from None
         return self
 
     def stop(self) -> None:
-        """Stop the gateway, then the CLI (idempotent)."""
+        """Stop the gateway, then the recordings and the CLI (idempotent)."""
         gateway, self.gateway = self.gateway, None
         if gateway is not None:
             gateway.stop()
+        self.files.stop()
         self.live.stop()
 
     def __enter__(self) -> GuardedViewer:
@@ -364,3 +522,21 @@ class GuardedViewer:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.stop()
+
+
+def job_viewer_url(viewer: GuardedViewer | None, *, job_id: str, active: bool, jobs_dir: Path) -> str | None:
+    """The rerun viewer link of a train job (the API's ``links.rerun``).
+
+    While the job is queued or running (``active``): the live stream, where its recording arrives as it trains.
+    Once it is at rest: the viewer opened on that job's own ``.rrd`` (``jobs_dir/<id>/recording.rrd``, served by
+    the viewer's port at a signed URL, :class:`ViewerPolicy`). ``None`` without a viewer, or for a job at rest that
+    left no recording.
+    """
+    if viewer is None:
+        return None
+    if active:
+        return viewer.web_url
+    if not (jobs_dir / job_id / JOB_RECORDING).is_file():
+        return None
+    viewer.share_recordings(jobs_dir)
+    return viewer.job_web_url(job_id)

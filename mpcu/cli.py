@@ -30,7 +30,23 @@ class CliError(Exception):
     """A user-facing failure: printed as one line, exit status 2."""
 
 
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, with each option's default appended (as ``ArgumentDefaultsHelpFormatter``) where there is
+    one to show: not for ``None`` (the help says what happens), flags, or a help that names its default already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (not action.option_strings or any(action.default is v for v in (None, False, argparse.SUPPRESS))
+                or "default" in text):
+            return text
+        return f"{text} (default %(default)s)"
+
+
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str) -> NoReturn:
         sys.stderr.write(f"mpcu: error: {message} (see `{self.prog} --help`)\n")
         sys.exit(EXIT_USAGE)
@@ -40,12 +56,18 @@ class _Parser(argparse.ArgumentParser):
 def progress_bar(desc: str, *, unit: str = "it") -> Iterator[Any]:
     """A tqdm bar on stderr, fed by the core's ``on_progress`` callback."""
     bars: list[tqdm[Any]] = []  # created on the first report, so an early error prints one line only
+    phase: list[str] = []  # the phase the bar counts
 
     def on_progress(p: Progress) -> None:
         if not bars:
             bars.append(tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False, total=p.total))
         bar = bars[0]
+        if phase and phase[0] != p.phase:  # each phase counts its own units from 0
+            bar.reset(total=p.total)
+        phase[:] = [p.phase]
         bar.total = p.total
+        if p.unit:
+            bar.unit = p.unit
         bar.set_description(f"{desc} {p.phase}".strip())
         if p.metrics:
             bar.set_postfix({k: f"{v:.4g}" for k, v in p.metrics.items() if "heldout" in k or k == "lr"},
@@ -282,47 +304,68 @@ def _demo_cmd(args: argparse.Namespace) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="mpcu", description="Model Predictive Curiosity lab (MuJoCo + torch).")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    from mpcu.explore.config import ExploreConfig
+    from mpcu.learn.train import TrainConfig
 
-    e = sub.add_parser("env", help="list scenes or export one for plain-MuJoCo replay")
-    esub = e.add_subparsers(dest="env_command", required=True, parser_class=_Parser)
-    esub.add_parser("list", help="every scene: the main ones, then the research variants")
-    ex = esub.add_parser("export", help="the scene's MJCF and every constant a plain-MuJoCo replay needs")
-    ex.add_argument("env", choices=SCENE_NAMES)
+    trained, explored = TrainConfig(), ExploreConfig()
+    p = _Parser(prog="mpcu", description="Model Predictive Curiosity lab (MuJoCo + torch). `mpcu COMMAND --help` "
+                "shows a command's options and their defaults.")
+    # Each command's help is its one line in `mpcu --help` (app/cli.py adds `serve`); its description, its page.
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser, metavar="COMMAND", title="commands")
+
+    e = sub.add_parser("env", help="list scenes, or export one for plain MuJoCo",
+                       description="List the scenes, or export one scene's MJCF and every constant a "
+                       "plain-MuJoCo replay needs.")
+    esub = e.add_subparsers(dest="env_command", required=True, parser_class=_Parser, metavar="ACTION",
+                            help="list or export")
+    esub.add_parser("list", help="every scene: the main ones, then the research variants",
+                    description="Every scene: the main ones, then the research variants (no shipped model).")
+    ex = esub.add_parser("export", help="the scene's MJCF and every constant a plain-MuJoCo replay needs",
+                         description="The scene's MJCF and every constant a plain-MuJoCo replay needs.")
+    ex.add_argument("env", choices=SCENE_NAMES, help="the scene")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=_env_cmd)
 
-    g = sub.add_parser("generate", help="simulate random layouts x random actions")
-    g.add_argument("--env", required=True, choices=SCENE_NAMES)
+    g = sub.add_parser("generate", help="simulate random layouts x random actions",
+                       description="Simulate random layouts x random actions in MuJoCo; write a dataset (.npz).")
+    g.add_argument("--env", required=True, choices=SCENE_NAMES, help="the scene")
     g.add_argument("--n", type=_positive, required=True, help="scenarios")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="seed of the layouts and actions")
     g.add_argument("--out", required=True, help="output .npz file")
     g.add_argument("--chunk", type=_positive, default=2048, help="scenarios per simulated chunk")
     g.set_defaults(func=_generate_cmd)
 
-    t = sub.add_parser("train", help="train the dynamics and curiosity models")
+    t = sub.add_parser("train", help="train the dynamics and curiosity models",
+                       description="Train the dynamics model on 70% of a dataset, the curiosity model on its "
+                       "errors on 20% it never saw, and check both on the last 10%; write a run directory.")
     t.add_argument("--data", help="dataset from `mpcu generate`")
-    t.add_argument("--out", help="run directory to write")
-    t.add_argument("--preset", choices=["default"], help="make the shipped default model")
-    t.add_argument("--env", choices=SCENE_NAMES, help="scene (with --preset default)")
-    t.add_argument("--steps", type=_positive, help="dynamics optimiser steps")
-    t.add_argument("--curiosity-steps", type=_positive, help="curiosity optimiser steps")
-    t.add_argument("--batch-size", type=_positive)
-    t.add_argument("--hidden", type=_positive, help="dynamics hidden width (the transformer's token width: try 64)")
-    t.add_argument("--seed", type=int)
-    t.add_argument("--model", choices=MODEL_KINDS, help="dynamics model: mlp (a fixed N) or transformer (any N)")
-    t.add_argument("--rollout-steps", type=_positive, help="train on k-step open-loop rollouts (default 1: one step)")
+    t.add_argument("--out", help="run directory to write (--preset default without --out: the shipped model's "
+                   "folder)")
+    t.add_argument("--preset", choices=["default"], help="make the shipped default model (50,000 scenarios)")
+    t.add_argument("--env", choices=SCENE_NAMES, help="scene (with --preset default; else checks the dataset's)")
+    t.add_argument("--steps", type=_positive, help=f"dynamics optimiser steps (default {trained.steps})")
+    t.add_argument("--curiosity-steps", type=_positive,
+                   help=f"curiosity optimiser steps (default {trained.curiosity_steps})")
+    t.add_argument("--batch-size", type=_positive, help=f"scenarios per optimiser step (default {trained.batch_size})")
+    t.add_argument("--hidden", type=_positive, help="dynamics hidden width (the transformer's token width: try 64; "
+                   f"default {trained.hidden})")
+    t.add_argument("--seed", type=int, help=f"seed of the split, initialisation and batches (default {trained.seed})")
+    t.add_argument("--model", choices=MODEL_KINDS, help="dynamics model: mlp (a fixed N) or transformer (any N; "
+                   f"default {trained.model})")
+    t.add_argument("--rollout-steps", type=_positive, help="train on k-step open-loop rollouts (default "
+                   f"{trained.rollout_steps}: one step)")
     t.set_defaults(func=_train_cmd)
 
-    v = sub.add_parser("evaluate", help="plan actions and measure interaction in MuJoCo")
-    v.add_argument("--env", required=True, choices=ENV_NAMES)
-    v.add_argument("--planner", required=True, choices=sorted(PLANNERS))
+    v = sub.add_parser("evaluate", help="plan actions and measure interaction in MuJoCo",
+                       description="Plan each case's action with a planner over the curiosity objective, simulate "
+                       "it in MuJoCo and report interaction rates before and after planning.")
+    v.add_argument("--env", required=True, choices=ENV_NAMES, help="the scene")
+    v.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
     v.add_argument("--run", help="run directory (default: the shipped model)")
     v.add_argument("--cases", help='JSON file {"env": ..., "cases": [{<layout arrays>, "action": [H][A]}, ...]}; '
                    "format with an example per scene in mpcu/evaluate.py's docstring")
     v.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
-    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--seed", type=int, default=0, help="seed of the random cases and the planner")
     v.add_argument("--budget", type=_positive, help="model transitions per decision (a backward pass counts as "
                    "two; default: 1024 candidates' worth, 1024 on the towers, 20480 on the arms)")
     v.add_argument("--horizon", type=_positive, help="action steps of the scene variant (arms; default: the scene's)")
@@ -330,7 +373,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--export", help="write per-case qpos, qvel, actions, displacements, events to this JSON file")
     v.set_defaults(func=_evaluate_cmd)
 
-    b = sub.add_parser("bench", help="the issue's figures, compared side by side")
+    b = sub.add_parser("bench", help="the project's figures, compared side by side",
+                       description="The project's figures, compared side by side: planners, calibration, scenes, "
+                       "budgets, the white-noise trap, and (by --section) generation, training, action dimension, "
+                       "MPC, the privileged heuristic and the explore loop.")
     b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "calibration", "scenes",
                                                          "generate", "train", "dimension", "mpc",
                                                          "privileged", "explore"],
@@ -340,30 +386,34 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--runs", default="bench-explore", help="explore: root of the run directories (resumed; default "
                    "bench-explore)")
     b.add_argument("--strategy", action="append", choices=STRATEGY_NAMES, help="explore: repeatable; default: all")
-    b.add_argument("--seeds", type=_positive, default=5, help="explore: seeds per strategy (default 5)")
-    b.add_argument("--workers", type=_positive, default=2, help="explore: runs at once (default 2)")
-    b.add_argument("--rounds", type=_positive, help="explore: rounds per run (default 5)")
-    b.add_argument("--episodes", type=_positive, default=500)
+    b.add_argument("--seeds", type=_positive, default=5, help="explore: seeds per strategy")
+    b.add_argument("--workers", type=_positive, default=2, help="explore: runs at once")
+    b.add_argument("--rounds", type=_positive, help=f"explore: rounds per run (default {explored.rounds})")
+    b.add_argument("--episodes", type=_positive, default=500, help="cases per figure")
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")
     b.add_argument("--plot", help="PNG the dimension section writes, and PNG.json with every cell (default "
                    "bench-dimension.png); explore: its learning curves (default bench-explore.png)")
     b.set_defaults(func=_bench_cmd)
 
-    r = sub.add_parser("error", help="a model's one-step and rollout errors against MuJoCo on given cases")
-    r.add_argument("--env", required=True, choices=SCENE_NAMES)
+    r = sub.add_parser("error", help="a model's one-step and rollout errors vs MuJoCo",
+                       description="A dynamics model's one-step and open-loop rollout errors against MuJoCo on "
+                       "given cases, held-out episodes or a fixed test set.")
+    r.add_argument("--env", required=True, choices=SCENE_NAMES, help="the scene")
     r.add_argument("--run", help="run directory (default: the shipped model)")
     r.add_argument("--cases", help="cases file, as for evaluate (each case's action is simulated and predicted)")
     r.add_argument("--episodes", type=_positive, help="random held-out cases (default 200)")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=int, default=0, help="seed of the random held-out cases")
     r.add_argument("--testset", choices=["uniform", "aimed"], help="the project's fixed test set of the scene "
                    "(mpcu/learn/testsets.py: random actions, or interaction-rich ones aimed at the objects)")
     r.add_argument("--n", type=_positive, default=1000, help="cases of the test set (default 1000)")
     r.add_argument("--json", action="store_true", help="print the errors as JSON")
     r.set_defaults(func=_error_cmd)
 
-    c = sub.add_parser("mpc", help="goal-reaching MPC in closed loop: plan, act k steps in MuJoCo, re-plan")
-    c.add_argument("--env", required=True, choices=ENV_NAMES)
-    c.add_argument("--planner", required=True, choices=sorted(PLANNERS))
+    c = sub.add_parser("mpc", help="goal-reaching MPC in closed loop",
+                       description="Goal-reaching MPC in closed loop: plan with the dynamics model, act k steps in "
+                       "MuJoCo, re-plan from the true state; success is judged in MuJoCo.")
+    c.add_argument("--env", required=True, choices=ENV_NAMES, help="the scene")
+    c.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
     c.add_argument("--run", help="run directory (default: the shipped model)")
     c.add_argument("--episodes", type=_positive, help="random reachable goals (default 100)")
     c.add_argument("--seed", type=int, default=0, help="seed of the goals and the planner")
@@ -384,27 +434,33 @@ def build_parser() -> argparse.ArgumentParser:
                    "qpos after each chunk, final position, success) to this JSON file")
     c.set_defaults(func=_mpc_cmd)
 
-    x = sub.add_parser("explore", help="the self-supervised loop: choose actions by a strategy, simulate, retrain, "
-                       "score on the fixed test sets")
-    x.add_argument("--env", required=True, choices=SCENE_NAMES)
-    x.add_argument("--strategy", required=True, choices=STRATEGY_NAMES)
+    x = sub.add_parser("explore", help="the self-supervised loop (choose, simulate, retrain)",
+                       description="The self-supervised loop: each round, choose actions by a strategy, simulate "
+                       "them, retrain, and score on the fixed test sets.")
+    x.add_argument("--env", required=True, choices=SCENE_NAMES, help="the scene")
+    x.add_argument("--strategy", required=True, choices=STRATEGY_NAMES, help="how each round's actions are chosen")
     x.add_argument("--out", required=True, help="run directory (resumed when it holds the same run)")
     x.add_argument("--seed", type=int, default=0, help="seed of the data, layouts, planners and training")
-    x.add_argument("--rounds", type=_positive, help="rounds after the initial random data (default 5)")
-    x.add_argument("--per-round", type=_positive, help="scenarios added per round (default 300)")
-    x.add_argument("--initial", type=_positive, help="random scenarios of round 0 (default 500)")
-    x.add_argument("--steps", type=_positive, help="dynamics optimiser steps per round (default 2000)")
-    x.add_argument("--curiosity-steps", type=_positive, help="curiosity optimiser steps per round (default 600)")
+    x.add_argument("--rounds", type=_positive, help=f"rounds after the initial random data (default {explored.rounds})")
+    x.add_argument("--per-round", type=_positive, help=f"scenarios added per round (default {explored.per_round})")
+    x.add_argument("--initial", type=_positive, help=f"random scenarios of round 0 (default {explored.initial})")
+    x.add_argument("--steps", type=_positive, help=f"dynamics optimiser steps per round (default {explored.steps})")
+    x.add_argument("--curiosity-steps", type=_positive,
+                   help=f"curiosity optimiser steps per round (default {explored.curiosity_steps})")
     x.add_argument("--budget", type=_positive, help="model transitions per decision (default 256 candidates' worth)")
-    x.add_argument("--model", choices=MODEL_KINDS, help="dynamics model kind (default mlp)")
-    x.add_argument("--test-n", type=_positive, help="cases per fixed test set (default 300)")
+    x.add_argument("--model", choices=MODEL_KINDS, help=f"dynamics model kind (default {explored.model})")
+    x.add_argument("--test-n", type=_positive, help=f"cases per fixed test set (default {explored.test_n})")
     x.set_defaults(func=_explore_cmd)
 
-    d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate")
-    d.add_argument("--env", choices=ENV_NAMES, default="tower2d")
+    d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate",
+                       description="A short end-to-end run in a temporary folder: simulate scenarios in MuJoCo, "
+                       "train a dynamics and a curiosity model on them, then compare the interaction rates of random "
+                       "actions and MPCu's on held-out layouts, with this model and the shipped one. A few minutes.")
+    d.add_argument("--env", choices=ENV_NAMES, default="tower2d", help="the scene")
     d.add_argument("--n", type=_positive, default=6000, help="scenarios to generate")
-    d.add_argument("--steps", type=_positive, default=3000, help="dynamics optimiser steps")
-    d.add_argument("--episodes", type=_positive, default=200)
+    d.add_argument("--steps", type=_positive, default=3000, help="dynamics optimiser steps; the curiosity model "
+                   "trains half as many, at least 500")
+    d.add_argument("--episodes", type=_positive, default=200, help="held-out layouts each planner is judged on")
     d.set_defaults(func=_demo_cmd)
     return p
 

@@ -92,7 +92,7 @@ def generate(
                     writer.append(LAYOUT_PREFIX + field, layout[field])
                 done += k
                 if on_progress is not None:
-                    on_progress(Progress(step=done, total=config.n, metrics={}))
+                    on_progress(Progress(step=done, total=config.n, metrics={}, unit="scenarios"))
         meta = {**dataset_meta(env), "n": config.n, "seed": config.seed}
         writer.finish(meta)
     except BaseException:

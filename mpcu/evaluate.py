@@ -235,7 +235,7 @@ def evaluate(
                 raise NonFiniteError(f"the model's curiosity score is {scores[i]} on case {i}: it cannot be evaluated")
             evals.append(plan.evaluations)
             if on_progress is not None:
-                on_progress(Progress(step=i + 1, total=n, metrics={}, phase="plan"))
+                on_progress(Progress(step=i + 1, total=n, metrics={}, phase="plan", unit="episodes"))
     finally:
         torch.set_num_threads(threads)
     # Float32 planning can overshoot a bound by an ulp; the simulator gets exactly feasible actions.

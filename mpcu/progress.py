@@ -11,13 +11,15 @@ class Progress:
     """One progress report from a long-running core function."""
 
     step: int
-    """Units done so far (scenarios, optimiser steps, cases)."""
+    """Units done so far in this phase (scenarios, optimiser steps, episodes)."""
     total: int
-    """Units in all."""
+    """Units in all in this phase: each phase counts its own (a train run's curiosity phase starts again at 0)."""
     metrics: Mapping[str, float]
     """Latest figures, e.g. ``{"dynamics_loss": 0.12}``; empty when there are none."""
     phase: str = ""
     """Which part of the job this is (``"dynamics"``, ``"curiosity"``, ...)."""
+    unit: str = ""
+    """What ``step`` and ``total`` count, plural (``"scenarios"``, ``"steps"``, ``"episodes"``); empty: unnamed."""
 
 
 ProgressFn = Callable[[Progress], None]

@@ -1,12 +1,15 @@
-"""Shared fixtures: per-scene tiny datasets and trained runs, built once per session."""
+"""Shared fixtures: per-scene tiny datasets and trained runs, built once per session; a hermetic Chromium."""
 
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import torch
 
+from tests.browsers import Browser, hermetic_browser
 from tests.support import TinyRuns
 
 # Starlette's TestClient sends ``Host: testserver``; the lab answers only to its own host names
@@ -22,3 +25,11 @@ torch.set_num_threads(1)
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinyRuns:
     """Each scene's tiny dataset (``tiny.dataset_path(env)``) and run (``tiny.run(env)``), lazily."""
     return TinyRuns(tmp_path_factory.mktemp("tiny"))
+
+
+@pytest.fixture
+def browser(tmp_path: Path) -> Iterator[Browser]:
+    """Debian's Chromium at 1440 × 900 with a fresh profile; every request off loopback is aborted and kept in
+    ``browser.blocked`` (tests/browsers.py)."""
+    with hermetic_browser(tmp_path / "profile", viewport=(1440, 900)) as browser:
+        yield browser

@@ -22,12 +22,24 @@ def free_port() -> int:
 
 
 @contextmanager
-def server(data_dir: Path, *, log_dir: Path | None = None,
+def server(data_dir: Path, *, log_dir: Path | None = None, rerun: bool = False, scene: bool = False,
+           start_timeout_s: float = 60, stop_timeout_s: float = 10,
            **env_overrides: str) -> Iterator[tuple[subprocess.Popen[bytes], httpx.Client]]:
+    """``mpcu serve`` on a free loopback port with ``data_dir``, yielded once ``GET /healthz`` answers (within
+    ``start_timeout_s``) with a client of it; stopped by PID after (SIGKILL ``stop_timeout_s`` after SIGTERM).
+
+    Inherited ``MPCU_*`` settings (a token, other ports) would make the run depend on the caller's shell: none reach
+    it. The rerun viewer (``rerun``) and the 3-D scene (``scene``) are off unless asked for, then on free ports;
+    ``env_overrides`` (``MPCU_TOKEN="..."``) come last."""
     port = free_port()
-    env = {**os.environ, "MPCU_DATA_DIR": str(data_dir), "MPCU_RERUN_ENABLED": "false", "MPCU_SCENE_ENABLED": "false",
-           "MPCU_PORT": str(port),
-           "OMP_NUM_THREADS": "1", **env_overrides}
+    env = {key: value for key, value in os.environ.items() if not key.startswith("MPCU_")}
+    env.update({"MPCU_DATA_DIR": str(data_dir), "MPCU_PORT": str(port), "MPCU_RERUN_ENABLED": str(rerun).lower(),
+                "MPCU_SCENE_ENABLED": str(scene).lower(), "OMP_NUM_THREADS": "1"})
+    if rerun:
+        env.update({"MPCU_RERUN_PORT": str(free_port()), "MPCU_RERUN_WEB_PORT": str(free_port())})
+    if scene:
+        env["MPCU_VISER_PORT"] = str(free_port())
+    env.update(env_overrides)
     log_path = (log_dir or data_dir) / f"server-{port}.log"
     log = open(log_path, "wb")  # noqa: SIM115
     # The product's own start: `mpcu serve` (data-dir lock, header deadline, allocator settings, then uvicorn).
@@ -35,7 +47,7 @@ def server(data_dir: Path, *, log_dir: Path | None = None,
                              "--host", "127.0.0.1", "--port", str(port)], env=env, stdout=log, stderr=subprocess.STDOUT)
     client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + start_timeout_s
         while True:
             try:
                 if client.get("/healthz").status_code == 200:
@@ -43,12 +55,12 @@ def server(data_dir: Path, *, log_dir: Path | None = None,
             except httpx.TransportError:
                 pass
             assert proc.poll() is None, log_path.read_text()
-            assert time.monotonic() < deadline, "server did not come up"
+            assert time.monotonic() < deadline, f"server did not come up:\n{log_path.read_text()}"
             time.sleep(0.1)
         yield proc, client
     finally:
         client.close()
-        stop(proc, timeout_s=10)
+        stop(proc, timeout_s=stop_timeout_s)
         log.close()
 
 

@@ -12,7 +12,7 @@ import torch
 
 from mpcu.envs import Layout, make_env
 from mpcu.envs._arm import ArmEnv
-from mpcu.envs.base import Env
+from mpcu.envs.base import Env, PushScene
 from mpcu.sim import simulate
 from mpcu.state import ANGVEL, CATEGORY, JOINT_DQ, JOINT_Q, LINVEL, N_FEATURES, POS, Category
 from tests.support import Array
@@ -223,3 +223,89 @@ def test_random_torques_interact_sometimes_and_can_touch_every_object(name: str)
     assert outcome.moved.any(axis=0).all(), outcome.moved.sum(0)  # every object was pushed in some scenario
     if name == "arm3d":
         assert 0 < rates["topple_rate"] <= rates["interaction_rate"]
+
+
+# -- the 3-D scene's push and the kinematics it draws with ------------------------------------------------
+@pytest.mark.parametrize("name", ARMS)
+def test_the_arm_is_a_push_scene_with_mujocos_forward_kinematics(name: str) -> None:
+    env = _arm(name)
+    assert isinstance(env, PushScene) and env.view.interactive and env.view.initial_action == "torques"
+    _, qpos, qvel, action = _scenarios(env, 4, seed=11)
+    out = simulate(env, qpos, qvel, action)
+    positions, orientations, tips = env.forward_kinematics(out.states)  # from the joint rows alone
+    links = len(env.arm_bodies)
+    assert positions.shape == (4, out.states.shape[1], links, 3) and orientations.shape[-2:] == (links, 4)
+    m, d = env.model, mujoco.MjData(env.model)
+    ids = [m.body(b).id for b in env.arm_bodies]
+    tip_body = m.body(env.view.actuated_body).id
+    for i, t in ((0, 0), (1, 7), (3, -1)):
+        d.qpos[:] = out.qpos[i, t]
+        mujoco.mj_forward(m, d)
+        np.testing.assert_allclose(positions[i, t], d.xpos[ids], atol=1e-9)
+        same = np.abs(np.sum(orientations[i, t] * d.xquat[ids], axis=-1))  # q and -q are one rotation
+        np.testing.assert_allclose(same, 1.0, atol=1e-9)
+        if name == "arm2d":  # the fingertip site
+            expected = d.site("fingertip").xpos
+        else:  # the far end of the hand's box, along its axis
+            geom = next(g for g in range(m.ngeom) if m.geom_bodyid[g] == tip_body)
+            expected = d.geom_xpos[geom] + d.geom_xmat[geom].reshape(3, 3)[:, 0] * m.geom_size[geom, 0]
+        np.testing.assert_allclose(tips[i, t], expected, atol=1e-9)
+
+
+def _tip_jacobian(env: ArmEnv, states: Array, eps: float = 1e-6) -> Array:
+    """``[B, 3, A]`` the end effector's translational Jacobian by central differences of forward kinematics."""
+    out = np.zeros((len(states), 3, env.action_space.dim))
+    for j in range(env.action_space.dim):
+        up, down = states.copy(), states.copy()
+        up[:, j, JOINT_Q] += eps
+        down[:, j, JOINT_Q] -= eps
+        out[:, :, j] = (env.forward_kinematics(up)[2] - env.forward_kinematics(down)[2]) / (2 * eps)
+    return out
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_a_push_becomes_the_transposed_jacobian_torques_fading_inside_the_bounds(name: str) -> None:
+    env = _arm(name)
+    rng = np.random.default_rng(12)
+    layout = env.sample_layouts(8, generator=rng)
+    states = env.object_states(*env.initial_qpos_qvel(layout))
+    push = rng.normal(size=(8, 3))
+    push *= 0.3 * env.max_push / np.linalg.norm(push, axis=-1, keepdims=True)
+    torques = env.push_to_torques(layout, push)
+    space = env.action_space
+    assert torques.shape == (8, space.horizon, space.dim)
+    # Virtual work: the torques that exert p at the tip are J^T p (clipped to the motors' bounds).
+    limits = np.asarray(env.torque_limits)
+    expected = np.clip(np.einsum("bij,bi->bj", _tip_jacobian(env, states), push), -limits, limits)
+    np.testing.assert_allclose(torques[:, 0], expected, atol=1e-6)
+    decay = env.config.push_decay ** np.arange(space.horizon)
+    free = (np.abs(expected) < limits).all(0)  # joints no layout saturates: the push fades geometrically
+    assert free.any()
+    np.testing.assert_allclose(torques[:, :, free], decay[None, :, None] * expected[:, None, free], atol=1e-9)
+    space.check(torques)
+    # A push past the largest is the largest along its direction, and always inside the bounds.
+    huge = env.push_to_torques(layout, push * 1e6)
+    along = env.push_to_torques(layout, push / np.linalg.norm(push, axis=-1, keepdims=True) * env.max_push)
+    np.testing.assert_allclose(huge, along, atol=1e-9)
+    assert (np.abs(huge) <= limits + 1e-12).all()
+    if env.view.planar:  # only the table's plane acts
+        np.testing.assert_allclose(env.push_to_torques(layout, np.array([0.0, 0.0, 3.0])), 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="finite"):
+        env.push_to_torques(layout, np.array([np.nan, 0.0, 0.0]))
+
+
+@pytest.mark.parametrize("name", ARMS)
+def test_a_push_moves_the_end_effector_its_way_in_mujoco(name: str) -> None:
+    """J M^-1 J^T is positive semi-definite: the first motion of the tip under J^T p has a positive part along p."""
+    env = _arm(name)
+    rng = np.random.default_rng(13)
+    layout = env.sample_layouts(16, generator=rng)
+    qpos, qvel = env.initial_qpos_qvel(layout)
+    push = rng.normal(size=(16, 3))
+    if env.view.planar:
+        push[:, 2] = 0.0
+    push *= 0.2 * env.max_push / np.linalg.norm(push, axis=-1, keepdims=True)
+    out = simulate(env, qpos, qvel, env.push_to_torques(layout, push))
+    tips = env.forward_kinematics(out.states[:, :2])[2]
+    moved = tips[:, 1] - tips[:, 0]
+    assert (np.einsum("bi,bi->b", moved, push) > 0).all(), np.einsum("bi,bi->b", moved, push)

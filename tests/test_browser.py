@@ -2,17 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import math
-import os
 import re
-import socket
-import subprocess
-import sys
 import time
-import urllib.error
-import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -20,162 +13,54 @@ from urllib.parse import urljoin, urlsplit
 
 import numpy as np
 import pytest
-from playwright.sync_api import BrowserContext, ConsoleMessage, Page, Route, expect, sync_playwright
+from playwright.sync_api import expect
 
-from tests.support import REPO_ROOT
+from tests.browsers import (
+    ARTIFACTS,
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    LOOPBACK_HOSTS,
+    Browser,
+    console_errors,
+    requires_chromium,
+)
+from tests.conftest import browser
+from tests.servers import server
 
-CHROMIUM = Path("/usr/bin/chromium")
-"""Debian's Chromium (``apt-get install chromium``); the test never downloads a browser."""
-CHROMIUM_ARGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-    "--disable-component-update", "--no-first-run",
-]
-LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost"})
+__all__ = ["ARTIFACTS", "CHROMIUM", "CHROMIUM_ARGS", "LOOPBACK_HOSTS", "Browser", "browser", "console_errors"]
+"""Re-exported from tests/browsers.py and tests/conftest.py: tests/test_browser_scene.py and
+tests/test_browser_errormap.py import them from here."""
+
 SERVER_START_S = 120.0
 """The server imports torch, mujoco and rerun and starts the rerun viewer: generous on 2 busy cores."""
 JOB_TIMEOUT_MS = 240_000
 """A train job of 300 scenarios and 200 steps (plus its curiosity steps and a short evaluation)."""
-ARTIFACTS = REPO_ROOT / "test-artifacts"
-"""Screenshots the browser tests keep (git-ignored; CI can collect the folder)."""
 SCREENSHOT = ARTIFACTS / "dashboard.png"
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class LabServer:
-    """A lab server running as a uvicorn subprocess."""
-
-    url: str
-    process: subprocess.Popen[bytes]
-    log_path: Path
-
-    def log_tail(self, chars: int = 4000) -> str:
-        return self.log_path.read_text(errors="replace")[-chars:]
-
-
-def free_port() -> int:
-    """A TCP port on loopback that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def wait_healthy(server: LabServer, timeout_s: float) -> None:
-    """Poll ``GET /healthz`` until it answers ok; fail with the server's log if it dies or never does."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if server.process.poll() is not None:
-            pytest.fail(f"server exited with {server.process.returncode}:\n{server.log_tail()}")
-        try:
-            with urllib.request.urlopen(f"{server.url}/healthz", timeout=2) as response:
-                if response.status == 200:
-                    return
-        except (urllib.error.URLError, ConnectionError, TimeoutError):
-            pass
-        time.sleep(0.25)
-    pytest.fail(f"server not healthy after {timeout_s:.0f} s:\n{server.log_tail()}")
-
-
-def stop(process: subprocess.Popen[bytes]) -> None:
-    """Stop the server by its PID: terminate, then kill if it lingers."""
-    if process.poll() is not None:
-        return
-    process.terminate()
-    try:
-        process.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        process.kill()
-        process.wait(timeout=15)
+pytestmark = requires_chromium
 
 
 @pytest.fixture(scope="module")
-def lab_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
-    """The real server (``uvicorn app.main:app``) on free loopback ports, with a fresh data dir."""
-    root = tmp_path_factory.mktemp("lab")
-    port = free_port()
-    # Inherited MPCU_* settings (a token, other ports) would make the run depend on the caller's shell.
-    env = {key: value for key, value in os.environ.items() if not key.startswith("MPCU_")}
-    env.update({
-        "MPCU_DATA_DIR": str(root / "data"),
-        "MPCU_PORT": str(port),
-        "MPCU_RERUN_PORT": str(free_port()),
-        "MPCU_RERUN_WEB_PORT": str(free_port()),
-        "MPCU_VISER_PORT": str(free_port()),
-        "OMP_NUM_THREADS": "1",
-    })
-    log_path = root / "server.log"
-    with log_path.open("wb") as log:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "uvicorn", "app.main:app", "--host", "127.0.0.1", "--port", str(port)],
-            cwd=REPO_ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-        )
-    server = LabServer(url=f"http://127.0.0.1:{port}", process=process, log_path=log_path)
-    try:
-        wait_healthy(server, SERVER_START_S)
-        yield server
-    finally:
-        stop(process)
+def lab_url(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """The real server (``mpcu serve``) with the rerun viewer and the 3-D scene on free loopback ports, with a
+    fresh data dir."""
+    with server(tmp_path_factory.mktemp("lab"), rerun=True, scene=True, start_timeout_s=SERVER_START_S,
+                stop_timeout_s=15) as (_, client):
+        yield str(client.base_url).rstrip("/")
 
 
-@dataclasses.dataclass(kw_only=True)
-class Browser:
-    """A Chromium context that only reaches loopback, and the off-host requests it refused."""
-
-    context: BrowserContext
-    blocked: list[str]
-
-
-@pytest.fixture
-def browser(tmp_path: Path) -> Iterator[Browser]:
-    """Debian's Chromium with a fresh profile; every request off loopback is aborted (hermetic)."""
-    blocked: list[str] = []
-
-    def only_loopback(route: Route) -> None:
-        if urlsplit(route.request.url).hostname in LOOPBACK_HOSTS:
-            route.continue_()
-        else:
-            blocked.append(route.request.url)
-            route.abort()
-
-    with sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-            viewport={"width": 1440, "height": 900},
-        )
-        try:
-            context.route("**/*", only_loopback)
-            yield Browser(context=context, blocked=blocked)
-        finally:
-            context.close()
-
-
-def console_errors(page: Page) -> list[str]:
-    """A list that fills with the page's console errors and uncaught exceptions."""
-    errors: list[str] = []
-
-    def on_console(message: ConsoleMessage) -> None:
-        if message.type == "error":
-            errors.append(f"console: {message.text} ({message.location.get('url', '')})")
-
-    page.on("console", on_console)
-    page.on("pageerror", lambda error: errors.append(f"pageerror: {error}"))
-    return errors
-
-
-def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Browser) -> None:
+def test_dashboard_trains_a_job_from_the_form(lab_url: str, browser: Browser) -> None:
     ARTIFACTS.mkdir(exist_ok=True)
     page = browser.context.new_page()
     errors = console_errors(page)
 
-    response = page.goto(f"{lab_server.url}/")
+    response = page.goto(f"{lab_url}/")
     assert response is not None and response.status == 200
     expect(page).to_have_title(re.compile("MPCu Lab"))
     expect(page.locator("#job-form")).to_be_visible()
     expect(page.locator("header a[href='/docs']")).to_be_visible()
     expect(page.locator("#f-env option[value='tower2d']")).to_have_count(1)  # scenes come from /api/info
-    info = page.request.get(f"{lab_server.url}/api/info").json()
+    info = page.request.get(f"{lab_url}/api/info").json()
     expect(page.locator("#f-env option")).to_have_count(len(info["envs"]))
     # The chosen scene's contract, as the server reports it: its action and its rows.
     page.select_option("#f-env", "tower2d")
@@ -215,14 +100,14 @@ def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Br
     assert int(row.get_attribute("data-events") or "0") >= 1, "no server-sent event reached the page"
 
     # Every artifact the API lists is a download link on the row, and the links work.
-    listed = page.request.get(f"{lab_server.url}/api/jobs/{job_id}/artifacts").json()["artifacts"]
+    listed = page.request.get(f"{lab_url}/api/jobs/{job_id}/artifacts").json()["artifacts"]
     links = row.locator("a.artifact")
     expect(links).to_have_count(len(listed))
     assert {a["name"] for a in listed} == set(links.all_text_contents())
     assert "recording.rrd" in {a["name"] for a in listed}
     href = links.first.get_attribute("href")
     assert href is not None
-    assert page.request.get(urljoin(lab_server.url, href)).status == 200
+    assert page.request.get(urljoin(lab_url, href)).status == 200
 
     rerun = row.locator("a.rerun-link")
     expect(rerun).to_have_count(1)
@@ -251,10 +136,10 @@ def test_dashboard_trains_a_job_from_the_form(lab_server: LabServer, browser: Br
     expect(viewer.locator("canvas").first).to_be_visible(timeout=30_000)  # the viewer is one wasm canvas
 
     # The 3-D scene is linked from the header and from the succeeded train job; it opens its websocket.
-    info = page.request.get(f"{lab_server.url}/api/info").json()
+    info = page.request.get(f"{lab_url}/api/info").json()
     assert info["scene_url"], info
     expect(page.locator("header #scene-link")).to_have_attribute("href", info["scene_url"])
-    expect(row.locator("a.scene-link")).to_have_attribute("href", info["scene_url"])
+    expect(row.locator("a.scene-link")).to_have_attribute("href", f"{info['scene_url']}?env=tower2d&model={job_id}")
     scene = browser.context.new_page()
     with scene.expect_websocket(timeout=30_000) as socket_info:
         scene_response = scene.goto(info["scene_url"])

@@ -1,20 +1,32 @@
-"""The ``mpcu`` command line (mpcu.cli), run as a real subprocess on tiny budgets."""
+"""The ``mpcu`` command line (mpcu.cli, and the console script app/cli.py), run as a real subprocess on tiny budgets."""
 
 from __future__ import annotations
 
+import argparse
 import json
+import queue
+import re
 import shutil
+import subprocess
+import sys
+import threading
+import time
+import typing
 from collections.abc import Callable
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 import torch
 
+from app.cli import build_parser as console_parser
+from app.security import COOKIE_NAME
 from mpcu.data import GenerateConfig, generate
 from mpcu.envs import ENV_NAMES, SCENE_NAMES, make_env
 from mpcu.storage import load_dataset, load_run
-from tests.support import TinyRuns, run_cli
+from tests.servers import free_port, stop
+from tests.support import REPO_ROOT, TinyRuns, cli_env, run_cli
 
 SUMMARY_KEYS = {
     "planner", "interaction_rate", "multi_interaction_rate", "contact_rate", "pre_interaction_rate",
@@ -212,3 +224,117 @@ def test_bad_input_one_line_error_no_output(case: str, bad_files: dict[str, Path
     assert lines[0].startswith("mpcu: error:"), proc.stderr
     assert proc.stdout == ""
     assert list(bad_files["out"].iterdir()) == []
+
+
+# -- the console script: help and `mpcu serve` ---------------------------------------------------------------
+
+def run_console(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """Run the ``mpcu`` console script's entry (``app.cli:main``) with ARGS, 80 columns wide."""
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True, text=True, cwd=REPO_ROOT,
+                          env={**(env or cli_env()), "COLUMNS": "80"}, timeout=120, check=False)
+
+
+def commands_of(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """A parser's subcommands, name -> parser, in the order they were added."""
+    group = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(group.choices)
+
+
+def shows_default(action: argparse.Action) -> bool:
+    """Whether an option has a default its help must show (``None``: the help says what happens; flags: off)."""
+    return bool(action.option_strings) and not any(action.default is v for v in (None, False, argparse.SUPPRESS))
+
+
+def flat(text: str) -> str:
+    """``text`` with every run of whitespace as one space (argparse wraps help at the terminal's width)."""
+    return " ".join(text.split())
+
+
+def test_help_lists_every_command_on_one_line() -> None:
+    proc = run_console("--help")
+    assert proc.returncode == 0, proc.stderr
+    section = proc.stdout.split("\ncommands:\n", 1)[1].split("\n\n", 1)[0].splitlines()
+    assert section[0].strip() == "COMMAND"
+    listed = [re.fullmatch(r" {4}(\S+) {2,}\S.*", line) for line in section[1:]]
+    assert all(listed), section  # one line per command: no wrapped continuation lines
+    names = [m.group(1) for m in listed if m]
+    assert names == list(commands_of(console_parser()))
+    assert "serve" in names
+    assert set(names) - {"serve"} == set(commands_of(build_core_parser()))
+
+
+def build_core_parser() -> argparse.ArgumentParser:
+    from mpcu.cli import build_parser
+
+    return build_parser()
+
+
+def test_demo_help_has_a_description_and_shows_defaults() -> None:
+    proc = run_console("demo", "--help")
+    assert proc.returncode == 0, proc.stderr
+    demo = commands_of(console_parser())["demo"]
+    assert demo.description and flat(demo.description) in flat(proc.stdout)
+    shown = [a for a in demo._actions if shows_default(a)]
+    assert {a.dest for a in shown} == {"env", "n", "steps", "episodes"}
+    for action in shown:
+        assert f"(default {action.default})" in flat(proc.stdout), action.dest
+
+
+@pytest.mark.parametrize("command", list(commands_of(console_parser())))
+def test_every_command_help_has_a_description_help_per_option_and_defaults(command: str) -> None:
+    parser = commands_of(console_parser())[command]
+    text = flat(parser.format_help())
+    assert parser.description and flat(parser.description) in text
+    for action in parser._actions:
+        assert action.help, f"{command} {action.option_strings or action.dest}: no help text"
+        if shows_default(action):
+            assert f"default {action.default}" in text, f"{command} {action.option_strings[0]}"
+
+
+def test_serve_prints_every_url_when_ready_and_each_answers(tmp_path: Path) -> None:
+    token = "cli-Tok/en+1"
+    env = {k: v for k, v in cli_env().items() if not k.startswith("MPCU_")}
+    port = free_port()
+    env.update({"MPCU_DATA_DIR": str(tmp_path / "data"), "MPCU_TOKEN": token, "MPCU_VISER_PORT": str(free_port()),
+                "MPCU_RERUN_WEB_PORT": str(free_port()), "MPCU_RERUN_PORT": str(free_port())})
+    stderr = (tmp_path / "stderr.log").open("wb")
+    proc = subprocess.Popen([sys.executable, "-m", "app.cli", "serve", "--port", str(port)], cwd=REPO_ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=stderr, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    assert proc.stdout is not None
+
+    def read(out: typing.IO[str]) -> None:
+        for line in out:
+            lines.put(line)
+
+    threading.Thread(target=read, args=(proc.stdout,), daemon=True).start()
+    pages: dict[str, str] = {}
+    try:
+        deadline = time.monotonic() + 180
+        while len(pages) < 4:
+            assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "stderr.log").read_text()[-3000:]
+            try:
+                line = lines.get(timeout=1)
+            except queue.Empty:
+                continue
+            found = re.fullmatch(r" {2}(dashboard|3-D scene|rerun viewer|API docs): +(\S+)\n?", line)
+            if found:
+                pages[found.group(1)] = found.group(2)
+        quoted = "token=cli-Tok%2Fen%2B1"
+        assert pages["dashboard"] == f"http://127.0.0.1:{port}/?{quoted}"
+        assert pages["API docs"] == f"http://127.0.0.1:{port}/docs?{quoted}"
+        assert pages["3-D scene"].endswith(f":{env['MPCU_VISER_PORT']}/?{quoted}")
+        assert f":{env['MPCU_RERUN_WEB_PORT']}/?url=" in pages["rerun viewer"] and pages["rerun viewer"].endswith(
+            f"&{quoted}")
+        for name, url in pages.items():
+            # A fresh client each: the URL alone opens its page (the token is traded for a cookie, 303, then 200).
+            with httpx.Client(timeout=30, follow_redirects=True) as client:
+                assert client.get(url).status_code == 200, name
+                assert COOKIE_NAME in client.cookies, name
+            if name != "dashboard":  # the dashboard's page loads for anyone (its API calls need the token)
+                bare = url.replace(f"?{quoted}", "").replace(f"&{quoted}", "")
+                assert httpx.get(bare, timeout=30).status_code == 401, name
+    finally:
+        stop(proc, timeout_s=20)
+        stderr.close()
+    assert proc.returncode is not None

@@ -15,8 +15,8 @@ import torch
 from mpcu.checks import NonFiniteError
 from mpcu.envs import ENV_NAMES, TowerEnv, make_env
 from mpcu.learn.models import Normaliser, pose_error, relative_inputs, to_model_state
-from mpcu.learn.targets import planning_inputs, scenario_errors, window_errors
-from mpcu.learn.train import TrainConfig, train
+from mpcu.learn.targets import planning_inputs, scenario_errors, spearman, window_errors
+from mpcu.learn.train import PHASES, TrainConfig, train
 from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress
 from mpcu.storage import CheckpointError, load_dataset, load_run, save_run
@@ -194,12 +194,19 @@ def test_progress_callback_and_stop(tiny: TinyRuns) -> None:
     data = load_dataset(tiny.dataset_path("tower2d"))
     reports: list[Progress] = []
     result = train(data, QUICK, on_progress=reports.append)
-    total = QUICK.steps + QUICK.curiosity_steps
-    assert [p.step for p in reports] == list(range(10, total + 1, 10))
-    assert {p.total for p in reports} == {total}
-    assert [p.phase for p in reports] == ["dynamics"] * 3 + ["curiosity"] * 2
-    assert "heldout_dynamics_loss" in reports[0].metrics and "heldout_curiosity_loss" in reports[-1].metrics
-    assert len(result.history) == len(reports)
+    # Each phase counts its own optimiser steps, up to its own total (never one total over both phases).
+    assert [p.phase for p in reports] == sorted((p.phase for p in reports), key=PHASES.index)
+    for phase, total in zip(PHASES, (QUICK.steps, QUICK.curiosity_steps), strict=True):
+        steps = [p.step for p in reports if p.phase == phase]
+        assert steps == sorted(set(steps)) and steps[-1] == total, (phase, steps)
+        assert {(p.total, p.unit) for p in reports if p.phase == phase} == {(total, "steps")}
+    first_eval = next(p for p in reports if p.phase == "dynamics" and p.step == QUICK.eval_every)
+    assert "heldout_dynamics_loss" in first_eval.metrics and "heldout_curiosity_loss" in reports[-1].metrics
+    held = [p for p in reports if {"heldout_dynamics_loss", "heldout_curiosity_loss"} & set(p.metrics)]
+    assert len(result.history) == len(held)
+    # The calibration figures are those of the held-out pairs the run keeps (the lab draws them).
+    assert result.heldout is not None and len(result.heldout.predicted) == result.summary["heldout_scenarios"]
+    assert spearman(result.heldout.predicted, result.heldout.actual) == result.summary["heldout_curiosity_spearman"]
     calls = [0]
 
     def should_stop() -> bool:

@@ -7,7 +7,8 @@ import json
 import re
 import time
 from collections.abc import AsyncIterator
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, HTTPException, Query
 from fastapi.exceptions import RequestValidationError
@@ -16,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.db import JobBusyError, QueueFullError, Status, TransitionError, allowed_actions
 from app.feed import EventStream
-from app.jobs import KINDS, has_shipped_model
+from app.jobs import KINDS, RESUMES_FROM, has_shipped_model
 from app.lab import JOB_ID, Lab, LabDep, job_or_404
 
 PAGE, MAX_PAGE = 100, 500
@@ -31,23 +32,59 @@ class JobRequest(BaseModel):
     """``POST /api/jobs`` body: a kind and its config (the core's config dataclass, as JSON)."""
 
     model_config = ConfigDict(extra="forbid")
-    kind: Literal["generate", "train", "evaluate"]
+    kind: Literal["generate", "train", "evaluate", "explore"]
+    """One of :data:`app.jobs.KINDS` (checked at import: the list cannot drift from the kinds the workers run)."""
     config: dict[str, Any] = Field(default_factory=dict)
 
 
+assert set(get_args(JobRequest.model_fields["kind"].annotation)) == set(KINDS), "JobRequest.kind != KINDS"
+
+
 def present(lab: Lab, job: dict[str, Any]) -> dict[str, Any]:
-    """A job as the API shows it: its row, the actions its status allows, and links."""
+    """A job as the API shows it: its row, what its status means and allows (the store's lifecycle: ``actions``,
+    ``active``: a worker may still change it, ``terminal``: nothing ever will), and links. ``progress`` counts
+    the current ``phase`` (one of ``stages``, when known) in its own ``unit``."""
     base = f"/api/jobs/{job['id']}"
-    progress = {"step": 0, "total": 0, "phase": "", "metrics": {}, "eta_s": None, **job["progress"]}
+    status = Status(job["status"])
+    progress = {"step": 0, "total": 0, "phase": "", "unit": "", "stages": [], "metrics": {}, "eta_s": None,
+                **job["progress"]}
     return {
         "id": job["id"], "kind": job["kind"], "config": job["config"], "status": job["status"],
         "created_at": job["created_at"], "started_at": job["started_at"], "finished_at": job["finished_at"],
         "error": job["error"], "progress": progress, "result": job["result"], "attempt": job["attempt"],
-        "actions": allowed_actions(Status(job["status"])),
+        "actions": allowed_actions(status), "active": status.is_active(), "terminal": status.is_terminal(),
+        "resumes_from": RESUMES_FROM.get(job["kind"], "the start"),
         "links": {"self": base, "events": f"{base}/events", "artifacts": f"{base}/artifacts",
-                  "rerun": lab.rerun_web_url if job["kind"] == "train" else None,
-                  "scene": lab.scene_url if job["kind"] == "train" and job["status"] == Status.SUCCEEDED else None},
+                  "rerun": rerun_link(lab, job),
+                  "scene": scene_link(lab, job)},
     }
+
+
+def rerun_link(lab: Lab, job: dict[str, Any]) -> str | None:
+    """The rerun viewer on a train job: its live stream while it is active, its own recording once at rest
+    (:func:`app.viewer.job_viewer_url`); ``None`` without the viewer."""
+    if job["kind"] != "train" or lab.viewer is None:
+        return None
+    from app.viewer import job_viewer_url  # imports rerun: only when the lab runs its viewer
+
+    return job_viewer_url(lab.viewer, job_id=job["id"], active=Status(job["status"]).is_active(),
+                          jobs_dir=lab.settings.jobs_dir)
+
+
+def scene_link(lab: Lab, job: dict[str, Any]) -> str | None:
+    """The 3-D scene opened on the job's scene and model (``?env=ENV&model=MODEL_ID``): a succeeded train job's
+    own model, or the model an evaluate job evaluates; ``None`` without a scene or a model to show. The lab's
+    credential travels as its cookie, never in a link."""
+    env = job["config"].get("env")
+    if lab.scene_url is None or not isinstance(env, str):
+        return None
+    if job["kind"] == "train" and job["status"] == Status.SUCCEEDED:
+        model = job["id"]
+    elif job["kind"] == "evaluate":
+        model = job["config"].get("run") or f"default-{env}"
+    else:
+        return None
+    return f"{lab.scene_url}?{urlencode({'env': env, 'model': model})}"
 
 
 def refuse(job: dict[str, Any], action: str) -> None:
@@ -208,6 +245,8 @@ def _check_limits(kind: str, values: dict[str, Any], lab: Lab) -> None:
         if field in values and isinstance(values[field], int) and values[field] > limit:
             raise RequestValidationError([{"loc": ("body", "config", field), "type": "less_than_equal",
                                            "msg": f"{field} must be at most {limit} (server limit)"}])
+    if kind == "explore":
+        _check_explore_limits(values, lab)
     env = values.get("env")
     if kind == "evaluate" and values.get("run") in (None, f"default-{env}") and not has_shipped_model(str(env)):
         raise RequestValidationError([{"loc": ("body", "config", "run"), "type": "value_error",
@@ -224,3 +263,24 @@ def _check_limits(kind: str, values: dict[str, Any], lab: Lab) -> None:
             other = job["config"].get("env")
             raise RequestValidationError([{"loc": ("body", "config", field), "type": "value_error",
                                            "msg": f"{field} is a {other} job, not {values.get('env')}"}])
+
+
+MAX_ROUNDS = 100
+"""Rounds an explore job may ask for (server limit)."""
+
+
+def _check_explore_limits(values: dict[str, Any], lab: Lab) -> None:
+    """The server's bounds on an explore job's size (422 naming the field); ``values`` passed the schema."""
+    s = lab.settings
+
+    def refuse(field: str, message: str) -> None:
+        raise RequestValidationError([{"loc": ("body", "config", field), "type": "less_than_equal", "msg": message}])
+
+    for field, limit in (("rounds", MAX_ROUNDS), ("test_n", s.max_episodes), ("ensemble", 16)):
+        if values[field] > limit:
+            refuse(field, f"{field} must be at most {limit} (server limit)")
+    total = values["initial"] + values["rounds"] * values["per_round"]
+    if total > s.max_scenarios:
+        field = "initial" if values["initial"] >= values["rounds"] * values["per_round"] else "per_round"
+        refuse(field, f"{field} must keep initial + rounds x per_round at most {s.max_scenarios} scenarios "
+                      f"(server limit), got {total}")

@@ -1,7 +1,9 @@
 """A minimal viser protocol client: what a browser sends and receives, without a browser.
 
-The tests and ``scripts/bench_scene.py`` use it to drive the force gizmo as a person would (drag start,
-pose updates, drag end) and to watch which scene nodes the server creates or moves.
+The tests and ``scripts/bench_scene.py`` use it to drive the gizmo (a tower's force, ``/force/gizmo``; an arm's
+end-effector push, ``/push/gizmo``) as a person would (drag start, pose updates, drag end) and to watch which scene
+nodes the server creates or moves. A scene link's ``?env=&model=`` goes on the websocket URL
+(``ws://host:port/?env=arm2d``), as viser's page sends it when opened with ``?websocket=``.
 """
 
 from __future__ import annotations
@@ -45,6 +47,23 @@ def _resolve(obj: Any, buffers: list[bytes]) -> Any:
     return obj
 
 
+def decode_frame(frame: bytes, decompressor: zstandard.ZstdDecompressor | None = None) -> list[dict[str, Any]]:
+    """The messages of one viser websocket frame (a browser's too): a little-endian header of the decompressed and
+    compressed sizes, zstd-compressed msgpack, then the binary buffers its arrays refer to, 8-byte aligned."""
+    size = int.from_bytes(frame[0:8], "little")
+    compressed = int.from_bytes(frame[8:16], "little")
+    inner = (decompressor or zstandard.ZstdDecompressor()).decompress(frame[16 : 16 + compressed],
+                                                                       max_output_size=size)
+    payload = msgspec.msgpack.decode(inner)
+    buffers, offset = [], 16 + compressed
+    for length in payload.get("binaryBufferLengths", ()):
+        offset += (8 - offset % 8) % 8
+        buffers.append(frame[offset : offset + length])
+        offset += length
+    messages: list[dict[str, Any]] = _resolve(payload["messages"], buffers)
+    return messages
+
+
 class SceneClient:
     """A websocket client speaking viser's wire format (zstd-compressed msgpack frames)."""
 
@@ -74,18 +93,9 @@ class SceneClient:
             for frame in self._ws:
                 at = time.monotonic()
                 assert isinstance(frame, bytes)
-                size = int.from_bytes(frame[0:8], "little")
-                compressed = int.from_bytes(frame[8:16], "little")
-                inner = self._decompress.decompress(frame[16 : 16 + compressed], max_output_size=size)
-                payload = msgspec.msgpack.decode(inner)
-                buffers, offset = [], 16 + compressed
-                for length in payload.get("binaryBufferLengths", ()):
-                    offset += (8 - offset % 8) % 8
-                    buffers.append(frame[offset : offset + length])
-                    offset += length
-                payload["messages"] = _resolve(payload["messages"], buffers)
+                messages = decode_frame(frame, self._decompress)
                 with self._cond:
-                    for message in payload["messages"]:
+                    for message in messages:
                         self.messages.append(Received(at=at, type=str(message.get("type")), body=message))
                     self._cond.notify_all()
         except Exception:
@@ -128,9 +138,10 @@ class SceneClient:
         return self.wait_for(lambda m: m.name == name and "props" in m.body,
                              after=after, timeout_s=timeout_s)
 
-    def gizmo_owner(self, name: str = "/force/gizmo", *, timeout_s: float = 30.0) -> str:
-        """The owner tag the server gave the transform controls (echoed back on every drag message)."""
-        message = self.wait_for(lambda m: m.type == "TransformControlsMessage" and m.name == name,
+    def gizmo_owner(self, name: str | None = None, *, timeout_s: float = 30.0) -> str:
+        """The owner tag the server gave the transform controls ``name`` (any gizmo: ``None``), echoed back on every
+        drag message."""
+        message = self.wait_for(lambda m: m.type == "TransformControlsMessage" and name in (None, m.name),
                                 timeout_s=timeout_s)
         return str(message.body.get("owner", ""))
 

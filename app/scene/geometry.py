@@ -1,4 +1,9 @@
-"""Viser geometry built once from a scene's ``MjModel``; afterwards only body poses are written."""
+"""Viser geometry built once from a scene's ``MjModel``; afterwards only body poses are written.
+
+Free bodies are posed from their state rows; an arm's links from its joint rows, through the scene's own
+forward kinematics (:class:`mpcu.envs.base.PushScene`), so the model's predicted joint angles pose a ghost arm
+as MuJoCo's pose the real one.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ import viser
 
 from app.palette import geom_rgba
 from mpcu.envs import Env
+from mpcu.envs.base import PushScene
 from mpcu.state import POS, RPY, FloatArray, rpy_to_quat
 
 RGB = tuple[int, int, int]
@@ -23,15 +29,17 @@ class Style:
     opacity: float | None = None
     """``None``: opaque."""
     tint: RGB | None = None
-    """Blend every geom's colour halfway towards this colour."""
+    """Blend every geom's colour towards this colour, by :attr:`tint_weight`."""
+    tint_weight: float = 0.5
+    """0: the geom's own colour; 1: the tint alone."""
     wireframe: bool = False
 
 
-def _colour(rgba: np.ndarray, tint: RGB | None) -> RGB:
+def _colour(rgba: np.ndarray, tint: RGB | None, weight: float = 0.5) -> RGB:
     """``rgba``: uint8, from :func:`app.palette.geom_rgba`."""
     rgb = np.asarray(rgba[:3], dtype=float)
     if tint is not None:
-        rgb = 0.5 * rgb + 0.5 * np.asarray(tint, dtype=float)
+        rgb = (1.0 - weight) * rgb + weight * np.asarray(tint, dtype=float)
     r, g, b = (round(float(c)) for c in np.clip(rgb, 0, 255))
     return r, g, b
 
@@ -54,10 +62,10 @@ def add_static(scene: viser.SceneApi, model: mujoco.MjModel, *, extent: float = 
 
 
 class BodySet:
-    """One drawn copy of the scene's body rows under ``root`` (``root/<MuJoCo body name>``), posed from states.
+    """One drawn copy of the scene's bodies under ``root`` (``root/<MuJoCo body name>``), posed from states.
 
     Which row is a body, and which MuJoCo body it is, is the scene's ``rows``; each body's geoms come from
-    its ``MjModel``. Joint rows (an arm's) are not bodies and are not drawn here.
+    its ``MjModel``. A joint row (an arm's) draws the link it moves, posed by the scene's forward kinematics.
     """
 
     def __init__(self, scene: viser.SceneApi, env: Env, root: str, style: Style, *, visible: bool = True) -> None:
@@ -66,25 +74,35 @@ class BodySet:
         self.frames: list[viser.FrameHandle] = []
         self.names: list[str] = []
         self.rows: list[int] = []
-        """State row of each frame."""
+        """State row of each body frame."""
+        self.links: list[viser.FrameHandle] = []
+        """An arm's link frames, in the order of the scene's ``arm_bodies``."""
+        self.link_names: list[str] = []
+        self._env = env if isinstance(env, PushScene) else None
+        self._pose: FloatArray | None = None
+        """``[bodies + links, 7]`` the poses last written (position, quaternion)."""
         self._children: list[Any] = []
-        for i, row in enumerate(env.rows):
-            if row.kind != "body":
-                continue
-            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, row.body)
-            frame = scene.add_frame(f"{root}/{row.body}", show_axes=False, visible=visible)
-            self.frames.append(frame)
-            self.names.append(row.body)
-            self.rows.append(i)
+        bodies = [(row.body, i) for i, row in enumerate(env.rows) if row.kind == "body"]
+        arm = [(b, None) for b in self._env.arm_bodies] if self._env is not None else []
+        for name, row in [*arm, *bodies]:
+            body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+            frame = scene.add_frame(f"{root}/{name}", show_axes=False, visible=visible)
+            if row is None:
+                self.links.append(frame)
+                self.link_names.append(name)
+            else:
+                self.frames.append(frame)
+                self.names.append(name)
+                self.rows.append(row)
             for g in range(model.ngeom):
                 if model.geom_bodyid[g] == body:
-                    self._children.append(self._add_geom(scene, model, g, f"{root}/{row.body}", style))
+                    self._children.append(self._add_geom(scene, model, g, f"{root}/{name}", style))
 
     @staticmethod
     def _add_geom(scene: viser.SceneApi, model: mujoco.MjModel, g: int, parent: str, style: Style) -> Any:
         gname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or f"geom{g}"
         kind, size = mujoco.mjtGeom(int(model.geom_type[g])), np.asarray(model.geom_size[g], dtype=float)
-        colour = _colour(geom_rgba(model)[g], style.tint)
+        colour = _colour(geom_rgba(model)[g], style.tint, style.tint_weight)
         position = np.asarray(model.geom_pos[g], dtype=float)
         wxyz = np.asarray(model.geom_quat[g], dtype=float)
         if kind == mujoco.mjtGeom.mjGEOM_SPHERE:
@@ -115,13 +133,23 @@ class BodySet:
                          "capsules are)")
 
     def set_visible(self, visible: bool) -> None:
-        for frame in self.frames:
+        for frame in (*self.links, *self.frames):
             frame.visible = visible
 
     def set_state(self, states: FloatArray) -> None:
-        """Place every body from object states ``[N, 13]`` (its row's position and roll-pitch-yaw)."""
+        """Place every body from object states ``[N, 13]`` (a body row's position and roll-pitch-yaw; an arm's
+        links from its joint rows' angles)."""
         rows = states[self.rows]
-        quats = rpy_to_quat(rows[:, RPY])
-        for j, frame in enumerate(self.frames):
-            frame.position = np.asarray(rows[j, POS], dtype=float)
-            frame.wxyz = np.asarray(quats[j], dtype=float)
+        positions, orientations = np.asarray(rows[:, POS], dtype=float), rpy_to_quat(rows[:, RPY])
+        if self._env is not None and self.links:
+            links, link_orientations, _ = self._env.forward_kinematics(np.asarray(states, dtype=float))
+            positions, orientations = np.vstack([positions, links]), np.vstack([orientations, link_orientations])
+        # Only the poses that changed are written: most bodies rest most of a trajectory, and every write is a
+        # message (viser compares one property at a time, in Python).
+        pose = np.hstack([positions, orientations])
+        changed = np.ones(len(pose), bool) if self._pose is None else np.abs(pose - self._pose).max(axis=1) > 1e-9
+        self._pose = pose
+        for j in np.flatnonzero(changed):
+            frame = self.frames[j] if j < len(self.frames) else self.links[j - len(self.frames)]
+            frame.position = positions[j]
+            frame.wxyz = orientations[j]

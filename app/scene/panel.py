@@ -1,4 +1,5 @@
-"""A session's GUI panel: scene, model and planner settings, playback, readouts and the curiosity plot.
+"""A session's GUI panel: the hint, scene, model and planner settings, playback, readouts, the curiosity plot, an
+arm's per-joint torque plots and the colour legend (:data:`app.palette.LEGEND`).
 
 A client can send any value for any input, whatever the slider's range says: viser applies it before our
 callbacks run. The bounds below are the one definition the sliders are built from and every value read is
@@ -9,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import html
 import math
 from collections.abc import Callable, Coroutine, Sequence
 from typing import TYPE_CHECKING, Any
@@ -17,6 +19,7 @@ import numpy as np
 import viser
 import viser.uplot
 
+from app.palette import LEGEND, POST_PATH_RGB, RAMP_STOPS, USER_RGB, WINNER_RGB, LegendEntry, hex_colour
 from app.scene.draw import draggable, scene_envs
 from app.scene.record import moved_text
 from mpcu.envs import ENV_NAMES, ActionSpace, make_env
@@ -28,7 +31,8 @@ if TYPE_CHECKING:
     from app.scene.session import Timing
 
 PanelCallback = Callable[[str, Any], None]
-"""``(event, value)``: events ``env model planner randomise reset refresh_models play time visibility download``."""
+"""``(event, value)``: events ``env model planner randomise reset refresh_models play time visibility error_map
+download``."""
 
 _DEFAULT = GradientPlanner()
 
@@ -68,13 +72,23 @@ class Bounds:
 ITERATIONS = Bounds("iterations", 1, 64, 1, integer=True)
 """Gradient steps per restart (CEM rounds): the server never plans more."""
 RESTARTS = Bounds("restarts", 1, 64, 1, integer=True)
-"""Gradient restarts (samples of the sampling planners follow the budget, iterations x restarts)."""
+"""Gradient restarts, opt-in: 1 (the default) is the ascent from the dragged action alone (samples of the sampling
+planners follow the budget, iterations x restarts)."""
 STEP_SIZE = Bounds("step size", 0.02, 1.0, 0.02)
-"""The first gradient step, as a fraction of the largest force."""
+"""The first gradient step, as a fraction of the action set's radius (a tower's largest force)."""
 MAX_NAME_LENGTH = 200
 """Longest scene, planner or model name read from the GUI; a longer one is refused unread."""
-_DEFAULT_RESTARTS = _DEFAULT.max_restarts
-_DEFAULT_ITERATIONS = _DEFAULT.min_iterations
+_DEFAULT_RESTARTS = ProbeConfig().restarts
+_DEFAULT_ITERATIONS = ProbeConfig().iterations
+HINTS = {
+    "force": ("**Drag the gizmo** at the arrow's tip to set the initial force on the ball. MPCu's gradient ascent "
+              "starts at your force; its iterates run violet (least curious) to yellow (most), and its choice is "
+              "played in MuJoCo beside yours."),
+    "push": ("**Drag the gizmo** at the end effector to set the arm's initial push (it becomes joint torques, "
+             "fading over the horizon). MPCu's ascent over the whole torque sequence starts there: each iterate is "
+             "the end-effector path the model predicts, violet (least curious) to yellow (most)."),
+}
+"""The hint shown above the panel, per kind of drag; it stays while plans come and go."""
 
 
 def shown(value: object, limit: int = 40) -> str:
@@ -115,6 +129,7 @@ class Panel:
         self._on_event = on_event
         gui.configure_theme(control_width="large")
         later = [e for e in ENV_NAMES if e not in envs]
+        self.hint = gui.add_markdown(HINTS["force"])
         with gui.add_folder("Scene"):
             self.env = gui.add_dropdown(
                 "Scene", tuple(envs), initial_value=envs[0],
@@ -126,31 +141,44 @@ class Panel:
             self.refresh = gui.add_button("Refresh models", hint="List train jobs that finished since")
             with gui.add_folder("Layout", expand_by_default=True):
                 self.randomise = gui.add_button("Randomise layout")
-                self.reset = gui.add_button("Reset", hint="This layout again, with the starting force")
+                self.reset = gui.add_button("Reset", hint="This layout again, with the starting action")
         with gui.add_folder("Planner"):
             self.planner = gui.add_dropdown("Planner", tuple(PLANNERS), initial_value="gradient")
             self.iterations = self._slider("Iterations", ITERATIONS, _DEFAULT_ITERATIONS,
                                            hint="Gradient steps per restart (rounds for CEM)")
             self.step_size = self._slider("Step size", STEP_SIZE, _DEFAULT.step_size,
-                                          hint="First gradient step, as a fraction of the largest force")
+                                          hint="First gradient step, as a fraction of the action set's radius")
             self.restarts = self._slider("Restarts", RESTARTS, _DEFAULT_RESTARTS,
-                                         hint="Restart 0 ascends from your force; the best iterate of all wins")
+                                         hint="1: MPCu's answer is the ascent from your action. More: ascents from "
+                                              "random starts too, the best iterate of all wins, and the plot shows "
+                                              "yours beside the winner's")
         with gui.add_folder("Playback"):
             self.play = gui.add_checkbox("Play", True)
             self.time = gui.add_slider("Time (s)", 0.0, 1.0, 0.05, 0.0)
-            self.show_pre = gui.add_checkbox("Pre-MPCu (your force)", True)
-            self.show_post = gui.add_checkbox("Post-MPCu (planner's force)", True)
-            self.show_ghosts = gui.add_checkbox("Model prediction (ghosts)", True)
+            self.show_pre = gui.add_checkbox("Pre-MPCu (your action, grey)", True)
+            self.show_post = gui.add_checkbox("Post-MPCu (planner's action)", True)
+            self.show_ghosts = gui.add_checkbox("Model prediction (magenta ghosts)", True)
         with gui.add_folder("Readout"):
-            self.status = gui.add_markdown("Drag the gizmo at the arrow's tip to set the initial force.")
+            self.status = gui.add_markdown("Planning from the starting action...")
             self.readout = gui.add_markdown("")
             self.curiosity = gui.add_uplot(
-                (np.zeros(1), np.zeros(1)),
-                (viser.uplot.Series(label="iterate"),
-                 viser.uplot.Series(label="predicted curiosity", stroke="#e0522a", width=2)),
-                title="Predicted curiosity per iterate", scales={"x": viser.uplot.Scale(time=False, auto=True)},
-                aspect=2.0)
+                (np.zeros(1), np.zeros(1)), curiosity_series(None), title="Predicted curiosity along the ascent",
+                scales={"x": viser.uplot.Scale(time=False, auto=True)}, axes=plot_axes("ascent step",
+                                                                                        "predicted log loss"),
+                aspect=1.6)
+        self.torques_folder = gui.add_folder("Torques (pre vs post)", visible=False)
+        self.torque_plots: list[viser.GuiUplotHandle] = []
+        self.error_map_folder = gui.add_folder("Error map")
+        """Where :class:`app.scene.errormap.ErrorMapView` draws, under its checkbox."""
+        with self.error_map_folder:
+            self.show_error_map = gui.add_checkbox(
+                "Error map", False, hint="For this layout, predicted curiosity beside the model's actual error in "
+                                         "MuJoCo over a 2-D slice of the actions (towers: every direction; arms: a "
+                                         "plane through your torques), computed on its own thread")
+        with gui.add_folder("Legend"):
+            self.legend = gui.add_html(legend_html())
         self.download = gui.add_button("Download session (.rrd)", icon=viser.Icon.DOWNLOAD)
+        self._torque_times = np.zeros(1)
 
         self._envs = tuple(envs)
         self._horizon = 1.0
@@ -168,6 +196,7 @@ class Panel:
         self._bind(self.time, "time", self._checked_time)
         for box in (self.show_pre, self.show_post, self.show_ghosts):
             self._bind(box, "visibility", lambda h: bool(h.value))
+        self._bind(self.show_error_map, "error_map", lambda h: bool(h.value))
         for button, event in ((self.randomise, "randomise"), (self.reset, "reset"), (self.refresh, "refresh_models"),
                               (self.download, "download")):
             button.on_click(self._clicked(event))
@@ -297,9 +326,43 @@ class Panel:
         self.status.content = f"**Error:** {message}"
         self.client.add_notification("MPCu scene", message, color="red", auto_close_seconds=8.0)
 
-    def show_curiosity(self, scores: FloatArray) -> None:
-        k = np.arange(len(scores), dtype=np.float64)
-        self.curiosity.data = (k, np.asarray(scores, dtype=np.float64))
+    def set_interaction(self, *, push: bool, space: ActionSpace, control_dt: float) -> None:
+        """The scene's kind of drag: its hint, and for a push one torque plot per joint (pre vs post)."""
+        self.hint.content = HINTS["push" if push else "force"]
+        for plot in self.torque_plots:
+            plot.remove()
+        self.torque_plots = []
+        self.torques_folder.visible = push
+        if not push:
+            return
+        self._torque_times = np.arange(space.horizon, dtype=np.float64) * control_dt
+        zeros = np.zeros(space.horizon)
+        with self.torques_folder:
+            for name in space.names:
+                self.torque_plots.append(self.client.gui.add_uplot(
+                    (self._torque_times, zeros, zeros),
+                    (viser.uplot.Series(label="time (s)"),
+                     viser.uplot.Series(label="pre-MPCu (your push)", stroke=hex_colour(USER_RGB), width=2),
+                     viser.uplot.Series(label="post-MPCu", stroke=hex_colour(POST_PATH_RGB), width=2)),
+                    title=f"{name} torque ({space.unit})", scales={"x": viser.uplot.Scale(time=False, auto=True)},
+                    axes=plot_axes("time (s)", f"torque ({space.unit})", integer_x=False), aspect=2.2))
+
+    def show_torques(self, pre: FloatArray, post: FloatArray) -> None:
+        """Each joint's torque over the horizon, ``pre [H, A]`` (your push) beside ``post [H, A]`` (MPCu's)."""
+        for j, plot in enumerate(self.torque_plots):
+            plot.data = (self._torque_times, np.asarray(pre[:, j], dtype=np.float64),
+                         np.asarray(post[:, j], dtype=np.float64))
+
+    def show_curiosity(self, scores: FloatArray, *, winner: tuple[FloatArray, int] | None = None) -> None:
+        """The predicted curiosity of each iterate of your ascent, and of the winning restart's when that is
+        another (restarts on)."""
+        steps = np.arange(len(scores), dtype=np.float64)
+        data: tuple[np.ndarray[Any, np.dtype[np.float64]], ...] = (steps, np.asarray(scores, dtype=np.float64))
+        if winner is not None:
+            data = (*data, np.asarray(winner[0], dtype=np.float64))
+        with self.client.atomic():  # series and data change together
+            self.curiosity.series = curiosity_series(None if winner is None else winner[1])
+            self.curiosity.data = data
 
     def show_readout(self, *, plan: Plan, config: ProbeConfig, pre: Trial, post: Trial, timing: Timing,
                      restart: int, space: ActionSpace) -> None:
@@ -321,8 +384,9 @@ class Panel:
             *(row(event, yes(pre.event(event)), yes(post.event(event))) for event in pre.outcome.events),
         ]
         if config.planner == "gradient":
-            source = "your force (restart 0)" if restart == 0 else f"restart {restart} of {config.restarts}"
-            note = f"Best iterate from {source}; {plan.evaluations} model transitions."
+            source = "the ascent from your action" if restart == 0 else \
+                f"restart {restart} of {config.restarts} (not yours: restart 0)"
+            note = f"MPCu's choice: the best iterate of {source}; {plan.evaluations} model transitions."
         else:
             note = f"{config.planner}: {plan.evaluations} model transitions."
         self.status.content = (f"{note} Curiosity and loss are log mean one-step pose errors. Plan "
@@ -340,3 +404,39 @@ def action_text(action: FloatArray, space: ActionSpace) -> str:
         size = f"{np.linalg.norm(a[0]):.1f} {space.unit}" if space.shape == "ball" else f"{used:.0%} of the limits"
         return f"{values} ({size})"
     return f"{space.horizon} x {space.dim} ({space.unit}), {used:.0%} of the limits"
+
+
+def plot_axes(x: str, y: str, *, integer_x: bool = True) -> tuple[viser.uplot.Axis, viser.uplot.Axis]:
+    """Labelled axes with room for their tick values (a y value such as ``-3.25`` is never clipped)."""
+    x_axis = viser.uplot.Axis(label=x, size=36, labelSize=18)
+    if integer_x:
+        x_axis["incrs"] = (1, 2, 5, 10, 20, 50)
+    return x_axis, viser.uplot.Axis(label=y, size=58, labelSize=18, gap=4)
+
+
+def curiosity_series(winner: int | None) -> tuple[viser.uplot.Series, ...]:
+    """The curiosity plot's series: the ascent step, your ascent, and the winning restart's when it is another."""
+    series = (viser.uplot.Series(label="ascent step"),
+              viser.uplot.Series(label="your ascent", stroke=hex_colour(RAMP_STOPS[2]), width=2))
+    if winner is None:
+        return series
+    return (*series, viser.uplot.Series(label=f"winner (restart {winner})", stroke=hex_colour(WINNER_RGB), width=2,
+                                        dash=(6.0, 3.0)))
+
+
+def _swatch(entry: LegendEntry) -> str:
+    if entry.label == "iterates":  # the curiosity ramp
+        return "linear-gradient(90deg, " + ", ".join(hex_colour(c) for c in RAMP_STOPS) + ")"
+    return hex_colour(entry.rgb)
+
+
+def legend_html() -> str:
+    """The colour legend (:data:`app.palette.LEGEND`), one swatch and line per entry, plus the gizmo's handles."""
+    rows = [(f"background:{_swatch(e)}", e.label, e.meaning) for e in LEGEND]
+    rows.append(("background:linear-gradient(90deg, #e53935 33%, #43a047 33% 66%, #1e88e5 66%)", "gizmo",
+                 "its red, green and blue handles drag along x, y and z"))
+    return "".join(
+        f'<div class="mpcu-legend" style="display:flex;gap:6px;align-items:flex-start;margin:3px 0;font-size:0.85em">'
+        f'<span style="flex:none;width:14px;height:14px;margin-top:2px;border-radius:3px;{style}"></span>'
+        f"<span><b>{html.escape(label, quote=False)}</b>: {html.escape(meaning, quote=False)}</span></div>"
+        for style, label, meaning in rows)

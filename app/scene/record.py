@@ -30,9 +30,10 @@ import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings as bindings
 
-from app.palette import curiosity_colours
+from app.palette import CHOSEN_RGB, USER_RGB, curiosity_colours
 from app.recording import _accepts_connections
-from app.trajectories import SceneShapes, send_trajectory
+from app.scene.errormap import ErrorMapRecord, send_error_map
+from app.trajectories import SceneShapes, legend_markdown, send_trajectory
 from mpcu.envs.actions import ActionSpace
 from mpcu.plan.probe import Trial
 from mpcu.state import FloatArray
@@ -42,6 +43,9 @@ ITERATE_TIMELINE = "iterate"
 """Sequence timeline of the planner's iterates within one plan."""
 MAX_PLANS = 500
 """Plans a session keeps for its recording (the oldest are dropped past this)."""
+MAX_ERROR_MAPS = 20
+"""Error maps a session keeps for its recording (the oldest are dropped past this; an arm's holds its 576 torque
+sequences, about 0.5 MB)."""
 LAYOUT_INTERVAL_S = 2.0
 """Fewest seconds between two layouts (blueprints) sent to the live viewer by one session; a plan that arrives
 sooner gets its tab with the next layout, which the session's thread sends when the interval is up."""
@@ -63,13 +67,14 @@ class PlanRecord:
     arrow_scale: float
     """Metres of arrow per unit of force."""
     dragged: FloatArray
-    """``[3]`` the dragged (pre-MPCu) world force."""
+    """``[3]`` the dragged (pre-MPCu) world force, or an arm's end-effector push (newtons)."""
     iterates: FloatArray
-    """``[K, 3]`` world forces of the animated search path."""
+    """``[K, 3]`` world forces of the animated search path, or for an arm ``[K, T + 1, 3]`` the end-effector path
+    the dynamics model predicts for each iterate."""
     iterate_scores: FloatArray
     """``[K]`` predicted curiosity of each iterate."""
     chosen: FloatArray
-    """``[3]`` the planner's (post-MPCu) world force."""
+    """``[3]`` the planner's (post-MPCu) world force, or for an arm ``[T + 1, 3]`` its predicted end-effector path."""
     pre: Trial
     """The dragged action's trial (``pre.action`` is the action ``[H, A]``)."""
     post: Trial
@@ -187,6 +192,8 @@ class SceneRecorder:
         self.application_id = application_id
         self.plans: list[PlanRecord] = []
         self._count = 0
+        self.error_maps: list[ErrorMapRecord] = []
+        self._map_count = 0
         self._lock = threading.Lock()
         self._on_retired = on_retired
         self._layout_due = False
@@ -233,6 +240,24 @@ class SceneRecorder:
                 self._send_layout(force=False)
             return index
 
+    def log_error_map(self, record: ErrorMapRecord) -> int:
+        """Record an error map as the scene shows it; returns its index. The same map again (``record.map`` is the
+        newest record's, with new marks) replaces that record under its index."""
+        with self._lock:
+            again = bool(self.error_maps) and self.error_maps[-1].map is record.map
+            if again:
+                self.error_maps[-1] = record
+            else:
+                self._map_count += 1
+                self.error_maps.append(record)
+                del self.error_maps[:-MAX_ERROR_MAPS]
+            index = self._map_count - 1
+            if self._live is not None:
+                send_error_map(self._live, index, record)
+                self._layout_due = self._layout_due or not again
+                self._send_layout(force=False)
+            return index
+
     def layout_due_at(self) -> float | None:
         """When (``time.perf_counter()``) a layout waiting for :data:`LAYOUT_INTERVAL_S` should be sent, if any."""
         with self._lock:
@@ -249,7 +274,8 @@ class SceneRecorder:
         if self._live is None or not self._layout_due or (not force and now - self._layout_sent_at < LAYOUT_INTERVAL_S):
             return
         self._layout_due, self._layout_sent_at = False, now
-        _with_blueprint(self.application_id, _blueprint(max(0, self._count - 8), self._count),
+        _with_blueprint(self.application_id, _blueprint(max(0, self._count - 8), self._count,
+                                                        error_map=self._map_count - 1 if self._map_count else None),
                         functools.partial(_send_layout_to, self._live))
         self._on_retired()
 
@@ -257,14 +283,18 @@ class SceneRecorder:
         """The whole session as a complete ``.rrd`` (footer included), built from the kept plans."""
         with self._lock:
             plans, first = list(self.plans), self._count - len(self.plans)
+            maps, first_map = list(self.error_maps), self._map_count - len(self.error_maps)
         with tempfile.TemporaryDirectory(prefix="mpcu-scene-") as tmp:
             path = Path(tmp) / "session.rrd"
             stream = new_stream(self.application_id, self.recording_id)
             try:
-                layout = _blueprint(max(first, first + len(plans) - 8), first + len(plans))
+                layout = _blueprint(max(first, first + len(plans) - 8), first + len(plans),
+                                    error_map=first_map + len(maps) - 1 if maps else None)
                 _with_blueprint(self.application_id, layout, functools.partial(_set_sink, rr.FileSink(path), stream))
                 for k, plan in enumerate(plans):
                     _send_plan(stream, first + k, plan)
+                for k, record in enumerate(maps):
+                    send_error_map(stream, first_map + k, record)
             finally:
                 stream.disconnect()  # the file sink writes its footer and closes the file
                 del stream
@@ -337,12 +367,19 @@ def _send_plan(stream: rr.RecordingStream, index: int, plan: PlanRecord) -> None
                         columns=rr.Scalars.columns(scalars=np.asarray(plan.iterate_scores, dtype=float)))
     # Also as a static bar chart: the 3-D views play on the `time` timeline, where the scalars don't show.
     stream.log(f"{root}/curiosity_by_iterate", rr.BarChart(np.asarray(plan.iterate_scores, dtype=float)), static=True)
-    origins = np.tile(plan.origin, (k, 1))
-    stream.log(f"{root}/force/iterates", rr.Arrows3D(origins=origins, vectors=plan.iterates * plan.arrow_scale,
-                                                     colors=curiosity_colours(plan.iterate_scores)), static=True)
-    for name, force, rgb in (("dragged", plan.dragged, (150, 150, 150)), ("chosen", plan.chosen, (30, 180, 60))):
-        stream.log(f"{root}/force/{name}", rr.Arrows3D(origins=[plan.origin], vectors=[force * plan.arrow_scale],
-                                                       colors=[rgb]), static=True)
+    colours = curiosity_colours(plan.iterate_scores)
+    if plan.iterates.ndim == 3:  # an arm: the end-effector path of each iterate, and of the chosen action
+        stream.log(f"{root}/push/iterates", rr.LineStrips3D(list(plan.iterates), colors=colours), static=True)
+        stream.log(f"{root}/push/chosen", rr.LineStrips3D([plan.chosen], colors=[CHOSEN_RGB]), static=True)
+        stream.log(f"{root}/push/dragged", rr.Arrows3D(origins=[plan.origin], vectors=[plan.dragged * plan.arrow_scale],
+                                                       colors=[USER_RGB]), static=True)
+    else:
+        origins = np.tile(plan.origin, (k, 1))
+        stream.log(f"{root}/force/iterates", rr.Arrows3D(origins=origins, vectors=plan.iterates * plan.arrow_scale,
+                                                         colors=colours), static=True)
+        for name, force, rgb in (("dragged", plan.dragged, (150, 150, 150)), ("chosen", plan.chosen, (30, 180, 60))):
+            stream.log(f"{root}/force/{name}", rr.Arrows3D(origins=[plan.origin], vectors=[force * plan.arrow_scale],
+                                                           colors=[rgb]), static=True)
     for label, trial in (("pre", plan.pre), ("post", plan.post)):
         for source, states, alpha in (("mujoco", trial.true_states, 255), ("model", trial.predicted_states, 90)):
             send_trajectory(stream, f"{root}/{label}/{source}", states, shapes=plan.shapes, control_dt=plan.control_dt,
@@ -361,6 +398,7 @@ def _send_plan(stream: rr.RecordingStream, index: int, plan: PlanRecord) -> None
     ]
     for name, get in getters:
         lines.append(f"| {name} | {get(plan.pre)} | {get(plan.post)} |")
+    lines += ["", legend_markdown()]
     stream.log(f"{root}/summary", rr.TextDocument("\n".join(lines), media_type=rr.MediaType.MARKDOWN), static=True)
 
 
@@ -376,11 +414,18 @@ def _event_text(event: str, trial: Trial) -> str:
     return "—" if flag is None else "yes" if flag else "no"
 
 
-def _blueprint(first: int, end: int) -> rrb.Blueprint:
-    """Curiosity per iterate beside a tab per recent plan (3-D: forces, MuJoCo bodies, model ghosts)."""
+def _blueprint(first: int, end: int, *, error_map: int | None = None) -> rrb.Blueprint:
+    """Curiosity per iterate beside a tab per recent plan (3-D: forces, MuJoCo bodies, model ghosts), after a tab for
+    error map ``error_map`` (predicted beside actual, and its text) when there is one."""
     tabs = [rrb.Vertical(rrb.Spatial3DView(origin=f"plans/{n}", name=f"plan {n}"),
                          rrb.TextDocumentView(origin=f"plans/{n}/summary", name="readout"), row_shares=[3, 1],
                          name=f"plan {n}") for n in range(first, end)]
+    if error_map is not None:  # the first tab: the newest plan stays the active one
+        root = f"error_maps/{error_map}"
+        tabs.insert(0, rrb.Vertical(rrb.Horizontal(rrb.Spatial2DView(origin=f"{root}/predicted", name="predicted"),
+                                                   rrb.Spatial2DView(origin=f"{root}/actual", name="actual error")),
+                                    rrb.TextDocumentView(origin=f"{root}/summary", name="error map"), row_shares=[2, 1],
+                                    name=f"error map {error_map}"))
     scene: rrb.Container | rrb.Spatial3DView = rrb.Tabs(*tabs, active_tab=len(tabs) - 1) if tabs else \
         rrb.Spatial3DView(origin="plans", name="plans")
     plots: list[rrb.View] = [rrb.TimeSeriesView(origin="plans", name="curiosity per iterate (iterate timeline)")]

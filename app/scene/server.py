@@ -1,4 +1,12 @@
-"""The lab's viser server: one per lab, one :class:`~app.scene.session.Session` per connected browser."""
+"""The lab's viser server: one per lab, one :class:`~app.scene.session.Session` per connected browser.
+
+A link can open a given scene and model (the dashboard's job link, ``SCENE_URL?env=ENV&model=MODEL_ID``). Viser's
+page opens its websocket without the page's query string, so the server reads the request from the websocket's
+handshake instead: its own query (``ws://HOST/?env=...``, what the page connects to when opened with viser's
+``?websocket=`` parameter), else the :data:`LINK_COOKIE` the gateway sets when it serves the page from such a link
+(:func:`link_cookie`). Neither present: the first scene and its shipped model; either naming something unknown:
+said in the panel, and the default shown.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +15,9 @@ import contextlib
 import ctypes
 import functools
 import gc
+import http.cookies
 import threading
+import urllib.parse
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,6 +29,12 @@ from app.scene.record import SessionArchive, StreamReaper, release_streams
 from app.scene.session import Session
 from app.settings import get_settings
 
+LINK_COOKIE = "mpcu_scene"
+"""The cookie that carries a scene link's ``env`` and ``model`` from the page load to its websocket."""
+LINK_COOKIE_SECONDS = 60
+"""How long that cookie lives: long enough for the page to connect, short enough not to steer a later visit."""
+MAX_LINK_CHARS = 600
+"""A longer link query or cookie is ignored unread."""
 LIFECYCLE_WORKERS = 2
 """Threads that open and close sessions (a close exports the session's recording): a fixed number, however
 many browsers come and go at once, where viser's own pool would grow a thread per simultaneous client."""
@@ -84,7 +100,22 @@ class SceneServer:
 
     # Async on purpose: viser awaits these on its event loop, in order; the work goes to the fixed lifecycle pool.
     async def _on_connect(self, client: viser.ClientHandle) -> None:
-        self._submit(self._connect, client)
+        link = self._link_of(client)  # now, while viser holds the connection
+        self._submit(functools.partial(self._connect, link=link), client)
+
+    def _link_of(self, client: viser.ClientHandle) -> dict[str, str]:
+        """The scene and model the client's websocket handshake asks for (:func:`link_params`).
+
+        Viser keeps the handshake on its private websocket server (viser 1.1: ``_live_connections``); a viser
+        without it gives no link, and the session opens on the defaults.
+        """
+        try:
+            request = self._server._websock_server._live_connections[client.client_id].request  # type: ignore[union-attr]
+        except (AttributeError, KeyError):
+            return {}
+        if request is None:
+            return {}
+        return link_params(request.path, request.headers.get("Cookie"))
 
     async def _on_disconnect(self, client: viser.ClientHandle) -> None:
         self._submit(self._disconnect, client)
@@ -96,14 +127,16 @@ class SceneServer:
         with contextlib.suppress(RuntimeError):  # stopping: the pool takes no more work
             lifecycle.submit(work, client).add_done_callback(_report)
 
-    def _connect(self, client: viser.ClientHandle) -> None:
+    def _connect(self, client: viser.ClientHandle, *, link: dict[str, str] | None = None) -> None:
         with self._lock:
             # Two lifecycle threads: a client can be gone before its session exists.
             if client.client_id in self._gone:
                 self._gone.discard(client.client_id)
                 return
+        link = link or {}
         session = Session(client, catalog=self.catalog, live_url=self.live_url, archive=self.archive,
-                          on_retired=self._reaper.retired if self._reaper is not None else release_streams)
+                          on_retired=self._reaper.retired if self._reaper is not None else release_streams,
+                          env=link.get("env"), model=link.get("model"))
         with self._lock:
             gone = client.client_id in self._gone
             if gone:
@@ -147,6 +180,38 @@ class SceneServer:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+def link_params(path: str | None, cookie: str | None) -> dict[str, str]:
+    """``env`` and ``model`` a websocket handshake asks for: from its path's query, else from the
+    :data:`LINK_COOKIE` in its ``Cookie`` header (values unchecked: the session checks them against the scenes
+    and the catalog)."""
+    query = (path or "").partition("?")[2]
+    if not _link_fields(query) and cookie and len(cookie) <= 8 * MAX_LINK_CHARS:
+        jar = http.cookies.SimpleCookie()
+        with contextlib.suppress(http.cookies.CookieError):
+            jar.load(cookie)
+        morsel = jar.get(LINK_COOKIE)
+        query = urllib.parse.unquote(morsel.value) if morsel is not None else ""
+    return _link_fields(query)
+
+
+def _link_fields(query: str) -> dict[str, str]:
+    if not query or len(query) > MAX_LINK_CHARS:
+        return {}
+    fields = urllib.parse.parse_qs(query, keep_blank_values=False)
+    return {k: fields[k][0] for k in ("env", "model") if fields.get(k)}
+
+
+def link_cookie(target: str) -> str | None:
+    """The ``Set-Cookie`` value for a scene page served from ``target`` (path and query, as the gateway reads it):
+    the link's ``env`` and ``model`` for the websocket that follows (:func:`link_params`), or ``None`` when the
+    link names neither. Scoped to the scene's host, ``Path=/``, ``SameSite=Strict``, :data:`LINK_COOKIE_SECONDS`."""
+    fields = _link_fields(target.partition("?")[2])
+    if not fields:
+        return None
+    value = urllib.parse.quote(urllib.parse.urlencode(fields), safe="")
+    return f"{LINK_COOKIE}={value}; Path=/; Max-Age={LINK_COOKIE_SECONDS}; SameSite=Strict; HttpOnly"
 
 
 def release_free_memory() -> None:

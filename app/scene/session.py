@@ -1,4 +1,4 @@
-"""One browser tab's scene: its GUI, its dragged force, its plans, played back on its own worker thread.
+"""One browser tab's scene: its GUI, its dragged force or push, its plans, played back on its own worker thread.
 
 Every client gets its own :class:`Session` (own scene nodes, GUI, layout, model and recording), so two
 browsers never fight over one scene. Viser delivers events on its event loop; they only post work here.
@@ -20,7 +20,9 @@ import numpy as np
 import viser
 
 from app.scene.catalog import ModelCatalog, ModelLoadError
-from app.scene.draw import ForceFrame, SceneDrawing, body_positions, scene_envs
+from app.scene.drag import DragFrame, body_positions, make_frame, scene_envs
+from app.scene.draw import SceneDrawing
+from app.scene.errormap import ErrorMapView
 from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_scene, shown
 from app.scene.record import PlanRecord, SceneRecorder, SessionArchive, release_streams
 from app.trajectories import scene_shapes
@@ -30,18 +32,31 @@ from mpcu.plan.probe import NonFiniteError, Probe, Trial
 from mpcu.state import FloatArray
 
 DEFAULT_PUSH = 0.4
-"""The starting force, as a fraction of the largest: a push straight away from the focus bodies (a miss)."""
+"""The starting force (or end-effector push), as a fraction of the largest: straight away from the focus bodies
+along the floor (a miss, for MPCu to improve on)."""
 PREVIEW_INTERVAL_S = 0.08
 """Fewest seconds between two plans computed while the gizmo is being dragged."""
+PREVIEW_PLAN_S = 0.03
+"""While dragging, the ascent is previewed only when the last plan took at most this long (a tower's does, ~5 ms);
+otherwise (an arm's 20-step torque sequence, ~55 ms) only the dragged action's own path is drawn, so the session is
+free the moment the drag is released."""
 ANIMATION_BUDGET_S = 0.15
-"""Longest time the iterates take to animate after a release, before the trajectories appear."""
+"""Longest time from the first iterate to the last, plan included, after a release; then the trajectories appear."""
+MIN_ANIMATION_S = 0.06
+"""Shortest animation of the iterates after the plan, however long the plan took (an arm's: three or so steps)."""
+MIN_FRAME_GAP_S = 0.02
+"""Fewest seconds between two animation frames: viser sends a frame's messages in windows of 1/60 s and keeps only
+the newest message per node in one window, so frames closer than that would never reach the browser."""
 MAX_PENDING_CHANGES = 32
 """GUI changes a session queues at most; past this a change is refused with a message (a person never gets here)."""
 
 
 @dataclasses.dataclass
 class Timing:
-    """Server-side latencies of one release, seconds from the drag-end message (after the flush to the socket)."""
+    """Server-side latencies of one release, seconds from the drag-end message (after the flush to the socket).
+
+    The first iterate is the ascent's start, the dragged action itself (for an arm, drawn as the end-effector path
+    the dynamics model predicts for it); it is shown before the plan runs."""
 
     plan_s: float
     first_iterate_s: float
@@ -57,47 +72,59 @@ class Session:
 
     def __init__(self, client: viser.ClientHandle, *, catalog: ModelCatalog, live_url: str | None,
                  archive: SessionArchive | None, on_retired: Callable[[], None] = release_streams,
-                 env: str | None = None, seed: int | None = None) -> None:
+                 env: str | None = None, model: str | None = None, seed: int | None = None) -> None:
         """Args:
             client: the browser's viser handle.
             catalog: the models offered.
             live_url: the lab's rerun gRPC proxy (``None``: no live stream).
             archive: where the session's ``.rrd`` is saved when it closes (``None``: nowhere).
             on_retired: called when a rerun stream of this session is done with (see :class:`SceneRecorder`).
-            env: the scene shown first (default: the first of :func:`~app.scene.draw.scene_envs`).
+            env: the scene shown first (default: the first of :func:`~app.scene.draw.scene_envs`); one the scene
+                cannot show is reported and the default shown instead (a link's ``?env=``).
+            model: the model shown first (default: the scene's shipped one); an unknown one is reported and the
+                shipped one shown instead (a link's ``?model=``).
             seed: the layouts' seed (default: the client id).
         """
         self.client = client
         self.catalog = catalog
         self.archive = archive
         self.id = f"{int(time.time())}-{client.client_id}"
+        refused = None
+        if env is not None and env not in scene_envs():
+            refused, env = f"the link's scene {shown(env)} is not one the 3-D scene shows", None
         env = env if env is not None else scene_envs()[0]
         self.recorder = SceneRecorder(self.id, live_url=live_url, on_retired=on_retired)
         self.plans_done = 0
         self._rng = np.random.default_rng(seed if seed is not None else client.client_id)
         self._cond = threading.Condition()
-        self._latest: tuple[str, FloatArray, float] | None = None  # (kind, action [H, A], t_received)
+        self._latest: tuple[str, FloatArray, float] | None = None  # (kind, dragged world [3], t_received)
         self._control: collections.deque[tuple[str | None, Callable[[], None]]] = collections.deque()
         self._closed = False
         self._drag_refused = False
         self._full_reported = False
         self._last_preview = 0.0
+        self._plan_s = 0.0
+        """Seconds the last plan took."""
         self._probe: Probe | None = None
-        self._frame_of: ForceFrame | None = None
+        self._frame_of: DragFrame | None = None
         self._env_name = env
         self._model_id = f"default-{env}"
         self._layout_seed = int(self._rng.integers(1 << 31))
-        self._action: FloatArray | None = None
-        """The dragged action ``[H, A]`` (``None`` until a scene is loaded)."""
+        self._dragged: FloatArray | None = None
+        """The dragged world vector ``[3]``, a force or an end-effector push (``None`` until a scene is loaded)."""
         self._result: tuple[Plan, Trial, Trial] | None = None
         self._frame = 0
         self._playing = True
         self._next_frame_at = 0.0
         self.panel = Panel(client, envs=scene_envs(), on_event=self._on_panel)
         self.drawing = SceneDrawing(client, on_drag=self._on_drag)
+        self.error_maps = ErrorMapView(client, self.panel.error_map_folder, recorder=self.recorder)
         self._thread = threading.Thread(target=self._loop, name=f"scene-session-{client.client_id}", daemon=True)
         self._thread.start()
-        self.post(lambda: self._load(env=env, model_id=self._model_id, new_layout=False))
+        if refused is not None:
+            self.panel.error(f"{refused}; showing {env}")
+        first_model = model if model is not None and len(model) <= MAX_NAME_LENGTH else self._model_id
+        self.post(lambda: self._open(env=env, model_id=first_model))
 
     # -- called from viser's threads --------------------------------------------------------------
     def post(self, job: Callable[[], None], *, key: str | None = None, replace: bool = False) -> bool:
@@ -123,15 +150,16 @@ class Session:
             self.panel.error(f"too many changes at once: {MAX_PENDING_CHANGES} are waiting; later ones are ignored")
         return not full
 
-    def request_plan(self, kind: str, action: FloatArray, received: float) -> None:
-        """Ask for a plan from ``action [H, A]``: ``preview`` (while dragging) or ``full`` (on release)."""
+    def request_plan(self, kind: str, world: FloatArray, received: float) -> None:
+        """Ask for a plan from the dragged ``world [3]`` vector: ``preview`` (while dragging) or ``full`` (on
+        release)."""
         with self._cond:
-            self._latest = (kind, np.asarray(action, dtype=float), received)
+            self._latest = (kind, np.asarray(world, dtype=float), received)
             self._cond.notify()
 
-    def _on_drag(self, phase: str, action: FloatArray) -> None:
+    def _on_drag(self, phase: str, world: FloatArray) -> None:
         now = time.perf_counter()
-        if not np.all(np.isfinite(action)):
+        if not np.all(np.isfinite(world)):
             # Refused at the input: no plan runs, the gizmo goes back to the last force (said once per drag).
             if not self._drag_refused or phase == "start":
                 self._drag_refused = True
@@ -139,10 +167,10 @@ class Session:
             return
         self._drag_refused = False
         if phase == "end":
-            self.request_plan("full", action, now)
+            self.request_plan("full", world, now)
         elif phase == "update" and now - self._last_preview >= PREVIEW_INTERVAL_S:
             self._last_preview = now
-            self.request_plan("preview", action, now)
+            self.request_plan("preview", world, now)
 
     def _on_panel(self, event: str, value: Any) -> None:
         """A user change, its value already checked by the panel (the model's existence is checked here)."""
@@ -168,6 +196,8 @@ class Session:
             self.post(self._apply_visibility, key="visibility")
         elif event == "download":
             self.post(self._download, key="download")
+        elif event == "error_map":
+            self.error_maps.set_enabled(bool(value))  # computed on the map's own thread, never this session's
 
     def close(self) -> None:
         """Stop the worker and save the session's recording (called when the client disconnects)."""
@@ -176,6 +206,7 @@ class Session:
             self._cond.notify()
         if threading.current_thread() is not self._thread:
             self._thread.join(timeout=10)
+        self.error_maps.close()
         if self._probe is not None:
             self._probe.close()
         if self.archive is not None and self.archive.enabled and self.recorder.plans:
@@ -233,18 +264,31 @@ class Session:
         return min(times) if times else None
 
     def _replan(self) -> None:
-        if self._action is not None:
-            self.request_plan("full", self._action, time.perf_counter())
+        if self._dragged is not None:
+            self.request_plan("full", self._dragged, time.perf_counter())
 
     def _refuse_drag(self) -> None:
-        if self._action is not None:
-            self.drawing.set_action(self._action)  # the gizmo goes back to the last force
-        raise InputError("the dragged force is not finite: the gizmo went back to the last force")
+        if self._dragged is not None:
+            self.drawing.set_dragged(self._dragged)  # the gizmo goes back to the last force
+        raise InputError(f"the dragged {self._drag_noun()} is not finite: the gizmo went back to the last one")
+
+    def _drag_noun(self) -> str:
+        return "push" if self._frame_of is not None and self._frame_of.prefix == "/push" else "force"
 
     # -- scene, model and layout -----------------------------------------------------------------------
     def _refresh_models(self) -> None:
         options = [m for m, _ in self.catalog.models(self._env_name)]
         self.panel.set_models(options, self._model_id)
+
+    def _open(self, *, env: str, model_id: str) -> None:
+        """The first scene: ``model_id`` when it loads (a link's), else the scene's shipped model, said so."""
+        try:
+            self._load(env=env, model_id=model_id, new_layout=False)
+        except (ModelLoadError, ValueError) as exc:
+            if model_id == f"default-{env}":
+                raise
+            self._load(env=env, model_id=f"default-{env}", new_layout=False)
+            self.panel.error(f"{exc}; showing the shipped model default-{env}")
 
     def _load(self, *, env: str, model_id: str, new_layout: bool, reset: bool = False) -> None:
         checked_scene(env)
@@ -263,30 +307,35 @@ class Session:
         if new_layout:
             self._layout_seed = int(self._rng.integers(1 << 31))
         scene = make_env(env)
-        frame = ForceFrame(scene)
         layout = scene.sample_layouts(1, generator=np.random.default_rng(self._layout_seed))
         probe = Probe(scene, models, layout)
+        frame = make_frame(probe)
         if self._probe is not None:
             self._probe.close()
         self._probe, self._frame_of, self._env_name, self._model_id = probe, frame, env, model_id
+        self.error_maps.show(probe, model=model_id)
         self._result = None
         self.panel.set_env(env, horizon=scene.horizon, step=scene.control_dt)
+        if env_changed:
+            self.panel.set_interaction(push=frame.prefix == "/push", space=scene.action_space,
+                                       control_dt=scene.control_dt)
         self._refresh_models()
-        self.drawing.build(probe, frame, reset_camera=env_changed or new_layout or reset)
-        if env_changed or new_layout or reset or self._action is None or not np.any(self._action):
-            self._action = self._default_action(probe, frame)
-        self.drawing.set_action(self._action)
-        self.request_plan("full", self._action, time.perf_counter())
+        if env_changed or new_layout or reset or self._dragged is None or not np.any(self._dragged):
+            self._dragged = self._default_world(frame)
+        self.drawing.build(frame, self._dragged, reset_camera=env_changed or new_layout or reset)
+        self.drawing.set_dragged(self._dragged)
+        self.request_plan("full", self._dragged, time.perf_counter())
 
     @staticmethod
-    def _default_action(probe: Probe, frame: ForceFrame) -> FloatArray:
-        """A push of :data:`DEFAULT_PUSH` of the largest force along the floor, straight away from the view's focus
+    def _default_world(frame: DragFrame) -> FloatArray:
+        """:data:`DEFAULT_PUSH` of the largest force (push) along the floor, straight away from the view's focus
         bodies: a miss, for MPCu to improve on."""
+        probe = frame.probe
         focus = body_positions(probe.env, probe.qpos[0], probe.env.view.focus).mean(axis=0)
-        away = probe.actuated_position - focus
+        away = frame.origin - focus
         away[2] = 0.0
         away /= max(float(np.linalg.norm(away)), 1e-9)
-        return frame.clamp(frame.to_action(away * DEFAULT_PUSH * frame.space.limit[0]))
+        return frame.clamp(away * DEFAULT_PUSH * frame.limit)
 
     # -- planning ----------------------------------------------------------------------------------
     def _plan(self, kind: str, dragged: FloatArray, received: float) -> None:
@@ -294,36 +343,49 @@ class Session:
         if probe is None or frame is None:
             return
         env = probe.env
-        if dragged.shape != (frame.space.horizon, frame.space.dim):
-            return  # dragged in the scene shown before this one
+        if dragged.shape != (3,):
+            return
         if not np.all(np.isfinite(dragged)):
-            raise InputError("the dragged force is not finite")
-        action = frame.clamp(dragged)
-        self._action = action
-        world = frame.to_world(action)
+            raise InputError(f"the dragged {self._drag_noun()} is not finite")
+        world = frame.clamp(dragged)
+        action = frame.action_of(world)
+        self._dragged = world
+        # The ascent's first iterate is the dragged action itself: drawn before the plan runs.
+        self.drawing.set_dragged(world)
+        self.drawing.show_iterates(frame.drawn(action[None]), np.full(1, np.nan))
+        self.client.flush()
+        first = time.perf_counter()
+        if kind == "preview" and self._plan_s > PREVIEW_PLAN_S:
+            return  # a slow plan (an arm's torque sequence) would hold up the release: the push's path shows alone
         config = self.panel.probe_config()
         plan = probe.plan(action, config)
         planned = time.perf_counter()
+        self._plan_s = planned - first
         path, scores = animated_path(plan)
-        world_path = frame.to_world(path)
-        chosen = frame.to_world(plan.action.double().numpy())
-        self.drawing.set_action(action)
-        self.drawing.show_iterates(world_path[:1], scores[:1])
-        self.client.flush()
-        first = time.perf_counter()
+        drawn = frame.drawn(path)
+        winner = winning_ascent(plan)
         if kind == "preview":
-            self.drawing.show_iterates(world_path, scores)
+            self.drawing.show_iterates(drawn, scores)
             self.drawing.show_restarts(plan)
-            self.panel.show_curiosity(scores)
+            self.panel.show_curiosity(scores, winner=winner)
             return
-        trials = probe.trials(np.stack([action, plan.action.double().numpy()]))
-        pre, post = trials
-        frame_s = min(0.03, ANIMATION_BUDGET_S / max(1, len(world_path) - 1))
-        for k in range(2, len(world_path) + 1):
+        # MuJoCo runs while the ascent animates: its time comes out of the animation's frame gaps. The animation
+        # gets what the plan left of its budget, and shows fewer, larger steps when that is short.
+        counts = animation_counts(len(drawn), max(MIN_ANIMATION_S, ANIMATION_BUDGET_S - (planned - first)))
+        frame_s = min(0.03, ANIMATION_BUDGET_S / max(1, len(counts)))
+        animation = time.perf_counter()
+        chosen_action = plan.action.double().numpy()
+        chosen = frame.drawn(chosen_action[None])[0]
+        pre, post = probe.trials(np.stack([action, chosen_action]))
+        last = 0.0
+        for i, k in enumerate(counts, start=1):
             if self._superseded():
                 return
-            time.sleep(frame_s)
-            self.drawing.show_iterates(world_path[:k], scores[:k])
+            due = max(animation + i * frame_s, last + MIN_FRAME_GAP_S)
+            time.sleep(max(0.0, due - time.perf_counter()))
+            self.drawing.show_iterates(drawn[:k], scores[:k])
+            self.client.flush()
+            last = time.perf_counter()
         self.drawing.show_restarts(plan)
         self.drawing.show_chosen(chosen)
         self._result = (plan, pre, post)
@@ -333,17 +395,20 @@ class Session:
             self.drawing.show_trials(pre, post, frame=0)
             self._apply_visibility()
         self.client.flush()
-        shown = time.perf_counter()
-        timing = Timing(plan_s=planned - received, first_iterate_s=first - received, trajectories_s=shown - received)
+        done = time.perf_counter()
+        timing = Timing(plan_s=planned - received, first_iterate_s=first - received, trajectories_s=done - received)
         self.panel.show_readout(plan=plan, config=config, pre=pre, post=post, timing=timing,
                                 restart=plan.best_restart, space=env.action_space)
-        self.panel.show_curiosity(scores)
+        self.panel.show_curiosity(scores, winner=winner)
+        if frame.prefix == "/push":
+            self.panel.show_torques(pre.action, post.action)
         self.panel.set_time(0.0)
         self.recorder.log(PlanRecord(
-            env=env.name, model=self._model_id, planner=config.planner, origin=self.drawing.centre.copy(),
-            arrow_scale=self.drawing.arrow_scale, dragged=world, iterates=world_path, iterate_scores=scores,
+            env=env.name, model=self._model_id, planner=config.planner, origin=frame.origin.copy(),
+            arrow_scale=frame.arrow_scale, dragged=world, iterates=drawn, iterate_scores=scores,
             chosen=chosen, pre=pre, post=post, space=env.action_space, shapes=scene_shapes(env),
             control_dt=env.control_dt))
+        self.error_maps.show(probe, model=self._model_id, action=action, chosen=chosen_action)
         self.plans_done += 1  # last: a reader that sees the count also sees the plan's record
 
     # -- playback ----------------------------------------------------------------------------------
@@ -393,10 +458,26 @@ class Session:
 def animated_path(plan: Plan) -> tuple[FloatArray, FloatArray]:
     """The search path the scene animates (``[K, H, A]`` actions, ``[K]`` scores).
 
-    For ``gradient`` it is restart 0, the ascent that starts at the dragged action; the chosen action may
-    come from another restart (:attr:`Plan.best_restart`), drawn faintly. Other planners animate their
-    own best-so-far path.
+    For ``gradient`` it is restart 0, the ascent that starts at the dragged action: with one restart (the
+    default) the chosen action is its best iterate; with restarts on it may come from another restart
+    (:func:`winning_ascent`). Other planners animate their own best-so-far path.
     """
     if plan.all_iterates is not None and plan.all_scores is not None:
         return plan.all_iterates[:, 0].double().numpy(), plan.all_scores[:, 0].double().numpy()
     return plan.iterates.double().numpy(), plan.iterate_scores.double().numpy()
+
+
+def animation_counts(k: int, budget_s: float) -> list[int]:
+    """How many iterates each animation frame after the first shows: ``2 .. k`` when :data:`MIN_FRAME_GAP_S` apart
+    they fit in ``budget_s``, else as many evenly spaced counts as fit (the last always ``k``)."""
+    frames = max(1, min(k - 1, int(budget_s / MIN_FRAME_GAP_S)))
+    counts: list[int] = np.rint(np.linspace(1, k, frames + 1)[1:]).astype(int).tolist()
+    return sorted(set(counts))
+
+
+def winning_ascent(plan: Plan) -> tuple[FloatArray, int] | None:
+    """``([K] scores, restart)`` of the restart that produced the chosen action, when that is not the dragged
+    action's ascent (restart 0); ``None`` otherwise."""
+    if plan.all_scores is None or plan.best_restart == 0:
+        return None
+    return plan.iterate_scores.double().numpy(), plan.best_restart

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 from typing import Any
 
 import mujoco
@@ -60,6 +61,26 @@ class ArmConfig:
     """Smallest clearance, metres, between the arm, the objects and (3-D) the table in sampled layouts."""
     max_tries: int = 200
     """Rejection-sampling rounds before :meth:`ArmEnv.sample_layouts` gives up."""
+    max_push: float = 5.0
+    """Largest end-effector push, newtons, that :meth:`ArmEnv.push_to_torques` maps (the 3-D scene's drag)."""
+    push_decay: float = 0.8
+    """Each action step of a push's torques is this fraction of the step before (``0.8``: the push fades over
+    about five control steps, a quarter second, rather than sweeping the arm into its joint limits)."""
+
+
+def end_effector_point(model: mujoco.MjModel, body: int) -> FloatArray:
+    """``[3]`` the end effector's point in ``body``'s frame: its first site (``fingertip``), else the far end of its
+    first geom along that geom's x axis (``arm3d``'s hand)."""
+    for s in range(model.nsite):
+        if int(model.site_bodyid[s]) == body:
+            return np.array(model.site_pos[s], dtype=float)
+    for g in range(model.ngeom):
+        if int(model.geom_bodyid[g]) == body:
+            rot = np.zeros(9)
+            mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+            centre, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
+            return np.asarray(model.geom_pos[g] + rot.reshape(3, 3) @ (centre + np.array([half[0], 0.0, 0.0])))
+    raise ValueError(f"body {model.body(body).name!r} has neither a site nor a geom to push with")
 
 
 class ArmEnv(SceneFacts):
@@ -119,6 +140,10 @@ class ArmEnv(SceneFacts):
         self._gap_model = mujoco.MjModel.from_xml_string(mjcf)
         self._gap_model.geom_margin[:] = config.gap
         self._rest = self._settle()
+        self._link_ids = np.asarray([m.body(b).id for b in self.arm_bodies])
+        self._tip_body = int(m.body(view.actuated_body).id)
+        self._tip_point = end_effector_point(m, self._tip_body)
+        self._scratch = threading.local()  # one MjData per thread for kinematics: scenes are shared by every thread
 
     # -- layouts -------------------------------------------------------------------------
     def propose_layouts(self, n: int, generator: np.random.Generator) -> dict[str, FloatArray]:
@@ -232,6 +257,90 @@ class ArmEnv(SceneFacts):
                 "state k + 1 (horizon / timestep mj_step calls in all)."
             ),
         }
+
+    # -- the end effector: kinematics and the 3-D scene's push --------------------------------
+    @property
+    def max_push(self) -> float:
+        """The largest end-effector push :meth:`push_to_torques` maps, newtons."""
+        return self.config.max_push
+
+    def forward_kinematics(self, states: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Where the arm is for the joint rows of object states ``[..., N, F]`` (MuJoCo's ``mj_kinematics``).
+
+        Only the joint rows' angles are read, so the dynamics model's predicted rows work as MuJoCo's do.
+
+        Returns:
+            ``(positions [..., L, 3], orientations [..., L, 4], tips [..., 3])``: the world pose of each of
+            :attr:`arm_bodies` (quaternions ``w, x, y, z``) and the end effector's point (``arm2d``'s
+            ``fingertip`` site, the far end of ``arm3d``'s hand).
+        """
+        s = np.asarray(states, dtype=float)
+        lead = s.shape[:-2]
+        q = s.reshape(-1, *s.shape[-2:])[:, : len(self.joint_names), JOINT_Q]
+        m = self.model
+        data = self._kinematics_data()
+        data.qpos[:] = self._rest
+        n, links = len(q), len(self._link_ids)
+        pos, quat, tip = np.empty((n, links, 3)), np.empty((n, links, 4)), np.empty((n, 3))
+        for i in range(n):
+            data.qpos[self._jq] = q[i]
+            mujoco.mj_kinematics(m, data)
+            pos[i], quat[i] = data.xpos[self._link_ids], data.xquat[self._link_ids]
+            tip[i] = data.xpos[self._tip_body] + data.xmat[self._tip_body].reshape(3, 3) @ self._tip_point
+        return pos.reshape(*lead, links, 3), quat.reshape(*lead, links, 4), tip.reshape(*lead, 3)
+
+    def _kinematics_data(self) -> mujoco.MjData:
+        """This thread's scratch ``MjData`` (making one costs ~0.5 ms on ``arm3d``, more than the kinematics)."""
+        data: mujoco.MjData | None = getattr(self._scratch, "data", None)
+        if data is None:
+            data = self._scratch.data = mujoco.MjData(self.model)
+        return data
+
+    def push_to_torques(self, layout: Layout, push: FloatArray) -> FloatArray:
+        """The torque sequence of an end-effector push: what a person drags in the 3-D scene.
+
+        A push ``p`` (newtons, world frame, at the end effector's point) becomes the joint torques that exert it
+        there in the layout's starting pose, fading over the horizon (the transpose-Jacobian map of
+        operational-space control, Khatib 1987):
+        ``tau_k = clip(push_decay**k * J(q0)^T p, -torque_limits, torque_limits)`` for ``k = 0 .. H - 1``, with
+        ``J(q0)`` the point's ``[3, A]`` translational Jacobian (MuJoCo's ``mj_jac``) and ``p`` first shortened
+        to :attr:`max_push` when longer. Only the part of ``p`` the joints can exert acts (in ``arm2d``, the
+        table's plane). Clipping keeps each joint in its bound; a push that saturates a joint turns a little
+        off its direction.
+
+        Args:
+            layout: ``B`` layouts; their joint angles are ``q0``.
+            push: ``[B, 3]`` world forces at the end effector, newtons (``[3]``: the same for every layout).
+
+        Returns:
+            ``[B, H, A]`` torques in N m, inside the action space's bounds.
+
+        Raises:
+            ValueError: a push is not three finite numbers.
+        """
+        p = np.broadcast_to(np.asarray(push, dtype=float), (len(layout), 3)) if np.ndim(push) == 1 else \
+            np.asarray(push, dtype=float)
+        if p.shape != (len(layout), 3) or not np.all(np.isfinite(p)):
+            raise ValueError(f"push must be {len(layout)} finite world vectors of 3 numbers, got shape {p.shape}")
+        norm = np.linalg.norm(p, axis=-1, keepdims=True)
+        p = p * np.minimum(1.0, self.max_push / np.maximum(norm, 1e-12))
+        qpos, _ = self.initial_qpos_qvel(layout)
+        m = self.model
+        data = mujoco.MjData(m)
+        jacp = np.zeros((3, m.nv))
+        space = self.action_space
+        decay = self.config.push_decay ** np.arange(space.horizon)  # [H]
+        limits = np.asarray(self.torque_limits)
+        out = np.empty((len(layout), space.horizon, space.dim))
+        for i in range(len(layout)):
+            data.qpos[:] = qpos[i]
+            mujoco.mj_kinematics(m, data)
+            mujoco.mj_comPos(m, data)
+            point = data.xpos[self._tip_body] + data.xmat[self._tip_body].reshape(3, 3) @ self._tip_point
+            mujoco.mj_jac(m, data, jacp, None, point, self._tip_body)
+            tau = jacp[:, self._jv].T @ p[i]  # [A]
+            out[i] = np.clip(decay[:, None] * tau[None, :], -limits, limits)
+        return out
 
     # -- internals -----------------------------------------------------------------------
     def _clashes(self, layout: Layout, model: mujoco.MjModel, limit: float) -> list[str | None]:

@@ -46,6 +46,9 @@ class Arm2dConfig(ArmConfig):
     """The sphere's centre is uniform in this range of distances from the shoulder, metres."""
     sphere_bearing: float = 2.6
     """The sphere's bearing from the x axis is uniform in ``[-bearing, bearing]``, radians."""
+    max_push: float = 4.0
+    """Largest fingertip push the 3-D scene's drag maps to torques, newtons: about what saturates the elbow
+    (1 N m over its 0.25 m link)."""
 
 
 class Arm2dEnv(ArmEnv):
@@ -58,7 +61,7 @@ class Arm2dEnv(ArmEnv):
             initial_action="torques", action_axes=None,
             cameras=(Camera(name="top", direction=_unit((0.0, -0.05, 1.0)), distance=1.6),
                      Camera(name="oblique", direction=_unit((0.45, -0.75, 0.9)), distance=1.6)),
-            interactive=False,
+            interactive=True,
         )
         sphere = Row(name="sphere", kind="body", category=int(Category.BALL), size=2 * config.sphere_radius,
                      body="sphere")

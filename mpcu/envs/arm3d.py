@@ -65,6 +65,9 @@ class Arm3dConfig(ArmConfig):
     """Each object's centre is uniform in this range of distances from the base axis, metres."""
     object_bearing: float = 1.0
     """Each object's bearing is the arm's initial base yaw plus a uniform ``[-bearing, bearing]``, radians."""
+    max_push: float = 10.0
+    """Largest hand push the 3-D scene's drag maps to torques, newtons: about what saturates the shoulder
+    (5 N m) with the arm half stretched."""
 
 
 class Arm3dEnv(ArmEnv):
@@ -85,7 +88,7 @@ class Arm3dEnv(ArmEnv):
             initial_action="torques", action_axes=None,
             cameras=(Camera(name="oblique", direction=(0.45, -0.75, 0.48), distance=1.8),
                      Camera(name="top", direction=(0.0, -0.05, 1.0), distance=2.0)),
-            interactive=False,
+            interactive=True,
         )
         fields = {"sphere": ("sphere",), "tower": boxes, "cylinder": ("cylinder",)}
         super().__init__(name, config, _build_mjcf(name, config), objects=objects, fields=fields, view=view)

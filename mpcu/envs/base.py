@@ -9,7 +9,8 @@ evaluation, the lab) asks it instead of re-deriving one:
 * :class:`Row`: what each row of the object state ``[B, N, F]`` is (a body or a joint).
 * :class:`Layout`: the scene's own named arrays saying where everything starts.
 * :class:`Outcome`: what a simulated scenario did (objects moved, events), measured in one place.
-* :class:`ViewHints`: how an app should show the scene, so it never guesses.
+* :class:`ViewHints`: how an app should show the scene, so it never guesses (a scene whose user drags an
+  end-effector push is also a :class:`PushScene`).
 * ``Env.disturbance``: controls outside the agent's action (a randomly shaken distractor), a function of the
   initial ``qpos`` alone, so every simulation (:meth:`mpcu.sim.Simulator.run`) applies them unasked.
 """
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterator, Mapping
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import mujoco
 import numpy as np
@@ -162,7 +163,8 @@ class Camera:
     direction: tuple[float, float, float]
     """Unit vector from the framed point towards the camera."""
     distance: float
-    """Metres from the framed point."""
+    """Metres from the framed point at most: the whole scene is in view from here. A viewer may come closer along
+    ``direction`` until the framed bodies and the action fill its view (the 3-D scene does)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -178,16 +180,42 @@ class ViewHints:
     focus: tuple[str, ...]
     """Bodies a default camera frames together with the actuated body."""
     initial_action: Literal["force", "torques"]
-    """What a user drags: a force arrow on the actuated body, or an end-effector push mapped to torques."""
+    """What a user drags. ``force``: a force arrow on the actuated body's centre, the action along
+    ``action_axes``. ``torques``: a push at the actuated body's end-effector point, which the scene maps to an
+    initial torque sequence (it then implements :class:`PushScene`: ``push_to_torques``, and the forward
+    kinematics a viewer draws the arm and the end effector's path with)."""
     action_axes: tuple[tuple[float, float, float], ...] | None
     """For a ``force``: the world direction of each action dimension (the arrow is ``action @ axes``)."""
     cameras: tuple[Camera, ...]
     """Named camera presets; the first is the default."""
     interactive: bool
-    """The 3-D scene implements this scene's drag interaction (arms come in a later release)."""
+    """The 3-D scene implements this scene's drag interaction (every main scene does)."""
 
 
 # -- the scene ----------------------------------------------------------------------------------
+@runtime_checkable
+class PushScene(Protocol):
+    """What a scene whose view hints say ``initial_action="torques"`` offers besides :class:`Env`: the push a
+    person drags at its end effector, and the kinematics a viewer draws the arm with (``mpcu.envs._arm``)."""
+
+    arm_bodies: tuple[str, ...]
+    """``[L]`` the MuJoCo bodies the joint rows move, in joint order."""
+
+    @property
+    def max_push(self) -> float:
+        """The largest push :meth:`push_to_torques` maps, newtons."""
+        ...
+
+    def push_to_torques(self, layout: Layout, push: FloatArray) -> FloatArray:
+        """Torques ``[B, H, A]`` of world pushes ``[B, 3]`` (newtons) at the end effector, for ``B`` layouts."""
+        ...
+
+    def forward_kinematics(self, states: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Link positions ``[..., L, 3]``, orientations ``[..., L, 4]`` and the end effector's point ``[..., 3]``
+        from the joint rows of states ``[..., N, F]``."""
+        ...
+
+
 class Env(Protocol):
     """A MuJoCo scene: model, layouts, state rows, action space, measurement and view.
 

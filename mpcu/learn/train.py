@@ -27,7 +27,7 @@ import torch
 
 from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import check_env_name, make_env
-from mpcu.envs.base import Env
+from mpcu.envs.base import Env, displacement_outcome
 from mpcu.learn.models import (
     MODEL_KINDS,
     CuriosityModel,
@@ -42,11 +42,13 @@ from mpcu.learn.models import (
 )
 from mpcu.learn.targets import (
     Transitions,
-    heldout_calibration,
+    calibration,
     planning_inputs,
+    scenario_errors,
     transitions,
     window_errors,
 )
+from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.storage import Dataset
 
@@ -130,6 +132,22 @@ class TrainJobConfig(TrainConfig):
         return TrainConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)})
 
 
+PHASES = ("dynamics", "curiosity")
+"""The phases :func:`train` reports through ``on_progress``, in order; each counts its own optimiser ``"steps"``."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class HeldoutPairs:
+    """Per held-out scenario (at most 5000), what the summary's calibration figures are computed from."""
+
+    predicted: torch.Tensor
+    """``[S]`` what MPCu ascends: the curiosity over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`)."""
+    actual: torch.Tensor
+    """``[S]`` ``log`` of the dynamics model's mean one-step pose error on MuJoCo's trajectory."""
+    hit: torch.Tensor
+    """``[S]`` bool: an object moved."""
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainResult:
     """Trained models plus the loss histories (one row per evaluation)."""
@@ -137,6 +155,8 @@ class TrainResult:
     models: TrainedModels
     history: list[dict[str, float]]
     summary: dict[str, float]
+    heldout: HeldoutPairs | None = None
+    """The held-out calibration's pairs (``summary``'s ``heldout_curiosity_spearman`` and ``_bias`` are theirs)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -241,6 +261,16 @@ def _check_loss(loss: torch.Tensor, phase: str, step: int, config: TrainConfig) 
                              f"(lr {config.lr:g}; try a smaller one)")
 
 
+REPORT_POINTS = 200
+"""About how many training-loss reports each phase sends through ``on_progress`` (besides its evaluations)."""
+
+
+def report_every(steps: int) -> int:
+    """Optimiser steps between two training-loss reports of a phase of ``steps`` steps (:data:`REPORT_POINTS`
+    reports, or one per step in a shorter phase): a float of a loss already computed, so they cost nothing."""
+    return max(1, steps // REPORT_POINTS)
+
+
 def _lr_at(step: int, total: int, peak: float) -> float:
     warm = min(1.0, (step + 1) / 200)
     return peak * warm * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * step / total)))
@@ -275,6 +305,12 @@ def train(
 
     Returns:
         :class:`TrainResult`; metrics also leave through ``on_progress`` as they are measured.
+
+    Progress metrics (their names are stable: the lab plots and stores them). Every :func:`report_every` optimiser
+    steps of a phase, a training report: ``dynamics_loss`` (the batch's loss) and ``lr``, then ``curiosity_loss``
+    and ``lr``; at every ``eval_every`` steps and a phase's last step, an evaluation report instead, which adds the
+    held-out figures: ``dynamics_pose_error``, ``heldout_dynamics_loss``, ``heldout_dynamics_pose_error``, then
+    ``curiosity_val_loss``, ``heldout_curiosity_loss``. ``history`` keeps the evaluation reports only.
     """
     env = make_env(str(data.meta["env"]))
     space = env.action_space
@@ -311,7 +347,6 @@ def train(
     else:
         dyn = _trainable_copy(init.dynamics)
     windows = _Windows(states[train_idx], per_step[train_idx], config.rollout_steps)
-    total = config.steps + config.curiosity_steps
     history: list[dict[str, float]] = []
     t0 = time.perf_counter()
 
@@ -319,7 +354,15 @@ def train(
         row = {"step": float(step), "elapsed_s": time.perf_counter() - t0, **metrics}
         history.append(row)
         if on_progress is not None:
-            on_progress(Progress(step=step, total=total, metrics=metrics, phase=phase))
+            # History keeps one axis over both phases; progress counts each phase's own optimiser steps.
+            done, of = (step, config.steps) if phase == "dynamics" else (step - config.steps, config.curiosity_steps)
+            on_progress(Progress(step=done, total=of, metrics=metrics, phase=phase, unit="steps"))
+
+    def report_training(done: int, phase: str, metrics: dict[str, float]) -> None:
+        """A training-loss report between evaluations (``done``: the phase's own step; not kept in ``history``)."""
+        if on_progress is not None:
+            of = config.steps if phase == "dynamics" else config.curiosity_steps
+            on_progress(Progress(step=done, total=of, metrics=metrics, phase=phase, unit="steps"))
 
     def dyn_loss(batch: Transitions) -> torch.Tensor:
         target = dyn.normalised_delta(batch.state, batch.next_state)
@@ -372,6 +415,9 @@ def train(
             if on_checkpoint is not None:
                 on_checkpoint(TrainState(step=step + 1, dynamics=dyn.state_dict(), optimizer=opt.state_dict(),
                                          rng=gen.get_state(), history=list(history)))
+        elif (step + 1) % report_every(config.steps) == 0:
+            report_training(step + 1, "dynamics", {"dynamics_loss": float(loss.detach()),
+                                                   "lr": opt.param_groups[0]["lr"]})
 
     # Curiosity: regress log(mean one-step pose error per action step) of the trained dynamics model,
     # on scenarios it never saw; inputs are the states planning will give it (see planning_inputs).
@@ -426,11 +472,15 @@ def train(
                 "curiosity_loss": float(loss.detach()), "curiosity_val_loss": val,
                 "heldout_curiosity_loss": cur_loss(hold_samples), "lr": opt_c.param_groups[0]["lr"],
             })
+        elif (step + 1) % report_every(config.curiosity_steps) == 0:
+            report_training(step + 1, "curiosity", {"curiosity_loss": float(loss.detach()),
+                                                    "lr": opt_c.param_groups[0]["lr"]})
     cur.load_state_dict(best_state)
     cur.eval()
     models = TrainedModels(dynamics=dyn, curiosity=cur, env=env.name, meta={})
-    calib = heldout_calibration(models, env, states[hold_idx[:5000]], action[hold_idx[:5000]],
-                                np.asarray(data.states)[hold_idx[:5000].numpy()])
+    heldout = _heldout_pairs(models, env, states[hold_idx[:5000]], action[hold_idx[:5000]],
+                             np.asarray(data.states)[hold_idx[:5000].numpy()])
+    calib = calibration(heldout.predicted, heldout.actual, heldout.hit)
     last_dyn = next(r for r in reversed(history) if "heldout_dynamics_loss" in r)
     summary = {
         "train_seconds": time.perf_counter() - t0,
@@ -444,4 +494,18 @@ def train(
         **{f"heldout_{k}": v for k, v in calib.items()},
     }
     meta: dict[str, Any] = {"env": env.name, "dataset": dict(data.meta), "train": dataclasses.asdict(config)}
-    return TrainResult(models=dataclasses.replace(models, meta=meta), history=history, summary=summary)
+    return TrainResult(models=dataclasses.replace(models, meta=meta), history=history, summary=summary,
+                       heldout=heldout)
+
+
+def _heldout_pairs(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
+                   object_states: Any) -> HeldoutPairs:
+    """What :func:`mpcu.learn.targets.heldout_calibration` compares, per scenario (its predicted, actual and hits),
+    kept so the lab can draw the calibration scatter (``object_states [S, T + 1, N, F]``)."""
+    with torch.no_grad():
+        predicted = torch.cat([predicted_log_error(models, env.action_space, model_states[lo : lo + 1024, 0],
+                                                   action[lo : lo + 1024])
+                               for lo in range(0, len(action), 1024)])
+        actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
+    hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
+    return HeldoutPairs(predicted=predicted, actual=actual, hit=hit)

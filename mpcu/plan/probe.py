@@ -1,9 +1,11 @@
 """One layout under study: MPCu from a chosen force, then MuJoCo and the learned model side by side.
 
 This is the science behind the lab's interactive scene (paper, Figs. 3a and 5): a person picks
-an initial action (a force for the towers), MPCu ascends the curiosity model from it, and both
-actions are judged twice: by MuJoCo (the truth) and by the dynamics model's free-running
-prediction (what it believes). Any scene of the registry works here.
+an initial action (a force for the towers; an end-effector push mapped to torques for the arms), MPCu
+ascends the curiosity model from it, and both actions are judged twice: by MuJoCo (the truth) and by the
+dynamics model's free-running prediction (what it believes). By default the ascent that starts at the
+person's action is the only one (``restarts=1``), so what they chose and what MPCu chose are one path.
+Any scene of the registry works here.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from mpcu.envs import Layout, make_env
 from mpcu.envs.base import Env, Outcome
 from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
 from mpcu.learn.targets import scenario_errors
+from mpcu.plan.errormap import ErrorMap, error_map
 from mpcu.plan.objectives import curiosity_objective, predicted_log_error
 from mpcu.plan.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, gradient_budget, make_planner
 from mpcu.sim import Simulator
@@ -28,15 +31,17 @@ from mpcu.state import CATEGORY, LINVEL, N_FEATURES, POS, RPY, FloatArray, matri
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ProbeConfig:
-    """How the interactive scene searches from the dragged force."""
+    """How the interactive scene searches from the dragged action."""
 
     planner: str = "gradient"
     """Registered planner name."""
     iterations: int = 8
     """Gradient steps per restart (``gradient``); rounds (``cem``). The budget is what ``restarts`` such
     ascents cost."""
-    restarts: int = 32
-    """Starts of the gradient ascent: the first is the dragged action, the rest the scene's random samples."""
+    restarts: int = 1
+    """Starts of the gradient ascent: the first is the dragged action, the rest the scene's random samples. With
+    1 (the default) the answer is the ascent from the dragged action; with more, the best iterate of any
+    start, which may come from another start than the person's (:attr:`Plan.best_restart`)."""
     step_size: float = 0.2
     """First gradient step, as a fraction of the action set's radius (``max_force`` for a push)."""
     seed: int = 0
@@ -189,6 +194,23 @@ class Probe:
                                         torch.from_numpy(np.asarray(actions)).float())
             return np.asarray(value.double().numpy())
 
+    def predict(self, actions: FloatArray) -> FloatArray:
+        """The dynamics model's free-running prediction ``[B, T + 1, N, 13]`` of actions ``[B, H, A]`` from the
+        layout (object states; the first is the true start). The 3-D scene draws each iterate of an arm's
+        ascent from it: the end effector's path the model expects.
+
+        Raises:
+            NonFiniteError: the dynamics model returned a non-finite state.
+        """
+        space = self.env.action_space
+        action = torch.from_numpy(np.asarray(actions, dtype=float)).float()
+        with torch.no_grad():
+            predicted = self.models.dynamics.rollout(self.model_state.expand(len(action), *self.model_state.shape),
+                                                     space.per_step(action))
+        if not bool(torch.isfinite(predicted).all()):
+            raise NonFiniteError("the dynamics model returned a non-finite state")
+        return model_to_object_states(predicted, self.env.categories)
+
     def trials(self, actions: FloatArray) -> list[Trial]:
         """Simulate actions ``[B, H, A]`` in MuJoCo and predict them with the dynamics model.
 
@@ -204,15 +226,13 @@ class Probe:
         action = torch.from_numpy(actions).float()
         true_model = to_model_state(torch.from_numpy(rollouts.states).float())  # [B, T+1, N, 15]
         with torch.no_grad():
-            predicted = self.models.dynamics.rollout(self.model_state.expand(b, *self.model_state.shape),
-                                                     space.per_step(action))
             actual = torch.log(scenario_errors(self.models.dynamics, space, true_model, action))
+        predicted_states = self.predict(actions)
         curiosity = self.curiosity(actions)
-        if not (bool(torch.isfinite(predicted).all()) and bool(torch.isfinite(actual).all())):
+        if not bool(torch.isfinite(actual).all()):
             raise NonFiniteError("the dynamics model returned a non-finite state")
         if not np.all(np.isfinite(curiosity)):
             raise NonFiniteError("the curiosity model returned a non-finite value")
-        predicted_states = model_to_object_states(predicted, env.categories)
         return [
             Trial(
                 action=actions[i], true_states=rollouts.states[i], predicted_states=predicted_states[i],
@@ -221,3 +241,10 @@ class Probe:
             )
             for i in range(b)
         ]
+
+    def error_map(self, *, centre_action: FloatArray | None = None,
+                  resolution: tuple[int, int] = (24, 24)) -> ErrorMap:
+        """Where the model is wrong from this layout: :func:`mpcu.plan.errormap.error_map` on the probe's simulator
+        (``centre_action [H, A]``: a joint plane's origin, the person's action; ``resolution``: ``(n, m)`` cells)."""
+        return error_map(self.env, self.models.dynamics, self.models.curiosity, self.layout,
+                         centre_action=centre_action, resolution=resolution, simulator=self._sim)
