@@ -144,6 +144,7 @@ class Gateway:
         connect_timeout_s: float = 5.0,
         max_header_bytes: int = 32 * 1024,
         max_connections: int = 256,
+        response_headers: Callable[[RequestHead], list[tuple[str, str]]] | None = None,
     ) -> None:
         """Describe the gateway; nothing listens until :meth:`start`.
 
@@ -159,6 +160,8 @@ class Gateway:
             connect_timeout_s: how long to wait for the upstream to accept (then 502).
             max_header_bytes: the largest request head (then 431).
             max_connections: connections served at once; more are answered 503 and closed.
+            response_headers: headers to add to the final response to a forwarded (non-websocket) request, from
+                its head (the 3-D scene's link cookie); ``None``: add none.
         """
         self.policy, self.route = policy, route
         self.host, self.requested_port, self.port_tries = host, port, max(1, port_tries)
@@ -166,6 +169,7 @@ class Gateway:
         self.header_timeout_s, self.body_timeout_s = header_timeout_s, body_timeout_s
         self.connect_timeout_s = connect_timeout_s
         self.max_header_bytes, self.max_connections = max_header_bytes, max_connections
+        self.response_headers = response_headers
         self.log: collections.deque[tuple[str, str, int]] = collections.deque(maxlen=512)
         """The latest requests as (method, path, status): 0 when forwarded, else the refusal's status."""
         self.bytes_to_clients = 0
@@ -373,6 +377,9 @@ class Gateway:
             response = await up_reader.readuntil(b"\r\n\r\n")
             status = response[9:12]
             interim = status[:1] == b"1"  # "HTTP/1.1 1xx": 100 Continue and friends come before the answer
+            if not interim and self.response_headers is not None and (extra := self.response_headers(head)):
+                added = "".join(f"{k}: {v}\r\n" for k, v in extra).encode("latin-1")
+                response = response[:-2] + added + b"\r\n"
             await self._send(writer, response if interim else _closing(response))
             if not interim:
                 break

@@ -12,7 +12,7 @@ from fastapi import Depends, HTTPException, Request
 
 from app.db import JobStore, Status, StoreFullError
 from app.feed import JobFeed
-from app.gateway import Gateway, GatewayError, Upstream, forward_to
+from app.gateway import Gateway, GatewayError, RequestHead, Upstream, forward_to
 from app.jobs import Supervisor, redact_paths
 from app.security import AccessPolicy
 from app.settings import Settings
@@ -85,7 +85,8 @@ class Lab:
                                  sessions_max_bytes=s.scene_sessions_max_bytes).start()
         try:
             self.scene_gateway = Gateway(self.policy, forward_to(Upstream("127.0.0.1", self.scene.port)),
-                                         host=s.host, port=s.viser_port, port_tries=100, name="3-D scene").start()
+                                         host=s.host, port=s.viser_port, port_tries=100, name="3-D scene",
+                                         response_headers=_scene_link_cookie).start()
         except GatewayError:
             self.scene.stop()
             self.scene = None
@@ -163,3 +164,12 @@ def job_or_404(lab: Lab, job_id: str) -> dict[str, Any]:
     if job is None:
         raise HTTPException(404, f"no job {job_id[:80]!r}")
     return job
+
+
+def _scene_link_cookie(head: RequestHead) -> list[tuple[str, str]]:
+    """A scene page opened from a link (``?env=ENV&model=MODEL``) sets the cookie its websocket then carries
+    (:func:`app.scene.server.link_cookie`): viser's page drops the query string when it connects."""
+    from app.scene.server import link_cookie
+
+    cookie = link_cookie(head.target) if head.method == "GET" else None
+    return [("Set-Cookie", cookie)] if cookie else []

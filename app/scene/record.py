@@ -33,7 +33,7 @@ import rerun_bindings as bindings
 from app.palette import CHOSEN_RGB, USER_RGB, curiosity_colours
 from app.recording import _accepts_connections
 from app.scene.errormap import ErrorMapRecord, send_error_map
-from app.trajectories import SceneShapes, legend_markdown, send_trajectory
+from app.trajectories import GHOST_STYLE, POST_STYLE, PRE_STYLE, SceneShapes, legend_markdown, send_trajectory
 from mpcu.envs.actions import ActionSpace
 from mpcu.plan.probe import Trial
 from mpcu.state import FloatArray
@@ -377,13 +377,15 @@ def _send_plan(stream: rr.RecordingStream, index: int, plan: PlanRecord) -> None
         origins = np.tile(plan.origin, (k, 1))
         stream.log(f"{root}/force/iterates", rr.Arrows3D(origins=origins, vectors=plan.iterates * plan.arrow_scale,
                                                          colors=colours), static=True)
-        for name, force, rgb in (("dragged", plan.dragged, (150, 150, 150)), ("chosen", plan.chosen, (30, 180, 60))):
+        for name, force, rgb in (("dragged", plan.dragged, USER_RGB), ("chosen", plan.chosen, CHOSEN_RGB)):
             stream.log(f"{root}/force/{name}", rr.Arrows3D(origins=[plan.origin], vectors=[force * plan.arrow_scale],
                                                            colors=[rgb]), static=True)
     for label, trial in (("pre", plan.pre), ("post", plan.post)):
-        for source, states, alpha in (("mujoco", trial.true_states, 255), ("model", trial.predicted_states, 90)):
+        truth = PRE_STYLE if label == "pre" else POST_STYLE  # the viser scene's styles, from one palette
+        for source, states, style in (("mujoco", trial.true_states, truth), ("model", trial.predicted_states,
+                                                                              GHOST_STYLE)):
             send_trajectory(stream, f"{root}/{label}/{source}", states, shapes=plan.shapes, control_dt=plan.control_dt,
-                            world=label == "post" and source == "mujoco", alpha=alpha)
+                            world=label == "post" and source == "mujoco", style=style)
     lines = [f"# Plan {index}: {plan.planner} on {plan.env} with model `{plan.model}`", "",
              "| | pre-MPCu (dragged) | post-MPCu (chosen) |", "|---|---|---|"]
     space = plan.space
