@@ -12,6 +12,7 @@ stopped by its PID at the end.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import socket
 import subprocess
@@ -92,17 +93,12 @@ def shoot(page: Page, path: Path, *, full_page: bool = False, settle_ms: int = 1
     print(f"wrote {path.relative_to(REPO) if path.is_relative_to(REPO) else path}")
 
 
-def drag_canvas(page: Page, *, dx: int, dy: int) -> None:
-    """A mouse drag from the canvas centre (where the scene's camera frames the gizmo) by ``(dx, dy)`` pixels."""
-    box = page.locator("canvas").first.bounding_box()
-    assert box is not None
-    x, y = box["x"] + box["width"] * 0.4, box["y"] + box["height"] * 0.5
-    page.mouse.move(x, y)
-    page.mouse.down()
-    for k in range(1, 11):
-        page.mouse.move(x + dx * k / 10, y + dy * k / 10)
-        page.wait_for_timeout(30)
-    page.mouse.up()
+def dismiss_notices(page: Page) -> None:
+    """Close viser's notifications (software WebGL, in a headless browser), so they do not cover the scene."""
+    closers = ".mantine-Notification-closeButton, .mantine-Notification-root button, .mantine-CloseButton-root"
+    for button in page.locator(closers).all():
+        with contextlib.suppress(Exception):  # gone already, or not clickable: the shot is still worth taking
+            button.click(timeout=1000)
 
 
 def main() -> int:
@@ -173,7 +169,7 @@ def photograph(url: str, info: dict[str, Any], jobs: dict[str, dict[str, Any]], 
                 page.goto(f"{scene_url}?env={env}&model=default-{env}")
                 page.wait_for_selector("canvas", timeout=60_000)
                 page.wait_for_timeout(6000)
-                drag_canvas(page, dx=60, dy=-20)
+                dismiss_notices(page)
                 shoot(page, out / name, settle_ms=5000)
             _error_map(page, scene_url, out)
         context.close()
@@ -186,8 +182,15 @@ def _error_map(page: Page, scene_url: str, out: Path) -> None:
     page.goto(f"{scene_url}?env=tower2d&model=default-tower2d")
     page.wait_for_selector("canvas", timeout=60_000)
     page.wait_for_timeout(6000)
-    toggle = page.get_by_text("error map", exact=False).first
-    toggle.click()
+    dismiss_notices(page)
+    box = page.get_by_role("checkbox", name="Error map")
+    box.evaluate("e => e.scrollIntoView({block: 'center'})")
+    page.wait_for_timeout(300)
+    bounds = box.bounding_box()
+    assert bounds is not None
+    page.mouse.click(bounds["x"] + bounds["width"] / 2, bounds["y"] + bounds["height"] / 2)
+    page.get_by_text("Spearman").first.wait_for(timeout=120_000)
+    page.get_by_text("Spearman").first.evaluate("e => e.scrollIntoView({block: 'start'})")
     shoot(page, out / "scene-error-map.png", settle_ms=8000)
 
 

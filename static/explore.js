@@ -287,15 +287,17 @@
       }
     }
     const keys = groups.map((g) => `${g.key}:${g.label}:${colourOf(g)}`).join("|");
-    for (const { key: metric, title } of curves.metrics) {
-      let entry = board.plots.get(metric);
-      const data = columns(groups, metric);
-      if (!entry) {
+    // Every panel's node first, then the plots: a node measured before its neighbour exists spans the whole row.
+    for (const { key: metric } of curves.metrics) {
+      if (!board.plots.has(metric)) {
         const node = el("div", { class: "explore-plot", "data-metric": metric });
         holder.append(node);
-        entry = { node, plot: null, keys: null };
-        board.plots.set(metric, entry);
+        board.plots.set(metric, { node, plot: null, keys: null });
       }
+    }
+    for (const { key: metric, title } of curves.metrics) {
+      const entry = board.plots.get(metric);
+      const data = columns(groups, metric);
       const width = Math.max(280, entry.node.clientWidth || holder.clientWidth / 2 - 12);
       if (entry.keys !== keys) { // another set of series: build the plot again
         if (entry.plot) entry.plot.destroy();

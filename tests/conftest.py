@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -33,3 +34,17 @@ def browser(tmp_path: Path) -> Iterator[Browser]:
     ``browser.blocked`` (tests/browsers.py)."""
     with hermetic_browser(tmp_path / "profile", viewport=(1440, 900)) as browser:
         yield browser
+
+
+@pytest.fixture
+def scene_server(tmp_path: Path) -> Iterator[Any]:
+    """The 3-D scene's viser server in-process (so a test sees what it received), serving the shipped models."""
+    from app.scene import ModelCatalog, SceneServer
+    from mpcu.storage import default_run_dir
+
+    catalog = ModelCatalog(lambda env: [(f"default-{env}", "shipped")], lambda model_id, env: default_run_dir(env))
+    server = SceneServer(catalog, port=0, sessions_dir=tmp_path / "sessions").start()
+    try:
+        yield server
+    finally:
+        server.stop()

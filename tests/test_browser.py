@@ -7,7 +7,6 @@ import math
 import re
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 from urllib.parse import urljoin, urlsplit
 
@@ -152,17 +151,6 @@ def test_dashboard_trains_a_job_from_the_form(lab_url: str, browser: Browser) ->
 # The interactive 3-D scene, served in-process so the test can see what the server received
 # ---------------------------------------------------------------------------------------------------------
 
-@pytest.fixture
-def scene_server(tmp_path: Path) -> Iterator[Any]:
-    from app.scene import ModelCatalog, SceneServer
-    from mpcu.storage import default_run_dir
-
-    catalog = ModelCatalog(lambda env: [(f"default-{env}", "shipped")], lambda model_id, env: default_run_dir(env))
-    server = SceneServer(catalog, port=0, sessions_dir=tmp_path / "sessions").start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 def _project(camera: Any, point: np.ndarray) -> tuple[float, float]:

@@ -15,10 +15,9 @@ import pytest
 from PIL import Image
 from playwright.sync_api import Page, Route, expect, sync_playwright
 
-from app.scene import ModelCatalog, SceneServer
+from app.scene import SceneServer
 from app.scene.errormap import marks_of, render
 from app.scene.session import Session
-from mpcu.storage import default_run_dir
 from tests.test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, LOOPBACK_HOSTS, console_errors
 
 MAP_TIMEOUT_S = 240.0
@@ -29,14 +28,6 @@ UI_TIMEOUT_MS = 60_000
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
 
 
-@pytest.fixture
-def scene_server(tmp_path: Path) -> Iterator[SceneServer]:
-    catalog = ModelCatalog(lambda env: [(f"default-{env}", "shipped")], lambda model_id, env: default_run_dir(env))
-    server = SceneServer(catalog, port=0, sessions_dir=tmp_path / "sessions").start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 @pytest.fixture

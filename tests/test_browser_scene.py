@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import time
 import urllib.parse
-from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,17 +25,6 @@ from tests.test_browser import (  # the browser fixture and the helpers of the d
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
 
 
-@pytest.fixture
-def scene_server(tmp_path: Path) -> Iterator[Any]:
-    from app.scene import ModelCatalog, SceneServer
-    from mpcu.storage import default_run_dir
-
-    catalog = ModelCatalog(lambda env: [(f"default-{env}", "shipped")], lambda model_id, env: default_run_dir(env))
-    server = SceneServer(catalog, port=0, sessions_dir=tmp_path / "sessions").start()
-    try:
-        yield server
-    finally:
-        server.stop()
 
 
 def _wait(page: Page, condition: Any, timeout_s: float, what: str) -> None:

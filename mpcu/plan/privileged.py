@@ -39,7 +39,7 @@ import mujoco
 import numpy as np
 import numpy.typing as npt
 
-from mpcu.envs._arm import ArmEnv
+from mpcu.envs._arm import ArmEnv, end_effector_point
 from mpcu.envs.base import Env, Layout
 from mpcu.envs.tower import TowerEnv
 from mpcu.state import FloatArray
@@ -143,21 +143,8 @@ def _arm_facts(env: ArmEnv) -> _Arm:
     low, high = np.asarray(env.joint_ranges, dtype=float).T
     return _Arm(joints=tuple(joints), qpos=np.asarray([m.jnt_qposadr[j] for j in joints], dtype=np.intp),
                 dof=np.asarray([m.jnt_dofadr[j] for j in joints], dtype=np.intp), low=low, high=high,
-                torque=np.asarray(env.torque_limits, dtype=float), body=body, point=_end_effector_point(m, body))
+                torque=np.asarray(env.torque_limits, dtype=float), body=body, point=end_effector_point(m, body))
 
-
-def _end_effector_point(model: mujoco.MjModel, body: int) -> FloatArray:
-    """The body's first site if it has one (``fingertip``), else the far end of its first geom along the geom's x."""
-    for s in range(model.nsite):
-        if int(model.site_bodyid[s]) == body:
-            return np.array(model.site_pos[s], dtype=float)
-    for g in range(model.ngeom):
-        if int(model.geom_bodyid[g]) == body:
-            rot = np.zeros(9)
-            mujoco.mju_quat2Mat(rot, model.geom_quat[g])
-            centre, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
-            return np.asarray(model.geom_pos[g] + rot.reshape(3, 3) @ (centre + np.array([half[0], 0.0, 0.0])))
-    raise ValueError(f"body {model.body(body).name!r} has neither a site nor a geom to push with")
 
 
 def _end_effector(data: mujoco.MjData, arm: _Arm) -> FloatArray:
