@@ -29,7 +29,8 @@ from app.db import JobStore, Status, StoreFullError, TransitionError, is_disk_fu
 from mpcu.data import GenerateConfig
 from mpcu.evaluate import EvalJobConfig
 from mpcu.explore.config import ExploreConfig
-from mpcu.learn.train import HeldoutPairs, TrainJobConfig
+from mpcu.learn.targets import HeldoutPairs
+from mpcu.learn.train import TrainJobConfig
 from mpcu.storage import remove_scratch
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=256, strict=True)

@@ -113,9 +113,22 @@ def calibration(predicted: torch.Tensor, actual: torch.Tensor, hit: torch.Tensor
     return out
 
 
-def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
-                        object_states: Any) -> dict[str, float]:
-    """Calibration of what MPCu ascends on scenarios neither model trained on.
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class HeldoutPairs:
+    """Per held-out scenario (at most 5000), what the summary's calibration figures are computed from."""
+
+    predicted: torch.Tensor
+    """``[S]`` what MPCu ascends: the curiosity over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`)."""
+    actual: torch.Tensor
+    """``[S]`` ``log`` of the dynamics model's mean one-step pose error on MuJoCo's trajectory."""
+    hit: torch.Tensor
+    """``[S]`` bool: an object moved."""
+
+
+
+def heldout_pairs(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
+                  object_states: Any) -> HeldoutPairs:
+    """What MPCu ascends beside what it should have, per scenario neither model trained on.
 
     Predicted: the objective over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`, along the
     dynamics model's own rollout); actual: ``log`` of the dynamics model's mean one-step error on
@@ -127,4 +140,11 @@ def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Ten
                                for lo in range(0, len(action), 1024)])
         actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
     hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
-    return calibration(predicted, actual, hit)
+    return HeldoutPairs(predicted=predicted, actual=actual, hit=hit)
+
+
+def heldout_calibration(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
+                        object_states: Any) -> dict[str, float]:
+    """Calibration (:func:`calibration`) of :func:`heldout_pairs`: Spearman and bias, overall and on hits and misses."""
+    pairs = heldout_pairs(models, env, model_states, action, object_states)
+    return calibration(pairs.predicted, pairs.actual, pairs.hit)

@@ -27,7 +27,7 @@ import torch
 
 from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import check_env_name, make_env
-from mpcu.envs.base import Env, displacement_outcome
+from mpcu.envs.base import Env
 from mpcu.learn.models import (
     MODEL_KINDS,
     CuriosityModel,
@@ -41,14 +41,14 @@ from mpcu.learn.models import (
     to_model_state,
 )
 from mpcu.learn.targets import (
+    HeldoutPairs,
     Transitions,
     calibration,
+    heldout_pairs,
     planning_inputs,
-    scenario_errors,
     transitions,
     window_errors,
 )
-from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.storage import Dataset
 
@@ -134,18 +134,6 @@ class TrainJobConfig(TrainConfig):
 
 PHASES = ("dynamics", "curiosity")
 """The phases :func:`train` reports through ``on_progress``, in order; each counts its own optimiser ``"steps"``."""
-
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class HeldoutPairs:
-    """Per held-out scenario (at most 5000), what the summary's calibration figures are computed from."""
-
-    predicted: torch.Tensor
-    """``[S]`` what MPCu ascends: the curiosity over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`)."""
-    actual: torch.Tensor
-    """``[S]`` ``log`` of the dynamics model's mean one-step pose error on MuJoCo's trajectory."""
-    hit: torch.Tensor
-    """``[S]`` bool: an object moved."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -478,8 +466,8 @@ def train(
     cur.load_state_dict(best_state)
     cur.eval()
     models = TrainedModels(dynamics=dyn, curiosity=cur, env=env.name, meta={})
-    heldout = _heldout_pairs(models, env, states[hold_idx[:5000]], action[hold_idx[:5000]],
-                             np.asarray(data.states)[hold_idx[:5000].numpy()])
+    heldout = heldout_pairs(models, env, states[hold_idx[:5000]], action[hold_idx[:5000]],
+                            np.asarray(data.states)[hold_idx[:5000].numpy()])
     calib = calibration(heldout.predicted, heldout.actual, heldout.hit)
     last_dyn = next(r for r in reversed(history) if "heldout_dynamics_loss" in r)
     summary = {
@@ -496,16 +484,3 @@ def train(
     meta: dict[str, Any] = {"env": env.name, "dataset": dict(data.meta), "train": dataclasses.asdict(config)}
     return TrainResult(models=dataclasses.replace(models, meta=meta), history=history, summary=summary,
                        heldout=heldout)
-
-
-def _heldout_pairs(models: TrainedModels, env: Env, model_states: torch.Tensor, action: torch.Tensor,
-                   object_states: Any) -> HeldoutPairs:
-    """What :func:`mpcu.learn.targets.heldout_calibration` compares, per scenario (its predicted, actual and hits),
-    kept so the lab can draw the calibration scatter (``object_states [S, T + 1, N, F]``)."""
-    with torch.no_grad():
-        predicted = torch.cat([predicted_log_error(models, env.action_space, model_states[lo : lo + 1024, 0],
-                                                   action[lo : lo + 1024])
-                               for lo in range(0, len(action), 1024)])
-        actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
-    hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
-    return HeldoutPairs(predicted=predicted, actual=actual, hit=hit)
