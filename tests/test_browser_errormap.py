@@ -8,17 +8,16 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 import numpy as np
 import pytest
 from PIL import Image
-from playwright.sync_api import Page, Route, expect, sync_playwright
+from playwright.sync_api import Page, expect
 
 from app.scene import SceneServer
 from app.scene.errormap import marks_of, render
 from app.scene.session import Session
-from tests.test_browser import ARTIFACTS, CHROMIUM, CHROMIUM_ARGS, LOOPBACK_HOSTS, console_errors
+from tests.browsers import ARTIFACTS, CHROMIUM, console_errors, hermetic_browser
 
 MAP_TIMEOUT_S = 240.0
 """576 MuJoCo scenarios: about 2 s on two idle cores, 30 s when other test runs share them."""
@@ -28,30 +27,12 @@ UI_TIMEOUT_MS = 60_000
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
 
 
-
-
 @pytest.fixture
 def page(tmp_path: Path) -> Iterator[tuple[Page, list[str]]]:
     """A page of Debian's Chromium with a fresh profile; requests off loopback are aborted and listed."""
-    blocked: list[str] = []
-
-    def only_loopback(route: Route) -> None:
-        if urlsplit(route.request.url).hostname in LOOPBACK_HOSTS:
-            route.continue_()
-        else:
-            blocked.append(route.request.url)
-            route.abort()
-
-    with sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-            viewport={"width": 1440, "height": 900})
-        context.set_default_timeout(120_000)  # software WebGL on two shared cores
-        try:
-            context.route("**/*", only_loopback)
-            yield context.new_page(), blocked
-        finally:
-            context.close()
+    with hermetic_browser(tmp_path / "profile") as browser:
+        browser.context.set_default_timeout(120_000)  # software WebGL on two shared cores
+        yield browser.context.new_page(), browser.blocked
 
 
 def wait_for(condition: Any, timeout_s: float, what: str) -> None:
