@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from mpcu.envs import ENV_NAMES, SCENE_NAMES, make_env
 from mpcu.explore.config import STRATEGY_NAMES
-from mpcu.learn.models import MODEL_KINDS
+from mpcu.learn.models import ATTENTIONS, MODEL_KINDS
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -146,7 +146,7 @@ def _train_cmd(args: argparse.Namespace) -> None:
             raise CliError("train needs --data FILE and --out RUN_DIR (or --preset default --env ENV)")
         data, out = load_dataset(args.data), Path(args.out)
         overrides = {k: getattr(args, k) for k in ("steps", "curiosity_steps", "batch_size", "seed", "hidden",
-                                                   "model", "rollout_steps")
+                                                   "model", "rollout_steps", "attention", "input_noise")
                      if getattr(args, k) is not None}
         config = dataclasses.replace(TrainConfig(), **overrides)
     if args.env is not None and data.meta["env"] != args.env:
@@ -354,6 +354,10 @@ def build_parser() -> argparse.ArgumentParser:
                    f"default {trained.model})")
     t.add_argument("--rollout-steps", type=_positive, help="train on k-step open-loop rollouts (default "
                    f"{trained.rollout_steps}: one step)")
+    t.add_argument("--attention", choices=ATTENTIONS, help="the transformer's attention over the other objects: "
+                   f"softmax, or sigmoid gates whose messages add (default {trained.attention})")
+    t.add_argument("--input-noise", type=float, help="noise injection: input noise in per-step changes (default "
+                   f"{trained.input_noise:g}: none)")
     t.set_defaults(func=_train_cmd)
 
     v = sub.add_parser("evaluate", help="plan actions and measure interaction in MuJoCo",

@@ -1,12 +1,18 @@
 """The object-centric transformer against the MLP on tower2d, at an equal training budget; prints a table, writes JSON.
 
-Every variant (``KIND:ROLLOUT_STEPS``: the model and ``TrainConfig.rollout_steps``) trains on the same
+Every variant (``KIND[-ATTENTION]:ROLLOUT_STEPS[:NOISE]``: the model, the transformer's
+``TrainConfig.attention``, ``TrainConfig.rollout_steps`` and ``TrainConfig.input_noise``) trains on the same
 generated scenarios with the same optimiser steps and transitions per step (only the model, its width and
 the rollout length differ), then is scored on the fixed interaction-rich test set
 (:func:`mpcu.learn.testsets.fixed_cases`, ``aimed``) by :func:`mpcu.learn.errors.model_errors`: the
 20-step open-loop rollout error and the one-step errors of the boxes. The transformer, trained on three
 boxes, is also scored on towers of four and five boxes (the MLP refuses them: its input has a fixed size).
 Each transformer is checked against the best MLP variant.
+
+Two more figures say what a rollout error is worth on this chaotic test set: the error of every model at
+``HORIZONS`` steps (the targets are at 20), and MuJoCo's own sensitivity (:func:`chaos_floor`): the same
+scenarios simulated again with every force scaled by ``1 + eps * N(0, 1)``, scored against the originals
+as if they were a model's rollout. A model whose predicted push is off by ``eps`` cannot do better.
 
     OMP_NUM_THREADS=1 .venv/bin/python scripts/transformer_vs_mlp.py --out runs/transformer_vs_mlp
 """
@@ -26,8 +32,9 @@ import torch
 from mpcu.data import GenerateConfig, generate
 from mpcu.envs import TowerConfig, TowerEnv, make_env
 from mpcu.envs.base import Env
-from mpcu.learn.errors import model_errors
-from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
+from mpcu.evaluate import Cases
+from mpcu.learn.errors import SimulatedCases, _errors, score_errors, simulate_cases
+from mpcu.learn.models import M_POS, M_ROT, TrainedModels, adapt_to_scene, to_model_state
 from mpcu.learn.testsets import fixed_cases
 from mpcu.learn.train import TrainConfig, train
 from mpcu.sim import simulate
@@ -38,6 +45,10 @@ TARGET_ROLLOUT_RATIO = 0.5
 """The issue's target: the transformer's 20-step rollout error at most this times the MLP's (3 boxes)."""
 TARGET_GROWTH = 2.0
 """The issue's target: trained on 3 boxes, its error on 4 and 5 boxes at most this times its error on 3."""
+HORIZONS = (1, 5, 10, 20)
+"""Open-loop steps at which the rollout errors are also reported (the scenarios have 20)."""
+CHAOS_EPS = (1e-4, 1e-3, 1e-2)
+"""Relative force perturbations of :func:`chaos_floor`."""
 
 
 def tower(boxes: int) -> Env:
@@ -51,12 +62,34 @@ def tower(boxes: int) -> Env:
         return TowerEnv(name, TowerConfig(dims=2, n_boxes=boxes))
 
 
-def score(models: TrainedModels, env: Env, cases: int) -> dict[str, Any]:
-    """``model_errors(...).summary()`` on the scene's aimed test set, or why the model refused it."""
+def score(models: TrainedModels, env: Env, cases: SimulatedCases) -> dict[str, Any]:
+    """``score_errors(...).summary()`` on the scene's simulated test cases plus the errors at :data:`HORIZONS`,
+    or why the model refused the scene."""
     try:
-        return model_errors(models, env, fixed_cases(env, "aimed", n=cases), nthread=1).summary()
+        out = score_errors(models, env, cases).summary()
+        bound = adapt_to_scene(models, env).dynamics
     except ValueError as exc:
         return {"refused": str(exc)}
+    with torch.no_grad():
+        rolled = bound.rollout(cases.true[:, 0], env.action_space.per_step(cases.action))
+    out["horizons"] = horizon_errors(env, rolled, cases.true)
+    return out
+
+
+def horizon_errors(env: Env, pred: torch.Tensor, true: torch.Tensor) -> dict[str, list[float]]:
+    """Mean position (sizes) and rotation (rad) errors of the targets at :data:`HORIZONS` of ``[B, T + 1, N, 15]``."""
+    targets = list(env.targets)
+    sizes = torch.tensor([env.rows[i].size for i in targets], dtype=torch.float32)
+    pos, rot = _errors(pred[:, list(HORIZONS)][:, :, targets], true[:, list(HORIZONS)][:, :, targets], sizes)
+    return {"position": pos.mean((0, 2)).tolist(), "rotation": rot.mean((0, 2)).tolist()}
+
+
+def chaos_floor(env: Env, cases: Cases, true: SimulatedCases, eps: float) -> dict[str, list[float]]:
+    """MuJoCo against itself: the cases rerun with every force scaled by ``1 + eps * N(0, 1)`` (seed 0)."""
+    action = np.asarray(cases.action, dtype=float)
+    noise = np.random.default_rng(0).standard_normal(action.shape)
+    other = simulate_cases(env, dataclasses.replace(cases, action=action * (1 + eps * noise)), nthread=1)
+    return horizon_errors(env, other.true, true.true)
 
 
 def stay_put(env: Env, cases: int) -> dict[str, float]:
@@ -78,8 +111,8 @@ def main() -> None:
     p.add_argument("--n", type=int, default=4000, help="training scenarios to generate")
     p.add_argument("--steps", type=int, default=3000, help="dynamics optimiser steps (every model)")
     p.add_argument("--batch-size", type=int, default=512, help="transitions per step (every model)")
-    p.add_argument("--variants", default="mlp:1,mlp:4,transformer:1,transformer:4",
-                   help="comma-separated KIND:ROLLOUT_STEPS to train")
+    p.add_argument("--variants", default="mlp:1,mlp:4,transformer:1,transformer:4,transformer-sigmoid:1,"
+                   "transformer-sigmoid:4", help="comma-separated KIND[-ATTENTION]:ROLLOUT_STEPS[:NOISE] to train")
     p.add_argument("--mlp-hidden", type=int, default=256, help="the MLP's width (the shipped models': 256)")
     p.add_argument("--mlp-layers", type=int, default=3)
     p.add_argument("--hidden", type=int, default=64, help="the transformer's token width")
@@ -97,24 +130,32 @@ def main() -> None:
                        eval_every=max(1, args.steps // 5))
     sizes = {"mlp": (args.mlp_hidden, args.mlp_layers), "transformer": (args.hidden, args.layers)}
     scenes = {boxes: tower(boxes) for boxes in (3, 4, 5)}
-    results: dict[str, Any] = {"args": vars(args), "models": {},
+    tests = {boxes: fixed_cases(env, "aimed", n=args.cases) for boxes, env in scenes.items()}
+    simulated = {boxes: simulate_cases(env, tests[boxes], nthread=1) for boxes, env in scenes.items()}
+    floors = {str(boxes): {f"{eps:g}": chaos_floor(env, tests[boxes], simulated[boxes], eps) for eps in CHAOS_EPS}
+              for boxes, env in scenes.items()}
+    results: dict[str, Any] = {"args": vars(args), "models": {}, "chaos_floor": floors,
                                "stay_put": {str(boxes): stay_put(env, args.cases) for boxes, env in scenes.items()}}
     for variant in args.variants.split(","):
-        kind, k = variant.split(":")
+        model, k, *rest = variant.split(":")
+        kind, _, attention = model.partition("-")
+        noise = float(rest[0]) if rest else 0.0
         hidden, layers = sizes[kind]
-        config = dataclasses.replace(base, model=kind, hidden=hidden, layers=layers, rollout_steps=int(k))
+        config = dataclasses.replace(base, model=kind, hidden=hidden, layers=layers, rollout_steps=int(k),
+                                     input_noise=noise, attention=attention or "softmax")
         t0 = time.perf_counter()
         trained = train(data, config)
         dyn_seconds = next(r["elapsed_s"] for r in trained.history if r["step"] == config.steps)
-        label = f"{kind} k={k}"
-        save_run(out / f"run-{kind}-k{k}", trained.models, history=trained.history, summary=trained.summary)
+        label = f"{model} k={k}" + (f" noise={noise:g}" if noise else "")
+        run_dir = out / (f"run-{model}-k{k}" + (f"-noise{noise:g}" if noise else ""))
+        save_run(run_dir, trained.models, history=trained.history, summary=trained.summary)
         row: dict[str, Any] = {
             "kind": kind, "train_config": dataclasses.asdict(config), "dynamics_train_s": dyn_seconds,
             "train_s": time.perf_counter() - t0,
             "parameters": sum(q.numel() for q in trained.models.dynamics.parameters()),
             "heldout_dynamics_pose_error": trained.summary["heldout_dynamics_pose_error"],
         }
-        row["scenes"] = {str(boxes): score(trained.models, env, args.cases) for boxes, env in scenes.items()}
+        row["scenes"] = {str(boxes): score(trained.models, env, simulated[boxes]) for boxes, env in scenes.items()}
         results["models"][label] = row
         (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     print(table(results))
@@ -126,18 +167,31 @@ def main() -> None:
 
 def table(results: dict[str, Any]) -> str:
     """One line per model and scene: the boxes' errors (positions in box edges, rotations in radians)."""
-    head = f"{'model':<16}{'boxes':>6}{'params':>8}{'train_s':>8}" + "".join(f"{f:>18}" for f in FIGURES)
+    head = f"{'model':<26}{'boxes':>6}{'params':>8}{'train_s':>8}" + "".join(f"{f:>18}" for f in FIGURES)
     lines = [head, "-" * len(head)]
     for label, row in results["models"].items():
         for boxes, s in row["scenes"].items():
-            start = f"{label:<16}{boxes:>6}{row['parameters']:>8}{row['dynamics_train_s']:>8.0f}"
+            start = f"{label:<26}{boxes:>6}{row['parameters']:>8}{row['dynamics_train_s']:>8.0f}"
             if "refused" in s:
                 lines.append(f"{start}  refused: {s['refused']}")
             else:
                 lines.append(start + "".join(f"{s[f]:>18.4f}" for f in FIGURES))
     for boxes, s in results["stay_put"].items():
-        lines.append(f"{'no motion':<16}{boxes:>6}{'':>16}" + "".join(f"{s[f]:>18.4f}" for f in FIGURES[:2]))
+        lines.append(f"{'no motion':<26}{boxes:>6}{'':>16}" + "".join(f"{s[f]:>18.4f}" for f in FIGURES[:2]))
+    steps = "/".join(str(h) for h in HORIZONS)
+    lines += ["", f"rollout error after {steps} steps: position (sizes) | rotation (rad)"]
+    for label, row in results["models"].items():
+        for boxes, s in row["scenes"].items():
+            if "horizons" in s:
+                lines.append(f"{label:<26}{boxes:>3} boxes  " + _horizons(s["horizons"]))
+    for boxes, floors in results["chaos_floor"].items():
+        for eps, h in floors.items():
+            lines.append(f"{'MuJoCo, force x(1+' + eps + 'N)':<26}{boxes:>3} boxes  " + _horizons(h))
     return "\n".join(lines)
+
+
+def _horizons(h: dict[str, list[float]]) -> str:
+    return " ".join(f"{v:6.3f}" for v in h["position"]) + "  | " + " ".join(f"{v:6.3f}" for v in h["rotation"])
 
 
 def checks(results: dict[str, Any]) -> dict[str, Any]:
@@ -146,6 +200,12 @@ def checks(results: dict[str, Any]) -> dict[str, Any]:
     out: dict[str, Any] = {"lines": []}
     mlps = [label for label, row in models.items() if row["kind"] == "mlp"]
     best = min(mlps, key=lambda label: models[label]["scenes"]["3"]["rollout_position"]) if mlps else None
+    if best is not None:
+        for f in ("position", "rotation"):
+            goal = TARGET_ROLLOUT_RATIO * models[best]["scenes"]["3"][f"rollout_{f}"]
+            floor = {eps: h[f][-1] for eps, h in results["chaos_floor"]["3"].items()}
+            out["lines"].append(f"the 0.5x target, 3 boxes, rollout {f}: {goal:.3f}; MuJoCo itself with its forces "
+                                "off by " + ", ".join(f"{eps}: {v:.3f}" for eps, v in floor.items()))
     for label, row in models.items():
         if row["kind"] != "transformer":
             continue

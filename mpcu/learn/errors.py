@@ -98,14 +98,19 @@ def model_errors(models: TrainedModels, env: Env, cases: Cases, *, nthread: int 
     Raises:
         ValueError: the model was trained on another scene.
     """
-    models = adapt_to_scene(models, env)  # the same models; a transformer bound to another tower's rows
+    models = adapt_to_scene(models, env)  # checked before MuJoCo runs
     return score_errors(models, env, simulate_cases(env, cases, nthread=nthread))
 
 
 def score_errors(models: TrainedModels, env: Env, cases: SimulatedCases) -> CaseErrors:
-    """Score ``models.dynamics`` on cases already simulated in ``env`` (the module docstring)."""
+    """Score ``models.dynamics`` on cases already simulated in ``env`` (the module docstring).
+
+    Raises:
+        ValueError: the cases were simulated in another scene, or the models cannot predict ``env``.
+    """
     if cases.env != env.name:
         raise ValueError(f"the cases were simulated in {cases.env}, not {env.name}")
+    models = adapt_to_scene(models, env)  # the same models; a transformer bound to another tower's rows
     space = env.action_space
     true, act = cases.true, cases.action
     targets = list(env.targets)

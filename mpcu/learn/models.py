@@ -29,6 +29,8 @@ if TYPE_CHECKING:
 MODEL_FEATURES = 15
 MODEL_KINDS = ("mlp", "transformer")
 """The dynamics architectures :func:`make_dynamics` builds."""
+ATTENTIONS = ("softmax", "sigmoid")
+"""How the transformer weighs the other objects (:attr:`ModelConfig.attention`)."""
 M_POS = slice(0, 3)
 M_ROT = slice(6, 12)
 
@@ -93,10 +95,17 @@ class ModelConfig:
     height_cap: float = 0.0
     """Metres: the transformer's tokens see heights ``z`` above this as this (smoothly), so the floor acts only on
     what is near it and a taller tower's upper boxes are told apart by their relations alone; 0 for the MLP."""
+    attention: str = "softmax"
+    """The transformer's weights over the other objects (:data:`ATTENTIONS`): ``softmax``, normalised over them
+    (checkpoints older than the field), or ``sigmoid``, each pair gated on its own and the messages summed, as
+    forces add, so a box with another box above it gets a message it never had to share (Ramapuram et al. 2024's
+    sigmoid attention; sum aggregation as in interaction networks)."""
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
             raise ValueError(f"kind must be one of {', '.join(MODEL_KINDS)}, got {self.kind!r}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
         if self.kind == "transformer" and len(self.categories) != self.n_objects:
             raise ValueError(f"categories must name each of the {self.n_objects} rows' category, got {self.categories}")
 

@@ -29,6 +29,7 @@ from mpcu.checks import LR_LIMIT, NonFiniteError, check_seed
 from mpcu.envs import check_env_name, make_env
 from mpcu.envs.base import Env
 from mpcu.learn.models import (
+    ATTENTIONS,
     MODEL_KINDS,
     CuriosityModel,
     Dynamics,
@@ -83,6 +84,14 @@ class TrainConfig:
     """Control steps of each training window: 1 learns single steps; ``k > 1`` learns ``k``-step open-loop
     rollouts from true states (each step's target: the change back to the true state; ``batch_size // k``
     windows per step, so each step still sees ``batch_size`` transitions)."""
+    attention: str = "softmax"
+    """The transformer's attention over the other objects, ``softmax`` or ``sigmoid``
+    (:attr:`mpcu.learn.models.ModelConfig.attention`); the MLP has none."""
+    input_noise: float = 0.0
+    """Noise injection (as GNS, Sanchez-Gonzalez et al. 2020): each training input state gets Gaussian noise of
+    this many times each feature's per-step change (its std over the training transitions; features that never
+    change get none), and the target is the change from the noisy state to the true next one, so the model
+    learns to pull a drifting rollout back instead of compounding its own errors. 0: clean inputs."""
 
     def __post_init__(self) -> None:
         for name in ("steps", "curiosity_steps", "batch_size", "hidden", "layers", "eval_every", "rollout_steps"):
@@ -90,6 +99,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.model not in MODEL_KINDS:
             raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
         if self.model == "transformer" and self.hidden % 4:
             raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
@@ -98,6 +109,8 @@ class TrainConfig:
             raise ValueError(f"curiosity_fraction must be in (0, 1 - holdout), got {self.curiosity_fraction}")
         if not (math.isfinite(self.lr) and 0 < self.lr <= LR_LIMIT):
             raise ValueError(f"lr must be in (0, {LR_LIMIT:g}], got {self.lr}")
+        if not (math.isfinite(self.input_noise) and 0.0 <= self.input_noise <= 10.0):
+            raise ValueError(f"input_noise must be in [0, 10], got {self.input_noise}")
         check_seed(self.seed)
 
 
@@ -175,7 +188,8 @@ HEIGHT_CAP_SIZES = 1.5
 (``z = 0`` in every scene) touches a body, or is reached in one control step, only below about that."""
 
 
-def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp") -> ModelConfig:
+def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
+                     attention: str = "softmax") -> ModelConfig:
     """The models' sizes and units for a scene (its rows, action scale, translation invariance)."""
     transformer = kind == "transformer"
     bodies = [r.size for r in env.rows if r.kind == "body"]
@@ -184,6 +198,7 @@ def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp") -
         action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
         hidden=hidden, layers=layers, categories=env.categories if transformer else (),
         height_cap=HEIGHT_CAP_SIZES * max(bodies) if transformer and bodies else 0.0,
+        attention=attention if transformer else "softmax",
     )
 
 
@@ -203,6 +218,12 @@ class _Windows:
         scenario, first = flat // starts, flat % starts
         steps = first[:, None] + torch.arange(self.k + 1)
         return (self.states[scenario[:, None], steps], self.actions[scenario[:, None], steps[:, :-1]])
+
+
+def _change_scale(tr: Transitions) -> torch.Tensor:
+    """``[N, 15]`` each feature's std of its one-step change over ``tr``; 0 where it never changes."""
+    std = (tr.next_state - tr.state).double().std(0).float()
+    return torch.where(std > 1e-6, std, torch.zeros_like(std))
 
 
 def rollout_loss(dynamics: Dynamics, true: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -307,7 +328,8 @@ def train(
                          f"{space.describe()}: regenerate it")
     gen = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)  # layer initialisation; the one global seed, at the edge
-    model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers, kind=config.model)
+    model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers, kind=config.model,
+                                 attention=config.attention)
     if init is not None:
         _check_init(init, env, model_cfg)
     if config.rollout_steps > space.steps:
@@ -335,6 +357,7 @@ def train(
     else:
         dyn = _trainable_copy(init.dynamics)
     windows = _Windows(states[train_idx], per_step[train_idx], config.rollout_steps)
+    noise_scale = config.input_noise * _change_scale(tr)
     history: list[dict[str, float]] = []
     t0 = time.perf_counter()
 
@@ -381,7 +404,11 @@ def train(
         if config.rollout_steps == 1:
             idx = torch.randint(len(tr.state), (config.batch_size,), generator=gen)
             batch = Transitions(tr.state[idx], tr.action[idx], tr.next_state[idx])
-            loss = dyn_loss(batch)
+            if config.input_noise > 0:
+                noisy = batch.state + torch.randn(batch.state.shape, generator=gen) * noise_scale
+                loss = dyn_loss(Transitions(noisy, batch.action, batch.next_state))
+            else:
+                loss = dyn_loss(batch)
         else:
             true, acts = windows.sample(max(1, config.batch_size // config.rollout_steps), generator=gen)
             loss = rollout_loss(dyn, true, acts)

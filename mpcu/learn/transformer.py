@@ -14,6 +14,8 @@ boxes it predicts a tower of five. One control step, for model states ``[B, N, 1
    of their relation (:data:`RELATION_FEATURES`; relative-position attention, Shaw et al. 2018) and
    logits decaying with their distance at a learned rate per head (ALiBi, Press et al. 2022): contact
    depends on where objects are relative to each other, and far objects matter less, however many.
+   The logits become weights by a softmax over ``j`` or, with ``config.attention == "sigmoid"``, by a
+   sigmoid per pair over the other objects, whose messages then add up (:attr:`ModelConfig.attention`).
 3. **decode**: each token's category MLP outputs its row's normalised state change (a residual, like
    :class:`mpcu.learn.models.DynamicsModel`), un-normalised per category (features constant in the
    training data stay constant: :class:`CategoryNormaliser`).
@@ -38,6 +40,8 @@ HEADS = 4
 """Attention heads of every block (the width must be a multiple)."""
 RELATION_FEATURES = 10
 """``p_j - p_i (3), v_j - v_i (3), |p_j - p_i|``, and ``p_j - p_i`` in ``i``'s body frame (3)."""
+SIGMOID_BIAS = -2.0
+"""Added to every sigmoid-attention logit: each pair's gate starts near 0.12, so summed messages start small."""
 
 
 class CategoryNormaliser(nn.Module):
@@ -83,9 +87,10 @@ class CategoryNormaliser(nn.Module):
 class _Block(nn.Module):
     """Pre-norm self-attention over object tokens with relation-shifted keys and values, then a feed-forward."""
 
-    def __init__(self, width: int, heads: int, relation_width: int) -> None:
+    def __init__(self, width: int, heads: int, relation_width: int, attention: str = "softmax") -> None:
         super().__init__()
         self.heads = heads
+        self.attention = attention
         self.norm_attend = nn.LayerNorm(width)
         self.qkv = nn.Linear(width, 3 * width)
         self.relation = nn.Linear(relation_width, 2 * width)
@@ -106,7 +111,11 @@ class _Block(nn.Module):
         values = v.view(b, 1, n, h, dh) + rv.view(b, n, n, h, dh)
         logits = (q.view(b, n, 1, h, dh) * keys).sum(-1) / math.sqrt(dh)  # [B, N, N, H]
         logits = logits - nn.functional.softplus(self.decay) * distance.unsqueeze(-1)
-        weights = torch.softmax(logits, dim=2)
+        if self.attention == "sigmoid":
+            others = ~torch.eye(n, dtype=torch.bool, device=tokens.device)
+            weights = torch.sigmoid(logits + SIGMOID_BIAS) * others[None, :, :, None]
+        else:
+            weights = torch.softmax(logits, dim=2)
         message = (weights.unsqueeze(-1) * values).sum(2).reshape(b, n, d)
         tokens = tokens + self.out(message)
         return tokens + self.feed(self.norm_feed(tokens))  # type: ignore[no-any-return]
@@ -139,7 +148,8 @@ class TransformerDynamics(Dynamics):
         # Pairs outnumber tokens (N^2 vs N): a narrower relation embedding keeps them from dominating the cost.
         relation_width = max(8, width // 2)
         self.relation_encoder = _mlp(RELATION_FEATURES, relation_width, relation_width, 1)
-        self.blocks = nn.ModuleList(_Block(width, HEADS, relation_width) for _ in range(config.layers))
+        self.blocks = nn.ModuleList(_Block(width, HEADS, relation_width, config.attention)
+                                    for _ in range(config.layers))
         self.norm_out = nn.LayerNorm(width)
         self.decoders = nn.ModuleList(_mlp(width, MODEL_FEATURES, width, 1) for _ in ids)
         self._bind(config)
