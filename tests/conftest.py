@@ -36,6 +36,30 @@ def browser(tmp_path: Path) -> Iterator[Browser]:
         yield browser
 
 
+@pytest.fixture(scope="session")
+def ray_cluster() -> Iterator[Any]:
+    """A real two-node Ray cluster on loopback (mpcu/cluster/local.py), this process set up as its driver; stopped
+    by PID at the end of the session. In-process drivers connect with ``mpcu.cluster.ray.connect(address)``."""
+    from mpcu.cluster.local import driver_env
+    from mpcu.cluster.local import ray_cluster as start_cluster
+
+    with start_cluster() as cluster:
+        saved = {k: os.environ.get(k) for k in driver_env(cluster.token)}
+        os.environ.update(driver_env(cluster.token))
+        try:
+            yield cluster
+        finally:
+            import sys
+
+            if "ray" in sys.modules and sys.modules["ray"].is_initialized():
+                sys.modules["ray"].shutdown()
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
+
+
 @pytest.fixture
 def scene_server(tmp_path: Path) -> Iterator[Any]:
     """The 3-D scene's viser server in-process (so a test sees what it received), serving the shipped models."""

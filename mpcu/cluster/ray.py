@@ -1,0 +1,50 @@
+"""Connecting to a Ray cluster: the one place that imports Ray, lazily, with a one-line install hint.
+
+``address`` is a running cluster's GCS address (``HOST:PORT``, what ``ray start --head`` prints), ``"auto"``
+(the cluster this machine's ``ray start`` joined), or ``None``: a private local Ray on this machine's cores,
+started for this process and stopped with it. A cluster with token authentication (Ray's default since 2.61)
+needs its token in ``RAY_AUTH_TOKEN`` (or ``RAY_AUTH_TOKEN_PATH``) on every node and on this driver.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from types import ModuleType
+from typing import Any
+
+INSTALL_HINT = "Ray is not installed: pip install 'mpcu-lab[ray]'"
+"""What every ``--ray`` path says when ``import ray`` fails."""
+
+
+class RayUnavailable(RuntimeError):
+    """Ray is not installed, or the cluster cannot be reached (one line saying which and what to do)."""
+
+
+def require_ray() -> ModuleType:
+    """The ``ray`` module, or :class:`RayUnavailable` with :data:`INSTALL_HINT`."""
+    try:
+        return importlib.import_module("ray")
+    except ImportError as exc:
+        raise RayUnavailable(INSTALL_HINT) from exc
+
+
+def connect(address: str | None) -> ModuleType:
+    """``ray``, initialised on ``address`` (the module docstring) unless this process already is.
+
+    Usage statistics stay off and workers' output stays in their logs, not on this driver's terminal.
+
+    Raises:
+        RayUnavailable: Ray is missing, or nothing answers at ``address``.
+    """
+    ray = require_ray()
+    if ray.is_initialized():
+        return ray
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    options: dict[str, Any] = {"logging_level": "ERROR", "log_to_driver": False}
+    try:
+        ray.init(address=address, **options)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = address or "a local Ray"
+        raise RayUnavailable(f"cannot connect to the Ray cluster at {where}: {str(exc).splitlines()[0]}") from exc
+    return ray
