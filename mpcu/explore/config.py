@@ -57,7 +57,9 @@ class ExploreConfig:
     :data:`mpcu.explore.strategies.ENSEMBLE_CANDIDATES`)."""
     ensemble: int = 5
     """Dynamics models of the disagreement strategies' ensemble: member 0 is the scored model; the others are the
-    strategy's own machinery, warm-started every round with a quarter of ``steps`` and no curiosity model."""
+    strategy's own machinery: dynamics only (no curiosity model), a quarter of ``steps`` a round, warm-started every
+    round from the last round's members, all trained at once as one stacked network
+    (:func:`mpcu.learn.ensemble.train_ensemble`) and rolled out together with member 0 when choosing."""
     temperature: float = 0.5
     """``haber``: Boltzmann temperature over the candidates' predicted log errors."""
     mix: float = 0.5

@@ -4,7 +4,8 @@ Round 0 trains the first models on ``initial`` random scenarios. Each round ``r 
 ``per_round`` new layouts (the same layouts for every strategy of a seed), lets the strategy choose one
 action per layout with the current models (:mod:`mpcu.explore.strategies`), simulates them in MuJoCo,
 adds them to the data and retrains both models from scratch (or, with ``warm_start``, from the current
-ones) with the same step budget for every strategy. Every scenario keeps the split it got when it
+ones) with the same step budget for every strategy (the disagreement strategies also train their ensemble's
+other members, their own machinery: :func:`_train_members`). Every scenario keeps the split it got when it
 arrived (dynamics training, curiosity training or held out), so the curiosity model always learns on
 errors of data the dynamics model never trained on, whichever round trained it.
 
@@ -32,11 +33,12 @@ from mpcu.envs.base import Env, Layout
 from mpcu.explore.config import ExploreConfig
 from mpcu.explore.store import RunState, load_state, save_state
 from mpcu.explore.strategies import Context, choose
+from mpcu.learn.ensemble import train_ensemble
 from mpcu.learn.errors import SimulatedCases, score_errors, simulate_cases
-from mpcu.learn.models import TrainedModels
-from mpcu.learn.targets import calibration, scenario_errors
+from mpcu.learn.models import CuriosityModel, Dynamics, TrainedModels, make_dynamics, to_model_state
+from mpcu.learn.targets import calibration, scenario_errors, transitions
 from mpcu.learn.testsets import TESTSET_KINDS, fixed_cases
-from mpcu.learn.train import TrainConfig, train
+from mpcu.learn.train import TrainConfig, model_config_for, train
 from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress, ProgressFn, StopFn, never_stop
 from mpcu.sim import Simulator
@@ -77,20 +79,50 @@ def _dataset(env: Env, state: RunState) -> Dataset:
                    meta={**dataset_meta(env), "n": len(state.action), "seed": 0})
 
 
-def _train_round(config: ExploreConfig, env: Env, state: RunState, r: int, init: TrainedModels | None,
-                 seed_offset: int = 0, *, member: bool = False) -> TrainedModels:
-    # The ensemble's other members are the disagreement strategies' own machinery: a quarter of the scored
-    # model's steps (warm-started every round like it) and no curiosity model, or a run would take 5x as long.
-    cfg = TrainConfig(steps=max(1, config.steps // 4) if member else config.steps,
-                      curiosity_steps=1 if member else config.curiosity_steps,
+def _train_round(config: ExploreConfig, env: Env, state: RunState, r: int, init: TrainedModels | None) -> TrainedModels:
+    cfg = TrainConfig(steps=config.steps, curiosity_steps=config.curiosity_steps,
                       batch_size=config.batch_size, hidden=config.hidden,
                       lr=config.lr if init is None else config.warm_lr,
-                      seed=derived_seed(config.seed, r, 10 + seed_offset), eval_every=config.steps,
+                      seed=derived_seed(config.seed, r, 10), eval_every=config.steps,
                       model=config.model)
     index = np.arange(len(state.split))
     split = (torch.from_numpy(index[state.split == 2]), torch.from_numpy(index[state.split == 1]),
              torch.from_numpy(index[state.split == 0]))
     return train(_dataset(env, state), cfg, init=init, split=split).models
+
+
+def _train_members(config: ExploreConfig, env: Env, state: RunState, r: int,
+                   init: tuple[TrainedModels, ...]) -> tuple[TrainedModels, ...]:
+    """The disagreement ensemble's other ``ensemble - 1`` members after round ``r``, all trained at once as one
+    stacked network (:func:`mpcu.learn.ensemble.train_ensemble`; one batched call a step, none of
+    :func:`mpcu.learn.train.train`'s curiosity work). They are the strategies' own machinery, so they train
+    for a quarter of the scored model's ``steps``, warm-started every round from ``init`` (the last round's
+    members; from scratch in round 0) at ``warm_lr``: the scored model's dynamics training otherwise (its data,
+    batch size, schedule) and the draws :func:`mpcu.learn.train.train` would make with each member's seed.
+    Dynamics only: their curiosity models are untrained placeholders the strategies never read."""
+    space = env.action_space
+    model_cfg = model_config_for(env, hidden=config.hidden, layers=TrainConfig().layers, kind=config.model)
+    states = to_model_state(torch.from_numpy(np.asarray(state.states, dtype=np.float32)))
+    per_step = space.per_step(torch.from_numpy(np.asarray(state.action, dtype=np.float32)))
+    train_idx = torch.from_numpy(np.flatnonzero(state.split == 0))
+    data = transitions(states[train_idx], per_step[train_idx])
+    members: list[Dynamics] = []
+    generators: list[torch.Generator] = []
+    for i in range(config.ensemble - 1):
+        seed = derived_seed(config.seed, r, 11 + i)
+        generators.append(torch.Generator().manual_seed(seed))
+        torch.randperm(len(state.split), generator=generators[-1])  # train()'s split shuffle, drawn before batches
+        if init:
+            members.append(init[i].dynamics)
+            continue
+        torch.manual_seed(seed)  # layer initialisation, as train() does
+        member = make_dynamics(model_cfg)
+        member.fit_normalisers(data.state, data.next_state)
+        members.append(member)
+    trained = train_ensemble(members, data, generators=generators, steps=max(1, config.steps // 4),
+                             batch_size=config.batch_size, lr=config.warm_lr if init else config.lr)
+    return tuple(TrainedModels(dynamics=m, curiosity=CuriosityModel(model_cfg), env=env.name,
+                               meta={"ensemble_member": i + 1, "round": r}) for i, m in enumerate(trained))
 
 
 def _test_metrics(models: TrainedModels, env: Env, tests: Mapping[str, SimulatedCases]) -> dict[str, Any]:
@@ -175,10 +207,9 @@ def _explore(config: ExploreConfig, env: Env, out: Path, on_progress: ProgressFn
             t_sim = time.perf_counter()
             report(r, f"round {r}: train")
             models = _train_round(config, env, state, r, state.models if config.warm_start else None)
-            ensemble = tuple(
-                _train_round(config, env, state, r, state.ensemble[i] if state.ensemble else None, i + 1,
-                             member=True)
-                for i in range(config.ensemble - 1)) if disagreement else ()
+            # The last round's members would choose nothing (a longer run is another config): not trained.
+            last = r == config.rounds
+            ensemble = _train_members(config, env, state, r, state.ensemble) if disagreement and not last else ()
             t_train = time.perf_counter()
             row: dict[str, Any] = {
                 "round": r, "scenarios": len(state.action), "added": k,

@@ -5,7 +5,7 @@ Layout of ``DIR``::
     curves.json          config + one metrics row per finished round (written last: the commit record)
     data.npz             every scenario collected so far, with its split and round
     round-R/models/      the models after round R (a run directory, :func:`mpcu.storage.save_run`)
-    round-R/ensemble-I/  the disagreement ensemble's other members after round R
+    round-R/ensemble-I/  the disagreement ensemble's other members after round R (none after the last round)
 
 A round counts once ``curves.json`` lists it; anything written after (a killed round's data) is ignored
 on resume.

@@ -14,7 +14,9 @@ score and how they search:
   dynamics models each rolled out over the scenario; the objective is the log of their variance (positions
   in object sizes, rotation features), ascended by gradient (the ``gradient`` planner's ascent, batched
   over the round's layouts: :func:`batched_ascent`). ``disagreement-icem``: the same objective searched by
-  iCEM, as CEE-US (Sancaktar et al. 2022) does. Their default budget is 32 candidates' worth
+  iCEM, as CEE-US (Sancaktar et al. 2022) does (the library's controller per layout, every layout's population
+  scored in one call: :meth:`mpcu.plan.peers.ICEMPlanner.plan_batch`). The ensemble is rolled out as one
+  stacked network (:func:`mpcu.learn.ensemble.stack`). Their default budget is 32 candidates' worth
   (:data:`ENSEMBLE_CANDIDATES`), the others' 256.
 * ``progress`` (this lab's design): learning-progress curiosity (Kim et al. 2020's gamma-progress, with
   the previous round's models as the old model) mixed with random coverage. A ``mix`` share of the
@@ -38,17 +40,20 @@ import torch
 
 from mpcu.envs.actions import ActionSpace
 from mpcu.envs.base import Env
+from mpcu.learn.ensemble import Ensemble, stack
 from mpcu.learn.models import M_POS, M_ROT, Dynamics, TrainedModels, row_scales, to_model_state
 from mpcu.plan.base import CostedObjective, Objective, candidates_in
 from mpcu.plan.objectives import curiosity_objective, predicted_log_error
+from mpcu.plan.peers import ICEMPlanner
 from mpcu.plan.planners import make_planner
 
 BASE_CANDIDATES = 256
 """A decision's default budget buys this many candidate scorings of the strategy's objective."""
 ENSEMBLE_CANDIDATES = 32
 """The disagreement strategies' default: their objective costs ``E * T`` transitions (100 on a tower, against
-1 for the curiosity model), so 256 candidates' worth would take ~1 s a decision and ~25 minutes a tower2d run;
-32 candidates' worth (3,200 transitions) keeps a decision near the others' wall time order."""
+1 for the curiosity model). Both search every layout of a round at once (the ensemble stacked, one batched model
+call a step), and the cost is then the arithmetic: 32 candidates' worth (3,200 transitions a decision) takes
+3-4 s a tower2d round of 300 layouts on one core (a run ~2 minutes); 256 candidates' worth would take 8x that."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -81,23 +86,25 @@ class Choice:
     """``[K]`` which layouts got a searched (not random) action."""
 
 
-def disagreement(ensemble: tuple[Dynamics, ...], env: Env, states: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+def disagreement(ensemble: Ensemble, env: Env, states: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """Log of the ensemble's predicted-state variance over the whole scenario, ``[B]``, from states ``[B, N, 15]``
     under actions ``[B, H, A]``.
 
-    Each member rolls its own prediction out over the scenario's ``T`` control steps; the variance across
-    members of every row's position (in the row's size) and 6-D rotation features is summed per row and
-    averaged over rows and steps. Costs ``E * T`` transitions per candidate.
+    Each member rolls its own prediction out over the scenario's ``T`` control steps (all members in one
+    batched call a step: :func:`mpcu.learn.ensemble.stack`); the variance across members of every row's
+    position (in the row's size) and 6-D rotation features is summed per row and averaged over rows and steps.
+    Costs ``E * T`` transitions per candidate.
     """
     space = env.action_space
-    scales = row_scales(ensemble[0].config)[:, None]
-    per_step = space.per_step(action)
-    trajs = torch.stack([m.rollout(states, per_step)[:, 1:] for m in ensemble])  # [E, B, T, N, 15]
+    scales = row_scales(ensemble.config)[:, None]
+    trajs = ensemble.rollout(states, space.per_step(action))[:, :, 1:]  # [E, B, T, N, 15]
     features = torch.cat([trajs[..., M_POS] / scales, trajs[..., M_ROT]], dim=-1)
-    return torch.log(features.var(0).sum(-1).mean((1, 2)) + 1e-8)
+    # The (unbiased) variance over members in two passes: Tensor.var over the leading axis took 4x as long here.
+    spread = ((features - features.mean(0)) ** 2).sum(0) / (len(ensemble) - 1)
+    return torch.log(spread.sum(-1).mean((1, 2)) + 1e-8)
 
 
-def disagreement_objective(ensemble: tuple[Dynamics, ...], env: Env, model_state: torch.Tensor) -> CostedObjective:
+def disagreement_objective(ensemble: Ensemble, env: Env, model_state: torch.Tensor) -> CostedObjective:
     """:func:`disagreement` from one state ``[N, 15]`` as a planner's objective over actions ``[B, H, A]``."""
 
     def objective(action: torch.Tensor) -> torch.Tensor:
@@ -228,16 +235,27 @@ def choose(strategy: str, ctx: Context, layout: Any, *, generator: torch.Generat
         curious[torch.randperm(k, generator=generator)[:n_random].numpy()] = False
     actions = randoms.copy()
     evaluations = 0
-    if strategy == "disagreement":
-        sized = disagreement_objective(ctx.ensemble, env, states[0])
+    if strategy in ("disagreement", "disagreement-icem"):
+        ensemble = stack(ctx.ensemble)
+        sized = disagreement_objective(ensemble, env, states[0])
         n = candidates_in(_budget(ctx, sized), sized)
+
+        def score(action: torch.Tensor) -> torch.Tensor:
+            return disagreement(ensemble, env, states.repeat_interleave(action.shape[0] // k, 0), action)
+
+        if strategy == "disagreement-icem":
+            # What one iCEM plan per layout draws from the generator (its start, its noise's seed), in that order.
+            starts, seeds = [], []
+            for _ in range(k):
+                starts.append(space.sample(1, generator=generator)[0])
+                seeds.append(int(torch.randint(0, 2**62, (1,), generator=generator)))
+            chosen, scored = ICEMPlanner().plan_batch(score, torch.stack(starts), space=space, candidates=n,
+                                                      seeds=seeds)
+            actions = space.project(chosen.double()).numpy()
+            return Choice(action=actions, evaluations=float(scored * sized.cost), curious=curious)
         iterations = min(8, max(1, (n + 1) // 3))  # an ascent of i steps costs 3 (i - 1) + 1 candidates' worth
         ascent = 3 * (iterations - 1) + 1
         warm = max(1, n - ascent)  # the rest scores warm-start samples
-
-        def score(action: torch.Tensor) -> torch.Tensor:
-            return disagreement(ctx.ensemble, env, states.repeat_interleave(action.shape[0] // k, 0), action)
-
         chosen = batched_ascent(score, space, k, warm=warm, generator=generator, iterations=iterations)
         actions = space.project(chosen.double()).numpy()
         return Choice(action=actions, evaluations=float((warm + ascent) * sized.cost), curious=curious)
@@ -247,8 +265,6 @@ def choose(strategy: str, ctx: Context, layout: Any, *, generator: torch.Generat
             action, spent = _plan("gradient", ctx, curiosity_objective(ctx.models, space, state), generator)
         elif strategy == "haber":
             action, spent = _boltzmann(ctx, curiosity_objective(ctx.models, space, state), generator)
-        elif strategy == "disagreement-icem":
-            action, spent = _plan("icem", ctx, disagreement_objective(ctx.ensemble, env, state), generator)
         elif strategy == "local":
             objective = curiosity_objective(ctx.models, space, state)
             action = local_ascent(objective, torch.from_numpy(randoms[i]).float(), space, radius=ctx.radius)

@@ -10,7 +10,7 @@ import dataclasses
 import importlib
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
@@ -74,6 +74,10 @@ def _split(n: int, iterations: int, *, reserve: int = 0, least: int = 2) -> tupl
     """``(iterations, population)`` with ``iterations * population + reserve <= n``, population ``>= least``."""
     iters = max(1, min(iterations, (n - reserve) // max(least, 8)))
     return iters, max(1, (n - reserve) // iters)
+
+
+def _unused_cost(states: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    raise AssertionError("ICEMPlanner.plan_batch scores its populations itself")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -157,13 +161,25 @@ class ICEMPlanner:
         self, objective: Objective, initial: torch.Tensor, *, space: ActionSpace, budget: int,
         generator: torch.Generator,
     ) -> Plan:
-        icem = _peer("pytorch_icem.icem")
-        colorednoise = _peer("colorednoise")
         n = candidates_in(budget, objective)
         rounds, samples = _split(n, self.rounds, least=4)
         tracker = _Tracker(objective, space)
+        seed = int(torch.randint(0, 2**62, (1,), generator=generator))
+        ctrl = self._controller(lambda states, actions: -tracker(actions), initial, space=space, rounds=rounds,
+                                samples=samples, seed=seed)
+        with warnings.catch_warnings():  # a one-sample population has no spread (refit unused: no next round)
+            warnings.simplefilter("ignore", UserWarning)
+            ctrl.command(torch.zeros(1), shift_nominal_trajectory=False)
+        return tracker.plan(objective)
+
+    def _controller(self, cost: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], initial: torch.Tensor, *,
+                    space: ActionSpace, rounds: int, samples: int, seed: int) -> Any:
+        """The library's controller for one decision: its coloured noise drawn from ``seed``, samples projected,
+        the per-joint noise and the mean at ``initial`` set."""
+        icem = _peer("pytorch_icem.icem")
+        colorednoise = _peer("colorednoise")
         beta = space.noise_beta if space.horizon > 1 else 0.0
-        rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=generator)))
+        rng = np.random.default_rng(seed)
 
         class SeededICEM(icem.iCEM):  # type: ignore[misc, name-defined]
             def sample_action_sequences(self, state: torch.Tensor, count: int) -> torch.Tensor:
@@ -178,7 +194,7 @@ class ICEMPlanner:
         with warnings.catch_warnings():  # the library copies our sigma with torch.tensor(), which warns
             warnings.simplefilter("ignore", UserWarning)
             ctrl = SeededICEM(
-                lambda state, action: state, lambda states, actions: -tracker(actions), 1, space.dim,
+                lambda state, action: state, cost, 1, space.dim,
                 sigma=torch.ones((1,) * space.dim), num_samples=samples, num_elites=min(n_elites, samples),
                 horizon=space.horizon, elites_keep_fraction=self.keep_elites, noise_beta=beta,
                 warmup_iters=rounds, online_iters=rounds,
@@ -188,7 +204,49 @@ class ICEMPlanner:
         ctrl.sigma = (self.noise * space.scale).float()
         ctrl.std = ctrl.sigma.clone()
         ctrl.mean = space.project(initial.float()).clone()
+        return ctrl
+
+    def plan_batch(self, score: Callable[[torch.Tensor], torch.Tensor], initial: torch.Tensor, *,
+                   space: ActionSpace, candidates: int, seeds: Sequence[int]) -> tuple[torch.Tensor, int]:
+        """:meth:`plan` for ``K`` independent decisions at once: the best actions ``[K, H, A]`` and the candidates
+        each decision scored.
+
+        ``score`` maps actions ``[K * m, H, A]``, decision-major, to ``[K * m]`` (each scored from its decision's
+        own state); ``initial [K, H, A]`` and ``seeds`` (``K`` of them: what :meth:`plan` draws from its
+        generator) start each decision; ``candidates`` is a decision's budget in candidates. Every decision
+        runs the library's own controller (sampler, elite refit with momentum, kept elites) through the loop of
+        its ``command`` step by step, all decisions in lockstep, so each iteration scores the ``K`` populations
+        in one model call instead of ``K``. Each decision gets what :meth:`plan` would give it alone (the
+        same draws; equal up to the objective's float rounding in a larger batch).
+        """
+        k = initial.shape[0]
+        if len(seeds) != k:
+            raise ValueError(f"one seed per decision: got {len(seeds)} for {k}")
+        rounds, samples = _split(candidates, self.rounds, least=4)
+        ctrls = [self._controller(_unused_cost, initial[i], space=space, rounds=rounds, samples=samples,
+                                  seed=seeds[i]) for i in range(k)]
+        best = torch.zeros(k, space.horizon, space.dim)
+        best_score = torch.full((k,), -math.inf)
         with warnings.catch_warnings():  # a one-sample population has no spread (refit unused: no next round)
             warnings.simplefilter("ignore", UserWarning)
-            ctrl.command(torch.zeros(1), shift_nominal_trajectory=False)
-        return tracker.plan(objective)
+            for _ in range(rounds):  # iCEM.command's loop, for every decision at once
+                pops = []
+                for c in ctrls:
+                    if c.kept_elites is None:
+                        pops.append(c.sample_action_sequences(None, c.N))
+                    else:
+                        pops.append(torch.cat((c.sample_action_sequences(None, c.N - len(c.kept_elites)),
+                                               c.kept_elites), dim=0))
+                population = torch.stack(pops)  # [K, m, H, A]
+                cands = space.project(population.detach().float())  # what _Tracker scores
+                with torch.no_grad():
+                    scores = score(cands.flatten(0, 1)).view(k, samples)
+                top = scores.argmax(1)
+                top_score = scores[torch.arange(k), top]
+                better = top_score > best_score
+                best[better], best_score[better] = cands[torch.arange(k), top][better], top_score[better]
+                for c, u, cost in zip(ctrls, population, -scores, strict=True):
+                    indices = torch.sort(cost).indices
+                    c.update_distribution(u[indices[:c.K]])
+                    c.kept_elites = u[indices[: int(c.K * c.keep_fraction)]]
+        return best, rounds * samples
