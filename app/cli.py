@@ -62,8 +62,9 @@ def serve(args: argparse.Namespace) -> int:
         settings = get_settings()
     except ValidationError as exc:
         first = exc.errors()[0]
-        name = "MPCU_" + "_".join(str(part) for part in first["loc"]).upper()
-        sys.stderr.write(f"mpcu: error: {name}: {first['msg']}\n")
+        name, *within = (str(part) for part in first["loc"])  # a list's index, a JSON object's key
+        where = f" (at {'.'.join(within)})" if within else ""
+        sys.stderr.write(f"mpcu: error: MPCU_{name.upper()}{where}: {first['msg']}\n")
         return core_cli.EXIT_USAGE
     args.host = settings.host if args.host is None else args.host
     args.port = settings.port if args.port is None else args.port
@@ -81,6 +82,19 @@ def serve(args: argparse.Namespace) -> int:
     except lock.DataDirBusyError as exc:
         sys.stderr.write(f"mpcu: error: {exc}; stop it first, or set MPCU_DATA_DIR to another directory\n")
         return core_cli.EXIT_USAGE
+    if settings.executor == "ray":  # Ray installed and the cluster reachable, before anything starts
+        from mpcu.cluster.ray import RayUnavailable, connect, require_ray
+
+        try:
+            require_ray()
+        except RayUnavailable as exc:
+            sys.stderr.write(f"mpcu: error: MPCU_EXECUTOR=ray: {exc}\n")
+            return core_cli.EXIT_USAGE
+        try:
+            connect(settings.ray_address)  # the lab's executor uses this connection
+        except RayUnavailable as exc:
+            sys.stderr.write(f"mpcu: error: MPCU_RAY_ADDRESS: {exc}\n")
+            return STARTUP_FAILURE
     _tune_allocators()
     from app.main import app  # after the environment above: the module builds its app from the settings
 

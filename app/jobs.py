@@ -1,8 +1,9 @@
 """Job kinds, their config schemas (the core's own dataclasses) and the worker processes.
 
-A job runs in a worker process (``spawn``), never in the web process, so training never slows
-the API. The worker reports through the :class:`~app.db.JobStore`; the :class:`Supervisor`
-thread in the web process starts queued jobs under the concurrency limit and enforces cancel.
+A job runs in a worker process (``spawn``, or a Ray task with ``MPCU_EXECUTOR=ray``: :mod:`app.executors`),
+never in the web process, so training never slows the API. The worker reports through the
+:class:`~app.db.JobStore`; the :class:`Supervisor` thread in the web process starts queued jobs under the
+concurrency limit and enforces cancel.
 """
 
 from __future__ import annotations
@@ -11,8 +12,6 @@ import contextlib
 import ctypes
 import dataclasses
 import json
-import multiprocessing
-import multiprocessing.process
 import os
 import signal
 import sys
@@ -21,7 +20,7 @@ import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ConfigDict, TypeAdapter
 
@@ -32,6 +31,9 @@ from mpcu.explore.config import ExploreConfig
 from mpcu.learn.targets import HeldoutPairs
 from mpcu.learn.train import TrainJobConfig
 from mpcu.storage import remove_scratch
+
+if TYPE_CHECKING:
+    from app.executors import Executor, WorkerHandle
 
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False, str_max_length=256, strict=True)
 
@@ -120,9 +122,30 @@ def _die_with_parent() -> None:
 
 
 def run_worker(spec: WorkerSpec) -> None:
-    """Entry point of a worker process: run one job attempt, record its end state."""
+    """Entry point of a local worker process: run one job attempt, record its end state; the worker dies with the
+    server (:func:`_die_with_parent`, and :meth:`_Reporter.should_stop` watches the parent's pid)."""
     _die_with_parent()
-    parent = os.getppid()
+    try:
+        run_attempt(spec, parent=os.getppid())
+    except DiskFullExit:
+        os._exit(EXIT_DISK_FULL)
+
+
+class DiskFullExit(Exception):
+    """The full disk kept a worker from recording its end state: its entry ends with :data:`EXIT_DISK_FULL`."""
+
+
+def run_attempt(
+    spec: WorkerSpec, *, parent: int | None, threads: int | None = None, where: str | None = None
+) -> None:
+    """One job attempt in this process, its output in the job's ``log.txt`` (``sys.stdout``/``sys.stderr`` point
+    there from now on), its end state recorded in the store. ``parent``: the server's pid, when this process is its
+    child (the attempt ends when it changes); ``threads``: torch's threads (default: all cores but one); ``where``:
+    a line for the log saying where the attempt runs.
+
+    Raises:
+        DiskFullExit: the end state could not be written (the caller exits with :data:`EXIT_DISK_FULL`).
+    """
     job_dir = spec.jobs_dir / spec.job_id
     job_dir.mkdir(parents=True, exist_ok=True)
     log = open(job_dir / "log.txt", "a", buffering=1)  # noqa: SIM115 - lives as long as the process
@@ -134,11 +157,13 @@ def run_worker(spec: WorkerSpec) -> None:
 
     # Leave a core to the API and run below its priority: a training job never slows the lab
     # (and OpenMP spin-waiting on every core stalls both when they compete).
-    torch.set_num_threads(max(1, len(os.sched_getaffinity(0)) - 1))
+    torch.set_num_threads(threads or max(1, len(os.sched_getaffinity(0)) - 1))
     with contextlib.suppress(OSError):
         os.nice(10)
     print(f"{time.strftime('%H:%M:%S')} attempt {spec.attempt} (worker pid {os.getpid()}): {job['kind']} "
           f"{job['config']}")
+    if where:
+        print(where)
     removed = remove_scratch(job_dir)
     if removed:
         print(f"removed scratch of an earlier attempt: {', '.join(removed)}")
@@ -175,7 +200,7 @@ def _finish(store: JobStore, spec: WorkerSpec, to: Status, **kw: Any) -> None:
         # The supervisor records the end state when there is room again; the exit status says why.
         with contextlib.suppress(OSError):
             print(f"could not record {to}: the disk is full")
-        os._exit(EXIT_DISK_FULL)
+        raise DiskFullExit from None
 
 
 def describe_error(exc: BaseException, data_dir: Path) -> str:
@@ -199,7 +224,7 @@ def redact_paths(text: str, data_dir: Path) -> str:
 class _Reporter:
     """The job's ``on_progress`` and ``should_stop``, backed by the store (throttled)."""
 
-    def __init__(self, store: JobStore, spec: WorkerSpec, parent: int) -> None:
+    def __init__(self, store: JobStore, spec: WorkerSpec, parent: int | None) -> None:
         self.store, self.spec, self.parent = store, spec, parent
         self.started = time.time()
         self._last_check = 0.0
@@ -235,7 +260,7 @@ class _Reporter:
             self.on_metrics(step, metrics)
 
     def should_stop(self) -> bool:
-        if os.getppid() != self.parent:
+        if self.parent is not None and os.getppid() != self.parent:
             os._exit(1)  # the server is gone; its successor marks this job interrupted
         now = time.monotonic()
         if now - self._last_check > 0.25:
@@ -480,13 +505,19 @@ class Supervisor:
     """Starts queued jobs under the concurrency limit, reaps workers, enforces cancel."""
 
     def __init__(
-        self, store: JobStore, jobs_dir: Path, *, max_concurrent: int, rerun_url: str | None, paused: bool = False
+        self, store: JobStore, jobs_dir: Path, *, max_concurrent: int, rerun_url: str | None, paused: bool = False,
+        executor: Executor | None = None,
     ) -> None:
+        """``executor`` starts each attempt (default: a local spawned process, :class:`app.executors.LocalExecutor`);
+        the supervisor closes it when it stops."""
+        from app.executors import LocalExecutor
+
         self.store, self.jobs_dir = store, jobs_dir
+        self.executor: Executor = executor or LocalExecutor()
         self.paused = paused
         self.max_concurrent = max_concurrent
         self.rerun_url = rerun_url
-        self._procs: dict[str, tuple[multiprocessing.process.BaseProcess, int]] = {}
+        self._procs: dict[str, tuple[WorkerHandle, int]] = {}
         self._cancel_seen: dict[str, float] = {}
         self._unrecorded: dict[str, tuple[int, Status, str | None]] = {}
         """End states of dead workers not yet written (the disk was full): retried every tick."""
@@ -494,7 +525,6 @@ class Supervisor:
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="mpcu-supervisor", daemon=True)
-        self._ctx = multiprocessing.get_context("spawn")
 
     def start(self) -> None:
         self._thread.start()
@@ -515,6 +545,7 @@ class Supervisor:
             with contextlib.suppress(TransitionError, KeyError, StoreFullError):
                 self.store.transition(job_id, Status.INTERRUPTED, attempt=attempt,
                                       error="the server stopped while this job ran")
+        self.executor.close()
 
     def _loop(self) -> None:
         while not self._stopping.is_set():
@@ -550,7 +581,7 @@ class Supervisor:
                 self._cancel_seen.pop(job_id, None)
                 if job is not None and job["status"] == Status.RUNNING and job["attempt"] == attempt:
                     to = Status.CANCELLED if job["cancel_requested"] else Status.FAILED
-                    error = None if to is Status.CANCELLED else _death(proc.exitcode, job)
+                    error = None if to is Status.CANCELLED else _death(proc.death(), job)
                     self._unrecorded[job_id] = (attempt, to, error)
                     with contextlib.suppress(OSError):
                         remove_scratch(self.jobs_dir / job_id)
@@ -572,14 +603,21 @@ class Supervisor:
                 continue
             spec = WorkerSpec(db_path=self.store.path, jobs_dir=self.jobs_dir, job_id=job["id"],
                               attempt=started["attempt"], rerun_url=self.rerun_url)
-            proc = self._ctx.Process(target=run_worker, args=(spec,), name=f"mpcu-job-{job['id']}", daemon=False)
-            proc.start()
+            proc = self.executor.start(spec, name=f"mpcu-job-{job['id']}")
             self._procs[job["id"]] = (proc, started["attempt"])
             running += 1
 
 
-def _death(exitcode: int | None, job: dict[str, Any]) -> str:
-    """Why a worker ended without recording its end state, for the job's error."""
+def _death(why: str, job: dict[str, Any]) -> str:
+    """The job's error when its worker ended without recording its end state: ``why`` (the handle's
+    :meth:`~app.executors.WorkerHandle.death`) and what ``resume`` does."""
+    hint = {"train": "resume continues from its last checkpoint",
+            "explore": "resume continues from its last finished round"}.get(job["kind"], "resume runs it again")
+    return f"{why}; {hint}"
+
+
+def exit_reason(exitcode: int | None) -> str:
+    """Why a worker process ended, from its exit status (negative: the signal that killed it)."""
     if exitcode == EXIT_DISK_FULL:
         why = "the disk is full: the worker could not record its end state"
     elif exitcode is not None and exitcode < 0:
@@ -587,6 +625,4 @@ def _death(exitcode: int | None, job: dict[str, Any]) -> str:
         why = f"the worker was killed by {name}" + (" (out of memory?)" if name == "SIGKILL" else "")
     else:
         why = f"the worker exited with code {exitcode}"
-    hint = {"train": "resume continues from its last checkpoint",
-            "explore": "resume continues from its last finished round"}.get(job["kind"], "resume runs it again")
-    return f"{why}; {hint}"
+    return why

@@ -11,6 +11,7 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Request
 
 from app.db import JobStore, Status, StoreFullError
+from app.executors import make_executor
 from app.feed import JobFeed
 from app.gateway import Gateway, GatewayError, RequestHead, Upstream, forward_to
 from app.jobs import Supervisor, redact_paths
@@ -29,6 +30,9 @@ class Lab:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.policy = AccessPolicy.from_settings(settings)
+        # First: with MPCU_EXECUTOR=ray, an unreachable cluster fails the start before anything else is up.
+        executor = make_executor(settings.executor, ray_address=settings.ray_address,
+                                 ray_resources=settings.ray_resources)
         settings.jobs_dir.mkdir(parents=True, exist_ok=True)
         self.store = JobStore(settings.db_path)
         self.viewer: Any = None
@@ -57,7 +61,7 @@ class Lab:
         self.sweep()  # before any worker starts
         self.interrupted = self.store.interrupt_running()
         self.supervisor = Supervisor(self.store, settings.jobs_dir, max_concurrent=settings.max_concurrent_jobs,
-                                     rerun_url=rerun_grpc, paused=settings.paused)
+                                     rerun_url=rerun_grpc, paused=settings.paused, executor=executor)
         self.supervisor.start()
 
     def _start_scene(self, rerun_grpc: str | None) -> None:

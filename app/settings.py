@@ -6,7 +6,7 @@ import functools
 import ipaddress
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
@@ -62,6 +62,30 @@ class Settings(BaseSettings):
     """Accept and queue jobs but start none (maintenance; API fuzzing)."""
     max_concurrent_jobs: Annotated[int, Field(ge=1, le=64)] = 1
     """Jobs running at once; the rest queue."""
+    # -- executor --
+    executor: Literal["local", "ray"] = "local"
+    """Where job attempts run (``app/executors.py``): ``local``, a spawned process beside the server, or ``ray``, one
+    Ray task per attempt on the cluster at ``ray_address`` (needs ``pip install 'mpcu-lab[ray]'``). With ``ray``,
+    ``data_dir`` must be shared storage that every node sees at the same path (NFS or the like, with working file
+    locks): workers read their job from its SQLite store and write progress, end states and artifacts there; every
+    node needs the lab installed (same version); live rerun streaming reaches only tasks on the lab's own machine."""
+    ray_address: str | None = None
+    """The Ray cluster with ``executor=ray``: its GCS address (``HOST:PORT``), ``auto`` (the cluster this machine's
+    ``ray start`` joined), or unset for a private local Ray started with the lab. A token-authenticated cluster needs
+    ``RAY_AUTH_TOKEN`` in the lab's environment too."""
+    ray_resources: Annotated[dict[str, Annotated[float, Field(ge=0)]], NoDecode] = {}
+    """What each job's Ray task asks for, a JSON object: ``CPU`` (default 1) and ``GPU`` are Ray's ``num_cpus`` and
+    ``num_gpus``, any other key a custom resource (``{"worker": 1}`` runs jobs only on nodes that offer it)."""
+
+    @field_validator("ray_resources", mode="before")
+    @classmethod
+    def _parse_resources(cls, value: object) -> object:
+        if isinstance(value, str):
+            try:
+                return json.loads(value) if value.strip() else {}
+            except ValueError:
+                raise ValueError(f"expected a JSON object such as {{\"worker\": 1}}, got {value[:80]!r}") from None
+        return value
     max_scenarios: Annotated[int, Field(ge=1)] = 200_000
     """Largest ``n`` a generate or train job may ask for."""
     max_steps: Annotated[int, Field(ge=1)] = 200_000
