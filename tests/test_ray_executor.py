@@ -140,8 +140,7 @@ def test_killed_worker_node_fails_its_job_clearly(ray_cluster: Any, lab: tuple[h
         done = wait(client, job_id, lambda j: j["status"] not in ("queued", "running"), timeout=90)
         took = time.monotonic() - killed
     finally:
-        ray_cluster._start_node("worker", [f"--address={ray_cluster.address}"])
-        ray_cluster.wait_for_nodes(2)
+        ray_cluster.add_worker("worker")
     assert done["status"] == "failed", done
     assert "Ray" in done["error"] and "died" in done["error"] and "resume runs it again" in done["error"], done
     print(f"failed {took:.1f} s after the node was killed: {done['error']}")

@@ -114,6 +114,13 @@ class RayCluster:
         _kill(tree)
         proc.wait(timeout=10)
 
+    def add_worker(self, name: str) -> None:
+        """Start (or, after :meth:`kill_node`, restart) worker node ``name`` and wait until it has joined."""
+        if name in self.nodes:
+            raise ValueError(f"node {name} is running")
+        self._start_node(name, [f"--address={self.address}"])
+        self.wait_for_nodes(len(self.nodes))
+
     def stop(self) -> None:
         """SIGTERM each node's process group, then SIGKILL what is left after a few seconds; workers first."""
         for name in sorted(self.nodes, key=lambda n: n == "head"):
