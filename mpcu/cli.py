@@ -1,4 +1,4 @@
-"""The ``mpcu`` command line: env, generate, train, evaluate, error, mpc, explore, bench, demo.
+"""The ``mpcu`` command line: env, generate, train, evaluate, error, mpc, explore, sweep, bench, demo.
 
 Every failure the user can cause ends as one line on stderr (``mpcu: error: ...``) and exit
 status 2; files are written atomically, so a failed command leaves no partial output.
@@ -117,8 +117,19 @@ def _generate_cmd(args: argparse.Namespace) -> None:
 
     config = GenerateConfig(env=args.env, n=args.n, seed=args.seed, chunk=args.chunk)
     make_env(config.env)
-    with progress_bar("generate", unit="scenario") as on_progress:
-        meta = generate(config, args.out, on_progress=on_progress)
+    if args.ray is None:
+        with progress_bar("generate", unit="scenario") as on_progress:
+            meta = generate(config, args.out, on_progress=on_progress)
+    else:
+        from mpcu.cluster.generate import RayExecutor, RayGenerationError
+        from mpcu.cluster.ray import RayUnavailable, connect
+
+        try:
+            executor = RayExecutor(connect(args.ray or None), num_cpus=args.ray_cpus)
+            with progress_bar("generate", unit="scenario") as on_progress:
+                meta = generate(config, args.out, on_progress=on_progress, executor=executor)
+        except (RayUnavailable, RayGenerationError) as exc:
+            raise CliError(str(exc)) from exc
     print(f"wrote {meta['n']} {meta['env']} scenarios to {args.out}")
 
 
@@ -297,6 +308,55 @@ def _explore_cmd(args: argparse.Namespace) -> None:
     print(f"wrote {args.out}/curves.json")
 
 
+def _strategy_list(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    unknown = [n for n in names if n not in STRATEGY_NAMES]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown strategy {(unknown or [text])[0]!r} (choose from "
+                                         f"{', '.join(STRATEGY_NAMES)})")
+    return names
+
+
+def _non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def _sweep_cmd(args: argparse.Namespace) -> int:
+    from mpcu.cluster.ray import RayUnavailable
+    from mpcu.cluster.sweep import Executor, LocalExecutor, RayExecutor, grid, sweep
+
+    fields = ("rounds", "per_round", "initial", "steps", "curiosity_steps", "budget", "model", "test_n")
+    overrides = {k: getattr(args, k) for k in fields if getattr(args, k) is not None}
+    specs = grid(args.out, args.env, args.strategies or STRATEGY_NAMES, args.seeds, **overrides)  # checked, none run
+    executor: Executor
+    if args.ray is None:
+        executor = LocalExecutor(args.workers)
+    else:
+        try:
+            executor = RayExecutor(args.ray or None, num_cpus=args.ray_cpus)
+        except RayUnavailable as exc:
+            raise CliError(str(exc)) from exc
+    with progress_bar("sweep", unit="run") as on_progress:
+        result = sweep(args.out, specs, executor, max_retries=args.retries, on_progress=on_progress)
+    for line in result.tables:
+        print(line)
+    ran = [r for r in result.records if not r.reused]
+    nodes = {r.attempts[-1].node for r in ran if r.attempts and r.attempts[-1].node}
+    print(f"\nsweep of {len(specs)} runs ({executor.backend}): {len(specs) - len(result.failed)} succeeded "
+          f"({len(specs) - len(ran)} already finished), {len(result.failed)} failed, in {result.wall_s:.0f} s on "
+          f"{len(nodes)} node{'s' if len(nodes) != 1 else ''}")
+    for r in result.failed:
+        print(f"  failed {r.spec.key} after {len(r.attempts)} attempts: {r.error}")
+    print(f"wrote {result.manifest}")
+    return 1 if result.failed else 0
+
+
 def _demo_cmd(args: argparse.Namespace) -> None:
     from mpcu import demo
 
@@ -333,6 +393,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="seed of the layouts and actions")
     g.add_argument("--out", required=True, help="output .npz file")
     g.add_argument("--chunk", type=_positive, default=2048, help="scenarios per simulated chunk")
+    g.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help="simulate the chunks as Ray tasks on the "
+                   "cluster at ADDRESS (HOST:PORT, or auto); bare --ray: a private Ray on this machine's cores. "
+                   "Same file as without")
+    g.add_argument("--ray-cpus", type=_positive, default=1, help="--ray: CPUs (MuJoCo threads) per task")
     g.set_defaults(func=_generate_cmd)
 
     t = sub.add_parser("train", help="train the dynamics and curiosity models",
@@ -383,7 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "MPC, the privileged heuristic and the explore loop.")
     b.add_argument("--section", action="append", choices=["planners", "budget", "trap", "calibration", "scenes",
                                                          "generate", "train", "dimension", "mpc",
-                                                         "privileged", "explore"],
+                                                         "privileged", "explore", "ray"],
                    help="repeatable; default: planners, calibration, scenes, budget, trap")
     b.add_argument("--env", action="append", choices=SCENE_NAMES,
                    help="repeatable; default: every main scene (explore: tower2d)")
@@ -456,6 +520,35 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--test-n", type=_positive, help=f"cases per fixed test set (default {explored.test_n})")
     x.set_defaults(func=_explore_cmd)
 
+    w = sub.add_parser("sweep", help="explore runs of scenes x strategies x seeds, local or on Ray",
+                       description="A grid of explore runs (every --env x strategy x seed), each into its "
+                       "directory under ROOT (as `mpcu bench --section explore` lays them out and reads them; "
+                       "finished runs are kept, partial ones resume), in local processes or one Ray task per run. "
+                       "A failed run is retried, then reported; the others go on. Ends with the explore table per "
+                       "scene and ROOT/manifest.json (every run: config, status, error, attempts, node, wall time); "
+                       "exit status 1 if a run failed. On Ray, ROOT must be a path every node sees (shared storage).")
+    w.add_argument("--env", required=True, action="append", choices=SCENE_NAMES, help="a scene; repeatable")
+    w.add_argument("--strategies", type=_strategy_list, metavar="A,B,...",
+                   help=f"comma-separated strategies (default: all: {','.join(STRATEGY_NAMES)})")
+    w.add_argument("--seeds", type=_positive, default=5, metavar="N", help="seeds 0..N-1 per strategy")
+    w.add_argument("--out", required=True, metavar="ROOT", help="root of the run directories (resumed)")
+    w.add_argument("--rounds", type=_positive, help=f"rounds after the initial random data (default {explored.rounds})")
+    w.add_argument("--per-round", type=_positive, help=f"scenarios added per round (default {explored.per_round})")
+    w.add_argument("--initial", type=_positive, help=f"random scenarios of round 0 (default {explored.initial})")
+    w.add_argument("--steps", type=_positive, help=f"dynamics optimiser steps per round (default {explored.steps})")
+    w.add_argument("--curiosity-steps", type=_positive,
+                   help=f"curiosity optimiser steps per round (default {explored.curiosity_steps})")
+    w.add_argument("--budget", type=_positive, help="model transitions per decision (default 256 candidates' worth)")
+    w.add_argument("--model", choices=MODEL_KINDS, help=f"dynamics model kind (default {explored.model})")
+    w.add_argument("--test-n", type=_positive, help=f"cases per fixed test set (default {explored.test_n})")
+    w.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help="run each as a Ray task on the cluster at "
+                   "ADDRESS (HOST:PORT, or auto); bare --ray: a private Ray on this machine's cores")
+    w.add_argument("--ray-cpus", type=_positive, default=1, help="--ray: CPUs each run's task needs")
+    w.add_argument("--workers", type=_positive, default=2, help="local runs at once (without --ray)")
+    w.add_argument("--retries", type=_non_negative, default=2, help="retries of a failed run (a lost worker or "
+                   "node, or an exception), then it is reported failed")
+    w.set_defaults(func=_sweep_cmd)
+
     d = sub.add_parser("demo", help="short end-to-end run: generate, train, evaluate",
                        description="A short end-to-end run in a temporary folder: simulate scenarios in MuJoCo, "
                        "train a dynamics and a curiosity model on them, then compare the interaction rates of random "
@@ -476,7 +569,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
-        args.func(args)
+        status = args.func(args)  # None, or a command's own exit status (sweep: 1 if a run failed)
     except (CliError, CasesError, CheckpointError, DatasetError, ValueError, OSError, ImportError) as exc:
         message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         sys.stderr.write(f"mpcu: error: {message}\n")
@@ -484,7 +577,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("mpcu: interrupted\n")
         return 130
-    return 0
+    return int(status or 0)
 
 
 if __name__ == "__main__":

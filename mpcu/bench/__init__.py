@@ -14,6 +14,8 @@ Sections (each prints a table and the target it is held to):
 * ``mpc``: closed-loop goal reaching with every planner on the same goals (:mod:`mpcu.bench.mpc`).
 * ``privileged``: the scripted heuristic with the true geometry, the yardstick for interaction
   (:mod:`mpcu.bench.privileged`).
+* ``ray``: generation on Ray vs in this process, one vs two nodes, per-task overhead and a throughput model
+  (:mod:`mpcu.bench.ray`; tower3d, once whatever the scenes).
 """
 
 from __future__ import annotations
@@ -288,6 +290,10 @@ def run(*, sections: Sequence[str] | None, episodes: int, envs: Sequence[str], d
         from mpcu.bench.dimension import bench_dimension
 
         bench_dimension(envs, episodes, out, plot_path=plot)
+    if "ray" in chosen:
+        from mpcu.bench.ray import bench_ray
+
+        bench_ray(out)
     for env_name in envs:
         if "mpc" in chosen:
             from mpcu.bench.mpc import bench_mpc

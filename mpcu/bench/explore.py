@@ -23,16 +23,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
-import os
 import sys
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
+from mpcu.explore.config import STRATEGY_NAMES
 from mpcu.explore.store import read_curves
 
 Printer = Callable[[str], None]
@@ -49,36 +47,24 @@ def run_dir(root: str | Path, env: str, strategy: str, seed: int) -> Path:
     return Path(root) / env / f"{strategy}-s{seed}"
 
 
-def _one(args: tuple[ExploreConfig, str]) -> str:
-    from mpcu.explore.loop import explore
-
-    config, out = args
-    explore(config, out)
-    return out
-
-
 def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *, workers: int = 1,
             out: Printer = print, **overrides: Any) -> None:
-    """Run (or resume) every strategy x seed of ``env`` under ``root``, ``workers`` processes at once."""
-    jobs = [(ExploreConfig(env=env, strategy=s, seed=seed, **overrides), str(run_dir(root, env, s, seed)))
-            for seed in range(seeds) for s in strategies]
-    todo = [j for j in jobs if not _finished(j[1], j[0])]
-    out(f"explore runs of {env}: {len(jobs) - len(todo)} finished, {len(todo)} to run ({workers} at once)")
-    if workers <= 1:
-        for job in todo:
-            out(f"  done {_one(job)}")
-        return
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        for done in pool.map(_one, todo):
-            out(f"  done {done}")
+    """Run (or resume) every strategy x seed of ``env`` under ``root``, ``workers`` processes at once (the grid
+    runner of ``mpcu sweep``, :func:`mpcu.cluster.sweep.run_grid`, on local processes). A run that still fails after
+    its retries is reported, and the others go on."""
+    from mpcu.cluster.sweep import LocalExecutor, RunRecord, finished, grid, run_grid
 
+    specs = grid(root, [env], strategies, seeds, **overrides)
+    todo = sum(not finished(s) for s in specs)
+    out(f"explore runs of {env}: {len(specs) - todo} finished, {todo} to run ({workers} at once)")
 
-def _finished(path: str, config: ExploreConfig) -> bool:
-    try:
-        return len(read_curves(path)["rows"]) == config.rounds + 1
-    except ValueError:
-        return False
+    def ended(record: RunRecord, _: list[RunRecord]) -> None:
+        if record.status == "succeeded" and not record.reused:
+            out(f"  done {record.spec.out}")
+        elif record.status == "failed":
+            out(f"  failed {record.spec.out} after {len(record.attempts)} attempts: {record.error}")
+
+    run_grid(specs, LocalExecutor(workers), on_change=ended)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

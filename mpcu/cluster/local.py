@@ -77,10 +77,12 @@ class RayCluster:
                                   "--include-dashboard=false", f"--ray-client-server-port={head_ports[0]}",
                                   f"--node-manager-port={head_ports[1]}", f"--object-manager-port={head_ports[2]}"])
         self.wait_for_nodes(1)
+        # One at a time: worker nodes starting together in the head's session folder pick the same names for
+        # their object store socket and logs (Ray numbers them by what is there), and the second one dies.
         for i in range(self.workers):
             name = "worker" if i == 0 else f"worker{i}"
             self._start_node(name, [f"--address={self.address}"])
-        self.wait_for_nodes(1 + self.workers)
+            self.wait_for_nodes(2 + i)
         return self
 
     def alive_nodes(self) -> int:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import socket
 from types import ModuleType
 from typing import Any
 
@@ -40,6 +41,7 @@ def connect(address: str | None) -> ModuleType:
     ray = require_ray()
     if ray.is_initialized():
         return ray
+    _check_reachable(address)
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     options: dict[str, Any] = {"logging_level": "ERROR", "log_to_driver": False}
     try:
@@ -48,3 +50,18 @@ def connect(address: str | None) -> ModuleType:
         where = address or "a local Ray"
         raise RayUnavailable(f"cannot connect to the Ray cluster at {where}: {str(exc).splitlines()[0]}") from exc
     return ray
+
+
+def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
+    """:class:`RayUnavailable` at once when nothing listens at a ``HOST:PORT`` address (``ray.init`` would retry
+    such an address for ever); ``None`` and ``auto`` are left to Ray."""
+    if not address or address == "auto" or "://" in address:
+        return
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        raise RayUnavailable(f"cannot connect to the Ray cluster at {address}: nothing answers there "
+                             f"({exc.strerror or type(exc).__name__})") from exc

@@ -1,0 +1,435 @@
+"""``mpcu sweep``: a grid of explore runs (scenes x strategies x seeds) in local processes or as Ray tasks.
+
+Every run is ``mpcu explore`` (:func:`mpcu.explore.loop.explore`) of one :class:`ExploreConfig` into
+``ROOT/ENV/STRATEGY-sSEED`` (:func:`mpcu.bench.explore.run_dir`), the directory the local command and
+``mpcu bench --section explore`` write, so their tables read a sweep's runs and each resumes the others'. A run
+already finished there (its ``curves.json`` has this config and every round) is not run again; a partial one resumes
+from its last finished round; a directory holding another config's run fails that run (explore refuses it).
+
+Execution is pluggable (:class:`Executor`): :class:`LocalExecutor` runs ``workers`` processes at once (one: in this
+process), :class:`RayExecutor` one Ray task per run with ``num_cpus`` CPUs (and any custom resources). On Ray, each
+task writes its run directory on the node it runs on: **the root must be a path every node sees** (a shared file
+system mounted at the same path on the driver and every node: NFS, a cluster file system, or one machine). The
+driver reads the root too (finished runs, the tables, the manifest). Every node needs ``mpcu`` installed (the tasks
+import :mod:`mpcu.cluster.sweep`).
+
+Retries are the driver's, one attempt per task (Ray's own retries off), so every attempt is seen and counted: a
+system failure (a worker or node lost, a broken process pool) is retried up to ``max_retries`` times, an exception
+in the run too when ``retry_exceptions`` (Ray's meaning of both: one budget). A run that still fails is recorded with
+its error; the others go on. The sweep ends with ``ROOT/manifest.json`` (every run: config, status, error, attempts,
+the node of each attempt, wall times; rewritten as each run ends) and the bench's explore table per scene
+(:func:`mpcu.bench.explore.report`). Progress leaves through ``on_progress``, one report per finished run.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import dataclasses
+import json
+import os
+import socket
+import time
+from collections.abc import Callable, Collection, Sequence
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any, Literal, Protocol
+
+from mpcu.bench.explore import load_runs, report, run_dir
+from mpcu.explore.config import ExploreConfig
+from mpcu.explore.store import read_curves
+from mpcu.progress import Progress, ProgressFn
+from mpcu.storage import write_json
+
+MANIFEST = "manifest.json"
+MANIFEST_FORMAT = 1
+Status = Literal["pending", "succeeded", "failed"]
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RunSpec:
+    """One run of the grid: its config and its directory."""
+
+    config: ExploreConfig
+    out: Path
+
+    @property
+    def key(self) -> str:
+        """``ENV/STRATEGY-sSEED``: the run directory relative to the root."""
+        return f"{self.config.env}/{self.config.strategy}-s{self.config.seed}"
+
+
+def grid(root: str | Path, envs: Sequence[str], strategies: Sequence[str], seeds: int | Sequence[int],
+         **overrides: Any) -> list[RunSpec]:
+    """Every env x seed x strategy (``seeds``: a count, ``0..N-1``, or the seeds), with ``overrides`` of
+    :class:`ExploreConfig` (``rounds``, ``per_round``, ``steps``, ...) in each.
+
+    Raises:
+        ValueError: no env, strategy or seed, or a config :class:`ExploreConfig` refuses (unknown env or strategy).
+    """
+    seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
+    if not envs or not strategies or not seed_list:
+        raise ValueError("a sweep needs at least one env, strategy and seed")
+    if len(set(strategies)) != len(strategies) or len(set(envs)) != len(envs) or len(set(seed_list)) != len(seed_list):
+        raise ValueError("a sweep's envs, strategies and seeds must not repeat")
+    return [RunSpec(config=ExploreConfig(env=env, strategy=s, seed=seed, **overrides), out=run_dir(root, env, s, seed))
+            for env in envs for seed in seed_list for s in strategies]
+
+
+def _config_json(config: ExploreConfig) -> dict[str, Any]:
+    return json.loads(json.dumps(dataclasses.asdict(config)))  # type: ignore[no-any-return]
+
+
+def finished(spec: RunSpec) -> bool:
+    """Whether ``spec``'s directory holds its run with every round (a run of another config does not count)."""
+    try:
+        blob = read_curves(spec.out)
+    except ValueError:
+        return False
+    return blob.get("config") == _config_json(spec.config) and len(blob["rows"]) == spec.config.rounds + 1
+
+
+# ---------------------------------------------------------------- one attempt (what a process or a Ray task runs)
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Attempt:
+    """One attempt at a run: where it ran, how long, and its error if it failed."""
+
+    node: str | None
+    """The Ray node id of the task, or the host name of a local process; ``None`` when the worker was lost."""
+    host: str | None
+    pid: int | None
+    wall_s: float
+    """Seconds the attempt ran (a lost one: since it was submitted, its wait included)."""
+    error: str | None = None
+    """``Type: message`` (first line) of a failed attempt."""
+    kind: Literal["exception", "system"] | None = None
+    """What failed: the run raised (``exception``), or its worker, node or process pool was lost (``system``)."""
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+class RunFailed(Exception):
+    """A run that raised: its :class:`Attempt` (with the error) travels back to the driver inside."""
+
+    def __init__(self, attempt: Attempt) -> None:
+        super().__init__(attempt)
+        self.attempt = attempt
+
+    def __str__(self) -> str:
+        return self.attempt.error or "run failed"
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+
+
+def run_one(config: ExploreConfig, out: str | Path, node: str | None = None) -> Attempt:
+    """Run (or resume) ``config`` into ``out`` here; its :class:`Attempt`, or :class:`RunFailed` with it."""
+    from mpcu.explore.loop import explore
+
+    host, pid, t0 = socket.gethostname(), os.getpid(), time.perf_counter()
+    try:
+        explore(config, out)
+    except Exception as exc:
+        raise RunFailed(Attempt(node=node or host, host=host, pid=pid, wall_s=time.perf_counter() - t0,
+                                error=_one_line(exc), kind="exception")) from exc
+    return Attempt(node=node or host, host=host, pid=pid, wall_s=time.perf_counter() - t0)
+
+
+def _ray_task(config: ExploreConfig, out: str) -> Attempt:
+    """What one Ray task runs: :func:`run_one`, recording this node's id."""
+    import ray
+
+    return run_one(config, out, node=ray.get_runtime_context().get_node_id())
+
+
+# ---------------------------------------------------------------- executors
+
+
+class Executor(Protocol):
+    """Runs attempts: ``submit`` starts one and returns a handle, ``wait`` blocks until at least one of ``handles``
+    ends and returns those with their :class:`Attempt` (failed ones carry ``error`` and ``kind``)."""
+
+    backend: str
+
+    def submit(self, spec: RunSpec) -> Any: ...
+
+    def wait(self, handles: Collection[Any]) -> list[tuple[Any, Attempt]]: ...
+
+    def describe(self) -> dict[str, Any]:
+        """What the manifest records of this executor."""
+        ...
+
+    def close(self, pending: Collection[Any]) -> None:
+        """Release the workers; ``pending`` handles (an interrupted sweep) are cancelled where possible."""
+        ...
+
+
+class LocalExecutor:
+    """``workers`` local processes at once (``OMP_NUM_THREADS=1`` unless set); one worker runs in this process."""
+
+    backend = "local"
+
+    def __init__(self, workers: int = 1) -> None:
+        self.workers = workers
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self._queued: dict[int, RunSpec] = {}  # in-process: run at wait, in submission order
+        self._submitted: dict[Any, float] = {}
+        self._count = 0
+
+    def submit(self, spec: RunSpec) -> Any:
+        handle: Any
+        if self.workers <= 1:
+            handle = self._count = self._count + 1
+            self._queued[handle] = spec
+        else:
+            if self._pool is None:
+                os.environ.setdefault("OMP_NUM_THREADS", "1")
+                self._pool = cf.ProcessPoolExecutor(max_workers=self.workers)
+            handle = self._pool.submit(run_one, spec.config, str(spec.out))
+        self._submitted[handle] = time.perf_counter()
+        return handle
+
+    def wait(self, handles: Collection[Any]) -> list[tuple[Any, Attempt]]:
+        if self.workers <= 1:
+            handle = min(handles)
+            spec = self._queued.pop(handle)
+            self._submitted.pop(handle)
+            try:
+                return [(handle, run_one(spec.config, spec.out))]
+            except RunFailed as exc:
+                return [(handle, exc.attempt)]
+        done, _ = cf.wait(handles, return_when=cf.FIRST_COMPLETED)
+        out = []
+        for future in done:
+            t0 = self._submitted.pop(future)
+            try:
+                out.append((future, future.result()))
+            except RunFailed as exc:
+                out.append((future, exc.attempt))
+            except BrokenProcessPool as exc:  # a worker died: every run in the pool is lost, the pool is rebuilt
+                if self._pool is not None:
+                    self._pool.shutdown(wait=False, cancel_futures=True)
+                    self._pool = None
+                out.append((future, _lost(t0, exc)))
+            except Exception as exc:  # the call itself failed (e.g. a config that does not pickle)
+                out.append((future, Attempt(node=None, host=None, pid=None, wall_s=time.perf_counter() - t0,
+                                            error=_one_line(exc), kind="exception")))
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        return {"backend": self.backend, "workers": self.workers, "host": socket.gethostname()}
+
+    def close(self, pending: Collection[Any]) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=not pending, cancel_futures=True)
+            self._pool = None
+
+
+def _lost(t0: float, exc: BaseException) -> Attempt:
+    return Attempt(node=None, host=None, pid=None, wall_s=time.perf_counter() - t0, error=_one_line(exc),
+                   kind="system")
+
+
+class RayExecutor:
+    """One Ray task per attempt on the cluster at ``address`` (:func:`mpcu.cluster.ray.connect`), each needing
+    ``num_cpus`` CPUs and ``resources`` (custom resources, e.g. ``{"worker": 1}`` to pin the runs to such nodes).
+
+    Raises:
+        RayUnavailable: Ray is not installed, or nothing answers at ``address``.
+    """
+
+    backend = "ray"
+
+    def __init__(self, address: str | None = None, *, num_cpus: float = 1,
+                 resources: dict[str, float] | None = None) -> None:
+        from mpcu.cluster.ray import connect
+
+        self.ray = connect(address)
+        self.address, self.num_cpus, self.resources = address, num_cpus, dict(resources or {})
+        # One attempt per task: the driver retries, so it sees and counts every attempt.
+        self._remote = self.ray.remote(_ray_task).options(num_cpus=num_cpus, resources=self.resources or None,
+                                                          max_retries=0, retry_exceptions=False)
+        self._submitted: dict[Any, float] = {}
+
+    def submit(self, spec: RunSpec) -> Any:
+        ref = self._remote.remote(spec.config, str(spec.out))
+        self._submitted[ref] = time.perf_counter()
+        return ref
+
+    def wait(self, handles: Collection[Any]) -> list[tuple[Any, Attempt]]:
+        ready, _ = self.ray.wait(list(handles), num_returns=1)
+        out = []
+        for ref in ready:
+            t0 = self._submitted.pop(ref)
+            try:
+                out.append((ref, self.ray.get(ref)))
+            except self.ray.exceptions.RayTaskError as exc:
+                cause = getattr(exc, "cause", None)
+                if isinstance(cause, RunFailed):
+                    out.append((ref, cause.attempt))
+                else:  # the task failed outside the run (e.g. mpcu cannot be imported on that node)
+                    out.append((ref, Attempt(node=None, host=None, pid=None, wall_s=time.perf_counter() - t0,
+                                             error=_one_line(cause or exc), kind="exception")))
+            except self.ray.exceptions.RayError as exc:  # the worker or its node was lost
+                out.append((ref, _lost(t0, exc)))
+        return out
+
+    def describe(self) -> dict[str, Any]:
+        nodes = [n["NodeID"] for n in self.ray.nodes() if n.get("Alive")]
+        return {"backend": self.backend, "address": self.address, "num_cpus": self.num_cpus,
+                "resources": self.resources, "nodes_alive": len(nodes)}
+
+    def close(self, pending: Collection[Any]) -> None:
+        for ref in pending:
+            self.ray.cancel(ref, force=True)
+
+
+# ---------------------------------------------------------------- the grid runner
+
+
+@dataclasses.dataclass(kw_only=True)
+class RunRecord:
+    """A run's outcome so far (a manifest entry)."""
+
+    spec: RunSpec
+    status: Status = "pending"
+    attempts: list[Attempt] = dataclasses.field(default_factory=list)
+    reused: bool = False
+    """Finished before this sweep (not run again)."""
+    previous: dict[str, Any] | None = None
+    """A reused run's entry in the manifest of the sweep that ran it, if there was one."""
+
+    @property
+    def error(self) -> str | None:
+        return self.attempts[-1].error if self.status == "failed" and self.attempts else None
+
+    def to_json(self, root: Path) -> dict[str, Any]:
+        c = self.spec.config
+        last = self.attempts[-1] if self.attempts else None
+        entry: dict[str, Any] = {
+            "env": c.env, "strategy": c.strategy, "seed": c.seed, "dir": _relative(self.spec.out, root),
+            "config": _config_json(c), "status": self.status, "error": self.error, "reused": self.reused,
+            "attempts": len(self.attempts), "node": last.node if last else None, "host": last.host if last else None,
+            "wall_s": last.wall_s if last else None, "history": [a.to_json() for a in self.attempts],
+        }
+        if self.reused and self.previous is not None:  # where and how it ran, from the sweep that ran it
+            entry.update({k: self.previous.get(k) for k in ("attempts", "node", "host", "wall_s", "history")})
+        return entry
+
+
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(path.relative_to(root))
+    except ValueError:
+        return str(path)
+
+
+OnChange = Callable[["RunRecord", list["RunRecord"]], None]
+
+
+def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int = 2, retry_exceptions: bool = True,
+             on_progress: ProgressFn | None = None, on_change: OnChange | None = None) -> list[RunRecord]:
+    """Run every spec not :func:`finished` yet on ``executor``, retrying failed attempts (the module docstring).
+
+    ``on_progress`` gets one report per finished run (the reused ones first), ``on_change`` that run's record and
+    every record (the manifest's writer). Returns the records in ``specs``' order; a failed run is a record, never
+    an exception.
+    """
+    if max_retries < 0:
+        raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+    records = [RunRecord(spec=s) for s in specs]
+    done = 0
+
+    def ended(record: RunRecord) -> None:
+        nonlocal done
+        done += 1
+        if on_change is not None:
+            on_change(record, records)
+        if on_progress is not None:
+            metrics = {s: float(sum(r.status == s for r in records)) for s in ("succeeded", "failed")}
+            on_progress(Progress(step=done, total=len(records), metrics=metrics, unit="runs", phase="runs"))
+
+    for record in records:
+        if finished(record.spec):
+            record.status, record.reused = "succeeded", True
+            ended(record)
+    pending: dict[Any, RunRecord] = {executor.submit(r.spec): r for r in records if r.status == "pending"}
+    try:
+        while pending:
+            for handle, attempt in executor.wait(pending.keys()):
+                record = pending.pop(handle)
+                record.attempts.append(attempt)
+                retry = attempt.kind == "system" or (attempt.kind == "exception" and retry_exceptions)
+                if attempt.error is None:
+                    record.status = "succeeded"
+                elif retry and len(record.attempts) <= max_retries:
+                    pending[executor.submit(record.spec)] = record
+                    continue
+                else:
+                    record.status = "failed"
+                ended(record)
+    finally:
+        executor.close(list(pending))
+    return records
+
+
+# ---------------------------------------------------------------- the sweep
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SweepResult:
+    records: list[RunRecord]
+    manifest: Path
+    tables: list[str]
+    """The explore table of each scene (:func:`mpcu.bench.explore.report`'s lines), for the caller to print."""
+    figures: dict[str, dict[str, Any]]
+    """``report``'s figures per scene."""
+    wall_s: float
+
+    @property
+    def failed(self) -> list[RunRecord]:
+        return [r for r in self.records if r.status == "failed"]
+
+
+def read_manifest(root: str | Path) -> dict[str, Any] | None:
+    """``ROOT/manifest.json``, or ``None`` when there is none (or it is unreadable)."""
+    try:
+        blob = json.loads((Path(root) / MANIFEST).read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return blob if isinstance(blob, dict) and isinstance(blob.get("runs"), list) else None
+
+
+def sweep(root: str | Path, specs: Sequence[RunSpec], executor: Executor, *, max_retries: int = 2,
+          retry_exceptions: bool = True, on_progress: ProgressFn | None = None) -> SweepResult:
+    """Run (or resume) ``specs`` (:func:`grid`) under ``root`` on ``executor``, write ``ROOT/manifest.json`` and
+    build each scene's table (the module docstring). A failed run is in the result and the manifest, not raised."""
+    root = Path(root)
+    t0, started = time.perf_counter(), time.time()
+    previous = {(e.get("dir"), json.dumps(e.get("config"), sort_keys=True)): e
+                for e in (read_manifest(root) or {}).get("runs", []) if e.get("status") == "succeeded"}
+
+    def write(_: RunRecord | None, records: list[RunRecord]) -> None:
+        for r in records:
+            if r.reused and r.previous is None:
+                r.previous = previous.get((_relative(r.spec.out, root),
+                                           json.dumps(_config_json(r.spec.config), sort_keys=True)))
+        counts = {s: sum(r.status == s for r in records) for s in ("succeeded", "failed", "pending")}
+        write_json(root / MANIFEST, {
+            "format": MANIFEST_FORMAT, "executor": executor.describe(), "max_retries": max_retries,
+            "retry_exceptions": retry_exceptions, "started": started, "wall_s": time.perf_counter() - t0,
+            **counts, "runs": [r.to_json(root) for r in records]})
+
+    records = run_grid(specs, executor, max_retries=max_retries, retry_exceptions=retry_exceptions,
+                       on_progress=on_progress, on_change=write)
+    write(None, records)
+    tables: list[str] = []
+    figures: dict[str, dict[str, Any]] = {}
+    for env in dict.fromkeys(r.spec.config.env for r in records):
+        figures[env] = report(load_runs(root, env), tables.append)
+    return SweepResult(records=records, manifest=root / MANIFEST, tables=tables, figures=figures,
+                       wall_s=time.perf_counter() - t0)
