@@ -72,10 +72,11 @@ class RayCluster:
                                             start_new_session=True)
 
     def start(self) -> RayCluster:
-        head_ports = _ports(3)
+        head_ports = _ports(2)
+        # No --ray-client-server-port: the minimal `ray` (the extra) has no client server and refuses the flag.
         self._start_node("head", ["--head", f"--port={self.port}", f"--temp-dir={self.temp_dir}",
-                                  "--include-dashboard=false", f"--ray-client-server-port={head_ports[0]}",
-                                  f"--node-manager-port={head_ports[1]}", f"--object-manager-port={head_ports[2]}"])
+                                  "--include-dashboard=false",
+                                  f"--node-manager-port={head_ports[0]}", f"--object-manager-port={head_ports[1]}"])
         self.wait_for_nodes(1)
         # One at a time: worker nodes starting together in the head's session folder pick the same names for
         # their object store socket and logs (Ray numbers them by what is there), and the second one dies.
