@@ -83,7 +83,8 @@ def serve(args: argparse.Namespace) -> int:
         sys.stderr.write(f"mpcu: error: {exc}; stop it first, or set MPCU_DATA_DIR to another directory\n")
         return core_cli.EXIT_USAGE
     if settings.executor == "ray":  # Ray installed and the cluster reachable, before anything starts
-        from mpcu.cluster.ray import RayUnavailable, connect, require_ray
+        from app.executors import ray_task_options
+        from mpcu.cluster.ray import NoNodeFits, RayUnavailable, check_fits, connect, require_ray
 
         try:
             require_ray()
@@ -91,10 +92,16 @@ def serve(args: argparse.Namespace) -> int:
             sys.stderr.write(f"mpcu: error: MPCU_EXECUTOR=ray: {exc}\n")
             return core_cli.EXIT_USAGE
         try:
-            connect(settings.ray_address)  # the lab's executor uses this connection
+            ray = connect(settings.ray_address)  # the lab's executor uses this connection
         except RayUnavailable as exc:
             sys.stderr.write(f"mpcu: error: MPCU_RAY_ADDRESS: {exc}\n")
             return STARTUP_FAILURE
+        options = ray_task_options(settings.ray_resources or {})
+        try:
+            check_fits(ray, num_cpus=options["num_cpus"], num_gpus=options["num_gpus"], resources=options["resources"])
+        except NoNodeFits as exc:
+            sys.stderr.write(f"mpcu: error: MPCU_RAY_RESOURCES: {exc}\n")
+            return core_cli.EXIT_USAGE
     _tune_allocators()
     from app.main import app  # after the environment above: the module builds its app from the settings
 

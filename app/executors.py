@@ -99,14 +99,17 @@ class RayExecutor:
 
     Raises:
         mpcu.cluster.ray.RayUnavailable: Ray is not installed, or the cluster does not answer.
+        mpcu.cluster.ray.NoNodeFits: no node has ``resources`` (every job would stay queued).
     """
 
     def __init__(self, address: str | None, *, resources: dict[str, float] | None = None) -> None:
-        from mpcu.cluster.ray import connect, require_ray
+        from mpcu.cluster.ray import check_fits, connect, require_ray
 
         self._owned = not require_ray().is_initialized()
         self.ray = connect(address)
         self.options = ray_task_options(resources or {})
+        check_fits(self.ray, num_cpus=self.options["num_cpus"], num_gpus=self.options["num_gpus"],
+                   resources=self.options["resources"])
         self._remote = self.ray.remote(**self.options)(ray_attempt)
         self.lab_ip: str = self.ray.util.get_node_ip_address()
 

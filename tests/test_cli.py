@@ -22,6 +22,7 @@ import torch
 
 from app.cli import build_parser as console_parser
 from app.security import COOKIE_NAME
+from mpcu.cli import main
 from mpcu.data import GenerateConfig, generate
 from mpcu.envs import ENV_NAMES, SCENE_NAMES, make_env
 from mpcu.storage import load_dataset, load_run
@@ -216,13 +217,27 @@ def bad_files(tiny: TinyRuns, tmp_path: Path) -> dict[str, Path]:
 
 
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
-def test_bad_input_one_line_error_no_output(case: str, bad_files: dict[str, Path]) -> None:
-    proc = run_cli(*BAD_INPUTS[case](bad_files))
-    assert proc.returncode != 0
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1, proc.stderr
-    assert lines[0].startswith("mpcu: error:"), proc.stderr
-    assert proc.stdout == ""
+def test_bad_input_one_line_error_no_output(case: str, bad_files: dict[str, Path],
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    # In this process (``mpcu.cli.main``, what ``python -m mpcu`` runs): the same code, without an interpreter's
+    # start-up per case; the subprocess path is the last case's, below.
+    try:
+        code = main([str(a) for a in BAD_INPUTS[case](bad_files)])
+    except SystemExit as exc:  # argparse's own refusals
+        code = int(exc.code or 0)
+    out = capsys.readouterr()
+    assert code != 0
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1, out.err
+    assert lines[0].startswith("mpcu: error:"), out.err
+    assert out.out == ""
+    assert list(bad_files["out"].iterdir()) == []
+
+
+def test_bad_input_through_python_m_mpcu_is_one_line_and_exit_2(bad_files: dict[str, Path]) -> None:
+    proc = run_cli(*BAD_INPUTS["corrupt-dataset"](bad_files))
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("mpcu: error:"), proc.stderr
     assert list(bad_files["out"].iterdir()) == []
 
 

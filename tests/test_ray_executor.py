@@ -111,6 +111,15 @@ def test_bad_executor_fails_start_up_naming_the_variable(tmp_path: Path) -> None
     assert out.returncode == 2 and "MPCU_RAY_RESOURCES" in out.stderr, out.stderr
 
 
+def test_resources_no_node_has_fail_start_up_instead_of_queueing_for_ever(ray_cluster: Any, tmp_path: Path) -> None:
+    out = _serve(tmp_path, MPCU_EXECUTOR="ray", MPCU_RAY_ADDRESS=ray_cluster.address,
+                 MPCU_RAY_RESOURCES=json.dumps({"gpu_node": 1, "CPU": 1}))
+    assert out.returncode == 2, out.stderr
+    (line,) = out.stderr.strip().splitlines()
+    assert line.startswith("mpcu: error: MPCU_RAY_RESOURCES: no node of the Ray cluster has CPU 1, gpu_node 1 "
+                           "(its 2 alive nodes have at most CPU 1, gpu_node 0)"), line
+
+
 def test_ray_executor_without_ray_says_how_to_install_it(tmp_path: Path) -> None:
     fake = tmp_path / "no-ray" / "ray"
     fake.mkdir(parents=True)

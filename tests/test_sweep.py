@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -120,7 +121,7 @@ def test_the_cli_sweeps_on_ray_and_prints_the_table(ray_cluster: Any, local: Swe
                           check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "## explore on tower2d: random (3 seeds), mpcu (3 seeds)" in proc.stdout
-    assert "sweep of 6 runs (ray): 6 succeeded (4 already finished), 0 failed" in proc.stdout
+    assert "sweep of 6 explore runs (ray): 6 succeeded (4 already finished), 0 failed" in proc.stdout
     runs = _manifest(root)["runs"]
     assert [(e["seed"], e["reused"]) for e in runs] == [(0, True)] * 2 + [(1, True)] * 2 + [(2, False)] * 2
 
@@ -150,4 +151,134 @@ def test_ray_missing_is_the_install_hint_and_writes_nothing(monkeypatch: pytest.
                  "--ray"])
     assert code == 2
     assert capsys.readouterr().err == f"mpcu: error: {INSTALL_HINT}\n"
+    assert not (tmp_path / "root").exists()
+
+
+# ---------------------------------------------------------------- train and evaluate grids
+
+TRAIN: dict[str, Any] = {"n": 120, "steps": 20, "curiosity_steps": 10, "batch_size": 32, "hidden": 32, "test_n": 12}
+TRAIN_FLAGS = ["--n", "120", "--steps", "20", "--curiosity-steps", "10", "--batch-size", "32", "--hidden", "32",
+               "--test-n", "12"]
+
+
+def _scores(path: Path) -> dict[str, Any]:
+    """A train run's scores without its wall time."""
+    blob: dict[str, Any] = json.loads((path / "scores.json").read_text())
+    blob["train"].pop("train_seconds")
+    return blob
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> SweepResult:
+    """mlp and transformer x 1 seed of tower2d, trained in this process."""
+    root = tmp_path_factory.mktemp("train")
+    return sweep(root, grid(root, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **TRAIN), LocalExecutor(1))
+
+
+def test_a_train_sweep_writes_run_directories_scored_on_the_test_sets(trained: SweepResult) -> None:
+    from mpcu.envs import make_env
+    from mpcu.learn.errors import model_errors
+    from mpcu.learn.testsets import fixed_cases
+    from mpcu.storage import load_run
+
+    root = trained.manifest.parent
+    assert [r.status for r in trained.records] == ["succeeded"] * 2
+    manifest = _manifest(root)
+    assert manifest["kind"] == "train"
+    assert [(e["kind"], e["model"], e["seed"], e["dir"]) for e in manifest["runs"]] == \
+        [("train", "mlp", 0, "tower2d/mlp-s0"), ("train", "transformer", 0, "tower2d/transformer-s0")]
+    env = make_env("tower2d")
+    for name in ("mlp", "transformer"):
+        run = root / "tower2d" / f"{name}-s0"
+        models = load_run(run)  # a run directory `mpcu evaluate --run` takes
+        assert models.config.kind == name and models.meta["dataset"]["n"] == 120
+        scores = json.loads((run / "scores.json").read_text())
+        assert scores["aimed"] == model_errors(models, env, fixed_cases(env, "aimed", 12)).summary()
+        assert scores["train"]["heldout_dynamics_pose_error"] > 0
+    table = "\n".join(trained.tables)
+    assert "## train on tower2d: mlp (1 seeds), transformer (1 seeds)" in table and "aimed rollout pos" in table
+    # Again: nothing runs; another kind of sweep in the same root is refused before anything runs.
+    again = sweep(root, grid(root, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **TRAIN), LocalExecutor(1))
+    assert all(r.reused for r in again.records) and again.tables == trained.tables
+    with pytest.raises(ValueError, match="holds a train sweep: give the explore sweep another --out"):
+        sweep(root, grid(root, ["tower2d"], ["random"], 1, **TINY), LocalExecutor(1))
+    # A run directory holding another config's run fails that run; the directory is left as it was.
+    other = grid(root / "other", ["tower2d"], ["mlp"], 1, kind="train", **{**TRAIN, "steps": 21})
+    shutil.copytree(root / "tower2d", root / "other" / "tower2d")
+    (record,) = run_grid(other, LocalExecutor(1), retry_exceptions=False)
+    assert record.status == "failed" and "holds a train run of another config" in (record.error or "")
+    assert _scores(root / "other" / "tower2d" / "mlp-s0") == _scores(root / "tower2d" / "mlp-s0")
+
+
+def test_an_evaluate_sweep_gives_what_evaluate_gives(trained: SweepResult, tmp_path: Path) -> None:
+    from mpcu.evaluate import EvalConfig, evaluate
+    from mpcu.storage import load_run
+
+    run = trained.manifest.parent / "tower2d" / "transformer-s0"
+    code = main(["sweep", "evaluate", "--env", "tower2d", "--planners", "gradient,random", "--seeds", "2",
+                 "--episodes", "8", "--budget", "64", "--run", str(run), "--out", str(tmp_path), "--workers", "1"])
+    assert code == 0
+    assert _manifest(tmp_path)["succeeded"] == 4
+    summary = json.loads((tmp_path / "tower2d" / "gradient-s1" / "summary.json").read_text())
+    direct = evaluate(EvalConfig(env="tower2d", planner="gradient", episodes=8, budget=64, seed=1),
+                      load_run(run)).summary
+    times = {"decision_ms_median"}
+    assert {k: v for k, v in summary.items() if k not in times | {"run"}} == \
+        {k: v for k, v in direct.items() if k not in times}
+    assert summary["run"] == str(run)
+
+
+def test_a_train_sweep_on_ray_gives_the_local_scores(ray_cluster: Any, trained: SweepResult, tmp_path: Path) -> None:
+    specs = grid(tmp_path, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **TRAIN)
+    result = sweep(tmp_path, specs, RayExecutor(ray_cluster.address))
+    assert [r.status for r in result.records] == ["succeeded"] * 2
+    for record in result.records:
+        assert _scores(record.spec.out) == _scores(trained.manifest.parent / record.spec.key), record.spec.key
+
+
+def test_a_lost_worker_is_retried_on_ray(ray_cluster: Any, tmp_path: Path) -> None:
+    """A system failure (the task's worker process dies) is retried by the driver and recorded as such."""
+    from mpcu.cluster.tasks import EvaluateTask
+    from mpcu.evaluate import EvalJobConfig
+
+    sentinel = tmp_path / "crashed-once"
+
+    @dataclasses.dataclass(frozen=True, kw_only=True)
+    class CrashOnce(EvaluateTask):  # defined here: Ray ships it by value to the worker
+        def run(self, out: Path) -> None:
+            if not sentinel.exists():
+                sentinel.write_text("x")
+                os._exit(1)  # the worker process dies mid-task, as on a lost node
+            super().run(out)
+
+    task = CrashOnce(config=EvalJobConfig(env="tower2d", planner="random", episodes=4, seed=0))
+    (record,) = run_grid([RunSpec(task=task, out=tmp_path / task.key)], RayExecutor(ray_cluster.address),
+                         retry_exceptions=False)  # exceptions are not retried; a lost worker still is
+    assert record.status == "succeeded", record.attempts
+    assert [a.kind for a in record.attempts] == ["system", None]
+    assert record.attempts[0].node is None and record.attempts[0].error
+
+
+def test_a_ray_sweep_nothing_can_run_is_refused_at_once(ray_cluster: Any, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sweep", "--env", "tower2d", "--strategies", "random", "--seeds", "1", "--out", str(tmp_path / "r"),
+                 "--ray", ray_cluster.address, "--ray-cpus", "64"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mpcu: error: no node of the Ray cluster has CPU 64") and len(err.splitlines()) == 1
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["train", "--strategies", "random"], "--strategies is for explore sweeps, not train (`mpcu sweep explore ...`)"),
+    (["evaluate", "--rounds", "2"], "--rounds is for explore sweeps, not evaluate (`mpcu sweep explore ...`)"),
+    (["explore", "--hidden", "32"], "--hidden is for train sweeps, not explore (`mpcu sweep train ...`)"),
+    (["evaluate", "--run", "/no/such/run"], "--run /no/such/run is not a run directory (no config.json)"),
+    (["train", "--data", "/no/such.npz"], "--data /no/such.npz is not a file"),
+])
+def test_an_option_of_another_kind_is_one_line_and_writes_nothing(args: list[str], message: str, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sweep", *args, "--env", "tower2d", "--seeds", "1", "--out", str(tmp_path / "root")])
+    assert code == 2
+    assert capsys.readouterr().err == f"mpcu: error: {message}\n"
     assert not (tmp_path / "root").exists()

@@ -83,10 +83,13 @@ def load_runs(root: str | Path, env: str) -> Runs:
             blob = read_curves(path)
         except ValueError:
             continue
-        config = blob["config"]
+        config = blob.get("config")
+        if not (isinstance(config, dict) and isinstance(config.get("rounds"), int)
+                and isinstance(config.get("strategy"), str) and isinstance(config.get("seed"), int)):
+            continue  # not a run this code wrote (a hand-edited or foreign file): left out of the tables
         if len(blob["rows"]) != config["rounds"] + 1:
             continue
-        curves.setdefault(config["strategy"], {})[int(config["seed"])] = blob["rows"]
+        curves.setdefault(config["strategy"], {})[config["seed"]] = blob["rows"]
     return Runs(env=env, curves=curves)
 
 
@@ -99,7 +102,7 @@ def mean_ci(values: Sequence[float]) -> tuple[float, float]:
     return float(v.mean()), half
 
 
-def _fmt(pair: tuple[float, float], digits: int = 3) -> str:
+def fmt_ci(pair: tuple[float, float], digits: int = 3) -> str:
     mean, half = pair
     if math.isnan(mean):
         return "-"
@@ -177,10 +180,10 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
                 if key in per_seed[0][-1]:
                     figures[s][key] = mean_ci([float(np.mean([x[key] for x in r[1:]])) for r in per_seed])
         f = figures[s]
-        rows.append([s, _fmt(f["aimed_one_step_pose"], 4), _fmt(f["aimed_rollout_position"]),
-                     _fmt(f["uniform_one_step_pose"], 4), _fmt(f["uniform_rollout_position"]),
-                     _fmt(f["efficiency"], 2), _fmt(f["uniform_final"]), _fmt(f["uniform_worst"]),
-                     _fmt(f["min_spearman"]), _fmt(f["collected_interaction"], 2), _fmt(f["wall_s"], 0)])
+        rows.append([s, fmt_ci(f["aimed_one_step_pose"], 4), fmt_ci(f["aimed_rollout_position"]),
+                     fmt_ci(f["uniform_one_step_pose"], 4), fmt_ci(f["uniform_rollout_position"]),
+                     fmt_ci(f["efficiency"], 2), fmt_ci(f["uniform_final"]), fmt_ci(f["uniform_worst"]),
+                     fmt_ci(f["min_spearman"]), fmt_ci(f["collected_interaction"], 2), fmt_ci(f["wall_s"], 0)])
     _table(out, header, rows)
     curious = [s for s in strategies if s != "random"]
     if curious and "random" in figures:
@@ -204,7 +207,7 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
             for s in strategies:
                 share = figures[s]["collected_distractor_rate"][0]
                 aimed = figures[s].get("collected_aimed_at_distractor", (math.nan, math.nan))
-                out(f"  {s:18s} touched {_fmt(figures[s]['collected_distractor_rate'])}  aimed {_fmt(aimed)}  "
+                out(f"  {s:18s} touched {fmt_ci(figures[s]['collected_distractor_rate'])}  aimed {fmt_ci(aimed)}  "
                     f"{share / base:.2f}x random" + (f" {_pass(share <= 2 * base)}" if s == SHIPPED else ""))
     return figures
 

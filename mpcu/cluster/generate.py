@@ -71,7 +71,11 @@ class RayExecutor:
             raise ValueError(f"num_cpus must be positive, got {num_cpus}")
         if window is not None and window <= 0:
             raise ValueError(f"window must be positive, got {window}")
+        from mpcu.cluster.ray import check_fits
+
         self.ray, self.num_cpus, self.options = ray, num_cpus, dict(options or {})
+        check_fits(ray, num_cpus=num_cpus, num_gpus=self.options.get("num_gpus", 0),
+                   resources=self.options.get("resources"))
         self.nthread = max(1, math.floor(num_cpus))
         cpus = float(ray.cluster_resources().get("CPU", 1.0))
         self.window = window or max(2, 2 * math.floor(cpus / num_cpus))

@@ -65,3 +65,23 @@ def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
     except OSError as exc:
         raise RayUnavailable(f"cannot connect to the Ray cluster at {address}: nothing answers there "
                              f"({exc.strerror or type(exc).__name__})") from exc
+
+
+class NoNodeFits(ValueError):
+    """No alive node of the cluster has what a task asks for: it would wait for ever (one line naming the ask)."""
+
+
+def check_fits(ray: ModuleType, *, num_cpus: float = 1, num_gpus: float = 0,
+               resources: dict[str, float] | None = None) -> None:
+    """:class:`NoNodeFits` unless some alive node has ``num_cpus`` CPUs, ``num_gpus`` GPUs and every custom resource
+    in ``resources`` (Ray would leave such a task pending, silently, until a node that fits joins). On an autoscaling
+    cluster, keep one node that fits up (``min_workers >= 1``)."""
+    need = {k: float(v) for k, v in {"CPU": num_cpus, "GPU": num_gpus, **(resources or {})}.items() if v}
+    nodes = [n.get("Resources", {}) for n in ray.nodes() if n.get("Alive")]
+    if any(all(float(have.get(k, 0)) >= v for k, v in need.items()) for have in nodes):
+        return
+    ask = ", ".join(f"{k} {v:g}" for k, v in need.items())
+    largest = {k: max((float(h.get(k, 0)) for h in nodes), default=0.0) for k in need}
+    told = ", ".join(f"{k} {v:g}" for k, v in largest.items())
+    raise NoNodeFits(f"no node of the Ray cluster has {ask} (its {len(nodes)} alive nodes have at most {told}): "
+                     "its tasks would never start")

@@ -1,10 +1,12 @@
-"""``mpcu sweep``: a grid of explore runs (scenes x strategies x seeds) in local processes or as Ray tasks.
+"""``mpcu sweep``: a grid of explore, train or evaluate runs (scenes x strategies, model kinds or planners x seeds)
+in local processes or as Ray tasks.
 
-Every run is ``mpcu explore`` (:func:`mpcu.explore.loop.explore`) of one :class:`ExploreConfig` into
-``ROOT/ENV/STRATEGY-sSEED`` (:func:`mpcu.bench.explore.run_dir`), the directory the local command and
-``mpcu bench --section explore`` write, so their tables read a sweep's runs and each resumes the others'. A run
-already finished there (its ``curves.json`` has this config and every round) is not run again; a partial one resumes
-from its last finished round; a directory holding another config's run fails that run (explore refuses it).
+Every run is one :class:`~mpcu.cluster.tasks.Task` into ``ROOT/ENV/NAME-sSEED``: an explore run where
+``mpcu explore`` and ``mpcu bench --section explore`` put it (:func:`mpcu.bench.explore.run_dir`), so their tables
+read a sweep's runs and each resumes the others'; a train run as a run directory ``mpcu evaluate --run`` takes; an
+evaluation's summary. A run already finished there is not run again; a partial explore run resumes from its last
+finished round; a directory holding another config's run fails that run (it is refused, not overwritten). One root
+holds one kind of sweep (its manifest says which).
 
 Execution is pluggable (:class:`Executor`): :class:`LocalExecutor` runs ``workers`` processes at once (one: in this
 process), :class:`RayExecutor` one Ray task per run with ``num_cpus`` CPUs (and any custom resources). On Ray, each
@@ -17,8 +19,9 @@ Retries are the driver's, one attempt per task (Ray's own retries off), so every
 system failure (a worker or node lost, a broken process pool) is retried up to ``max_retries`` times, an exception
 in the run too when ``retry_exceptions`` (Ray's meaning of both: one budget). A run that still fails is recorded with
 its error; the others go on. The sweep ends with ``ROOT/manifest.json`` (every run: config, status, error, attempts,
-the node of each attempt, wall times; rewritten as each run ends) and the bench's explore table per scene
-(:func:`mpcu.bench.explore.report`). Progress leaves through ``on_progress``, one report per finished run.
+the node of each attempt, wall times; rewritten as each run ends) and its kind's table per scene
+(:func:`mpcu.cluster.tasks.report_kind`: explore's is the bench's). Progress leaves through ``on_progress``, one
+report per finished run.
 """
 
 from __future__ import annotations
@@ -34,9 +37,7 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
-from mpcu.bench.explore import load_runs, report, run_dir
-from mpcu.explore.config import ExploreConfig
-from mpcu.explore.store import read_curves
+from mpcu.cluster.tasks import Task, make_tasks, report_kind
 from mpcu.progress import Progress, ProgressFn
 from mpcu.storage import write_json
 
@@ -47,45 +48,46 @@ Status = Literal["pending", "succeeded", "failed"]
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class RunSpec:
-    """One run of the grid: its config and its directory."""
+    """One run of the grid: its task and its directory."""
 
-    config: ExploreConfig
+    task: Task
     out: Path
 
     @property
+    def config(self) -> Any:
+        """The task's config: an ``ExploreConfig``, ``TrainJobConfig`` or ``EvalJobConfig``."""
+        return self.task.config
+
+    @property
+    def kind(self) -> str:
+        return self.task.kind
+
+    @property
     def key(self) -> str:
-        """``ENV/STRATEGY-sSEED``: the run directory relative to the root."""
-        return f"{self.config.env}/{self.config.strategy}-s{self.config.seed}"
+        """``ENV/NAME-sSEED``: the run directory relative to the root."""
+        return self.task.key
 
 
-def grid(root: str | Path, envs: Sequence[str], strategies: Sequence[str], seeds: int | Sequence[int],
-         **overrides: Any) -> list[RunSpec]:
-    """Every env x seed x strategy (``seeds``: a count, ``0..N-1``, or the seeds), with ``overrides`` of
-    :class:`ExploreConfig` (``rounds``, ``per_round``, ``steps``, ...) in each.
+def grid(root: str | Path, envs: Sequence[str], names: Sequence[str], seeds: int | Sequence[int], *,
+         kind: str = "explore", **overrides: Any) -> list[RunSpec]:
+    """Every env x seed x name of ``kind`` (``names``: strategies, model kinds or planners; ``seeds``: a count,
+    ``0..N-1``, or the seeds), with ``overrides`` of its config (explore: ``rounds``, ``per_round``, ``steps``, ...;
+    train: ``n``, ``steps``, ``hidden``, ... and the task's ``test_n``; evaluate: ``episodes``, ``budget``, ``run``).
 
     Raises:
-        ValueError: no env, strategy or seed, or a config :class:`ExploreConfig` refuses (unknown env or strategy).
+        ValueError: no env, name or seed, a repeat, or a config its dataclass refuses (unknown scene, strategy, ...).
     """
     seed_list = list(range(seeds)) if isinstance(seeds, int) else list(seeds)
-    if not envs or not strategies or not seed_list:
-        raise ValueError("a sweep needs at least one env, strategy and seed")
-    if len(set(strategies)) != len(strategies) or len(set(envs)) != len(envs) or len(set(seed_list)) != len(seed_list):
-        raise ValueError("a sweep's envs, strategies and seeds must not repeat")
-    return [RunSpec(config=ExploreConfig(env=env, strategy=s, seed=seed, **overrides), out=run_dir(root, env, s, seed))
-            for env in envs for seed in seed_list for s in strategies]
-
-
-def _config_json(config: ExploreConfig) -> dict[str, Any]:
-    return json.loads(json.dumps(dataclasses.asdict(config)))  # type: ignore[no-any-return]
+    if not envs or not names or not seed_list:
+        raise ValueError("a sweep needs at least one env, name and seed")
+    if len(set(names)) != len(names) or len(set(envs)) != len(envs) or len(set(seed_list)) != len(seed_list):
+        raise ValueError("a sweep's envs, names and seeds must not repeat")
+    return [RunSpec(task=t, out=Path(root) / t.key) for t in make_tasks(kind, envs, names, seed_list, **overrides)]
 
 
 def finished(spec: RunSpec) -> bool:
-    """Whether ``spec``'s directory holds its run with every round (a run of another config does not count)."""
-    try:
-        blob = read_curves(spec.out)
-    except ValueError:
-        return False
-    return blob.get("config") == _config_json(spec.config) and len(blob["rows"]) == spec.config.rounds + 1
+    """Whether ``spec``'s directory holds its run, finished (a run of another config does not count)."""
+    return spec.task.finished(spec.out)
 
 
 # ---------------------------------------------------------------- one attempt (what a process or a Ray task runs)
@@ -126,24 +128,22 @@ def _one_line(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
-def run_one(config: ExploreConfig, out: str | Path, node: str | None = None) -> Attempt:
-    """Run (or resume) ``config`` into ``out`` here; its :class:`Attempt`, or :class:`RunFailed` with it."""
-    from mpcu.explore.loop import explore
-
+def run_one(task: Task, out: str | Path, node: str | None = None) -> Attempt:
+    """Run (or resume) ``task`` into ``out`` here; its :class:`Attempt`, or :class:`RunFailed` with it."""
     host, pid, t0 = socket.gethostname(), os.getpid(), time.perf_counter()
     try:
-        explore(config, out)
+        task.run(Path(out))
     except Exception as exc:
         raise RunFailed(Attempt(node=node or host, host=host, pid=pid, wall_s=time.perf_counter() - t0,
                                 error=_one_line(exc), kind="exception")) from exc
     return Attempt(node=node or host, host=host, pid=pid, wall_s=time.perf_counter() - t0)
 
 
-def _ray_task(config: ExploreConfig, out: str) -> Attempt:
+def _ray_task(task: Task, out: str) -> Attempt:
     """What one Ray task runs: :func:`run_one`, recording this node's id."""
     import ray
 
-    return run_one(config, out, node=ray.get_runtime_context().get_node_id())
+    return run_one(task, out, node=ray.get_runtime_context().get_node_id())
 
 
 # ---------------------------------------------------------------- executors
@@ -189,7 +189,7 @@ class LocalExecutor:
             if self._pool is None:
                 os.environ.setdefault("OMP_NUM_THREADS", "1")
                 self._pool = cf.ProcessPoolExecutor(max_workers=self.workers)
-            handle = self._pool.submit(run_one, spec.config, str(spec.out))
+            handle = self._pool.submit(run_one, spec.task, str(spec.out))
         self._submitted[handle] = time.perf_counter()
         return handle
 
@@ -199,7 +199,7 @@ class LocalExecutor:
             spec = self._queued.pop(handle)
             self._submitted.pop(handle)
             try:
-                return [(handle, run_one(spec.config, spec.out))]
+                return [(handle, run_one(spec.task, spec.out))]
             except RunFailed as exc:
                 return [(handle, exc.attempt)]
         done, _ = cf.wait(handles, return_when=cf.FIRST_COMPLETED)
@@ -240,15 +240,17 @@ class RayExecutor:
 
     Raises:
         RayUnavailable: Ray is not installed, or nothing answers at ``address``.
+        NoNodeFits: no node of the cluster has ``num_cpus`` CPUs and ``resources`` (the runs would never start).
     """
 
     backend = "ray"
 
     def __init__(self, address: str | None = None, *, num_cpus: float = 1,
                  resources: dict[str, float] | None = None) -> None:
-        from mpcu.cluster.ray import connect
+        from mpcu.cluster.ray import check_fits, connect
 
         self.ray = connect(address)
+        check_fits(self.ray, num_cpus=num_cpus, resources=resources)
         self.address, self.num_cpus, self.resources = address, num_cpus, dict(resources or {})
         # One attempt per task: the driver retries, so it sees and counts every attempt.
         self._remote = self.ray.remote(_ray_task).options(num_cpus=num_cpus, resources=self.resources or None,
@@ -256,7 +258,7 @@ class RayExecutor:
         self._submitted: dict[Any, float] = {}
 
     def submit(self, spec: RunSpec) -> Any:
-        ref = self._remote.remote(spec.config, str(spec.out))
+        ref = self._remote.remote(spec.task, str(spec.out))
         self._submitted[ref] = time.perf_counter()
         return ref
 
@@ -308,11 +310,11 @@ class RunRecord:
         return self.attempts[-1].error if self.status == "failed" and self.attempts else None
 
     def to_json(self, root: Path) -> dict[str, Any]:
-        c = self.spec.config
+        task = self.spec.task
         last = self.attempts[-1] if self.attempts else None
         entry: dict[str, Any] = {
-            "env": c.env, "strategy": c.strategy, "seed": c.seed, "dir": _relative(self.spec.out, root),
-            "config": _config_json(c), "status": self.status, "error": self.error, "reused": self.reused,
+            **task.labels(), "dir": _relative(self.spec.out, root), "config": task.config_json(),
+            "status": self.status, "error": self.error, "reused": self.reused,
             "attempts": len(self.attempts), "node": last.node if last else None, "host": last.host if last else None,
             "wall_s": last.wall_s if last else None, "history": [a.to_json() for a in self.attempts],
         }
@@ -406,21 +408,33 @@ def read_manifest(root: str | Path) -> dict[str, Any] | None:
 
 def sweep(root: str | Path, specs: Sequence[RunSpec], executor: Executor, *, max_retries: int = 2,
           retry_exceptions: bool = True, on_progress: ProgressFn | None = None) -> SweepResult:
-    """Run (or resume) ``specs`` (:func:`grid`) under ``root`` on ``executor``, write ``ROOT/manifest.json`` and
-    build each scene's table (the module docstring). A failed run is in the result and the manifest, not raised."""
+    """Run (or resume) ``specs`` (:func:`grid`, one kind) under ``root`` on ``executor``, write ``ROOT/manifest.json``
+    and build each scene's table (the module docstring). A failed run is in the result and the manifest, not raised.
+
+    Raises:
+        ValueError: no spec, specs of several kinds, or a root whose manifest is another kind's sweep.
+    """
     root = Path(root)
+    kinds = {s.kind for s in specs}
+    if len(kinds) != 1:
+        raise ValueError(f"a sweep runs one kind of task, got {', '.join(sorted(kinds)) or 'none'}")
+    (kind,) = kinds
+    manifest = read_manifest(root) or {}
+    if manifest.get("kind", "explore" if manifest else kind) != kind:
+        raise ValueError(f"{root} holds a {manifest.get('kind', 'explore')} sweep: give the {kind} sweep another "
+                         "--out")
     t0, started = time.perf_counter(), time.time()
     previous = {(e.get("dir"), json.dumps(e.get("config"), sort_keys=True)): e
-                for e in (read_manifest(root) or {}).get("runs", []) if e.get("status") == "succeeded"}
+                for e in manifest.get("runs", []) if isinstance(e, dict) and e.get("status") == "succeeded"}
 
     def write(_: RunRecord | None, records: list[RunRecord]) -> None:
         for r in records:
             if r.reused and r.previous is None:
                 r.previous = previous.get((_relative(r.spec.out, root),
-                                           json.dumps(_config_json(r.spec.config), sort_keys=True)))
+                                           json.dumps(r.spec.task.config_json(), sort_keys=True)))
         counts = {s: sum(r.status == s for r in records) for s in ("succeeded", "failed", "pending")}
         write_json(root / MANIFEST, {
-            "format": MANIFEST_FORMAT, "executor": executor.describe(), "max_retries": max_retries,
+            "format": MANIFEST_FORMAT, "kind": kind, "executor": executor.describe(), "max_retries": max_retries,
             "retry_exceptions": retry_exceptions, "started": started, "wall_s": time.perf_counter() - t0,
             **counts, "runs": [r.to_json(root) for r in records]})
 
@@ -430,6 +444,6 @@ def sweep(root: str | Path, specs: Sequence[RunSpec], executor: Executor, *, max
     tables: list[str] = []
     figures: dict[str, dict[str, Any]] = {}
     for env in dict.fromkeys(r.spec.config.env for r in records):
-        figures[env] = report(load_runs(root, env), tables.append)
+        figures[env] = report_kind(kind, root, env, tables.append)
     return SweepResult(records=records, manifest=root / MANIFEST, tables=tables, figures=figures,
                        wall_s=time.perf_counter() - t0)

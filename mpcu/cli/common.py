@@ -1,0 +1,178 @@
+"""What every ``mpcu`` command shares: the one-line errors, the help formatter, the progress bar, argument types
+and the options several commands take (one definition each: ``explore`` and ``sweep`` take the same ``--rounds``)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from typing import Any, NoReturn
+
+from tqdm import tqdm
+
+from mpcu.learn.models import ATTENTIONS, MODEL_KINDS
+from mpcu.progress import Progress
+
+EXIT_USAGE = 2
+
+
+class CliError(Exception):
+    """A user-facing failure: printed as one line, exit status 2."""
+
+
+class HelpFormatter(argparse.HelpFormatter):
+    """argparse's help, with each option's default appended (as ``ArgumentDefaultsHelpFormatter``) where there is
+    one to show: not for ``None`` (the help says what happens), flags, or a help that names its default already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if (not action.option_strings or any(action.default is v for v in (None, False, argparse.SUPPRESS))
+                or "default" in text):
+            return text
+        return f"{text} (default %(default)s)"
+
+
+class Parser(argparse.ArgumentParser):
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+    def error(self, message: str) -> NoReturn:
+        sys.stderr.write(f"mpcu: error: {message} (see `{self.prog} --help`)\n")
+        sys.exit(EXIT_USAGE)
+
+
+@contextmanager
+def progress_bar(desc: str, *, unit: str = "it") -> Iterator[Any]:
+    """A tqdm bar on stderr, fed by the core's ``on_progress`` callback."""
+    bars: list[tqdm[Any]] = []  # created on the first report, so an early error prints one line only
+    phase: list[str] = []  # the phase the bar counts
+
+    def on_progress(p: Progress) -> None:
+        if not bars:
+            bars.append(tqdm(desc=desc, unit=unit, dynamic_ncols=True, leave=False, total=p.total))
+        bar = bars[0]
+        if phase and phase[0] != p.phase:  # each phase counts its own units from 0
+            bar.reset(total=p.total)
+        phase[:] = [p.phase]
+        bar.total = p.total
+        if p.unit:
+            bar.unit = p.unit
+        bar.set_description(f"{desc} {p.phase}".strip())
+        if p.metrics:
+            bar.set_postfix({k: f"{v:.4g}" for k, v in p.metrics.items() if "heldout" in k or k == "lr"},
+                            refresh=False)
+        bar.update(p.step - bar.n)
+
+    try:
+        yield on_progress
+    finally:
+        for bar in bars:
+            bar.close()
+
+
+def positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def non_negative(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
+    return value
+
+
+def name_list(choices: Sequence[str]) -> Callable[[str], list[str]]:
+    """An argument type: comma-separated names, each one of ``choices``."""
+
+    def parse(text: str) -> list[str]:
+        names = [s.strip() for s in text.split(",") if s.strip()]
+        unknown = [n for n in names if n not in choices]
+        if not names or unknown:
+            raise argparse.ArgumentTypeError(f"unknown name {(unknown or [text])[0]!r} (choose from "
+                                             f"{', '.join(choices)})")
+        return names
+
+    return parse
+
+
+@dataclasses.dataclass(frozen=True)
+class Option:
+    """A command-line option several commands share: its flag, type, choices and help (which names the default)."""
+
+    flag: str
+    help: str
+    type: Callable[[str], Any] | None = None
+    choices: Sequence[str] | None = None
+
+    @property
+    def dest(self) -> str:
+        return self.flag.removeprefix("--").replace("-", "_")
+
+
+def add_options(parser: argparse.ArgumentParser, options: Sequence[Option]) -> None:
+    """Add ``options`` (each unset by default: the command's config keeps its own default)."""
+    for o in options:
+        kwargs: dict[str, Any] = {"help": o.help}
+        if o.choices is not None:
+            kwargs["choices"] = o.choices
+        elif o.type is not None:
+            kwargs["type"] = o.type
+        parser.add_argument(o.flag, **kwargs)
+
+
+def given(args: argparse.Namespace, options: Sequence[Option]) -> dict[str, Any]:
+    """The ``options`` set on the command line, as config overrides (``dest: value``)."""
+    return {o.dest: getattr(args, o.dest) for o in options if getattr(args, o.dest, None) is not None}
+
+
+def explore_options() -> list[Option]:
+    """What ``mpcu explore`` (and an explore sweep) may change of :class:`~mpcu.explore.config.ExploreConfig`."""
+    from mpcu.explore.config import ExploreConfig
+
+    e = ExploreConfig()
+    return [
+        Option("--rounds", f"rounds after the initial random data (default {e.rounds})", positive),
+        Option("--per-round", f"scenarios added per round (default {e.per_round})", positive),
+        Option("--initial", f"random scenarios of round 0 (default {e.initial})", positive),
+        Option("--steps", f"dynamics optimiser steps per round (default {e.steps})", positive),
+        Option("--curiosity-steps", f"curiosity optimiser steps per round (default {e.curiosity_steps})", positive),
+        Option("--budget", "model transitions per decision (default 256 candidates' worth)", positive),
+        Option("--model", f"dynamics model kind (default {e.model})", choices=MODEL_KINDS),
+        Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
+    ]
+
+
+def train_options(*, axis: bool = True) -> list[Option]:
+    """What ``mpcu train`` (and a train sweep, whose axis is the model kind: ``axis=False``) may change of
+    :class:`~mpcu.learn.train.TrainConfig`."""
+    from mpcu.learn.train import TrainConfig
+
+    t = TrainConfig()
+    return [
+        Option("--steps", f"dynamics optimiser steps (default {t.steps})", positive),
+        Option("--curiosity-steps", f"curiosity optimiser steps (default {t.curiosity_steps})", positive),
+        Option("--batch-size", f"scenarios per optimiser step (default {t.batch_size})", positive),
+        Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {t.hidden})",
+               positive),
+        *([Option("--seed", f"seed of the split, initialisation and batches (default {t.seed})", int),
+           Option("--model", f"dynamics model: mlp (a fixed N) or transformer (any N; default {t.model})",
+                  choices=MODEL_KINDS)] if axis else []),
+        Option("--rollout-steps", f"train on k-step open-loop rollouts (default {t.rollout_steps}: one step)",
+               positive),
+        Option("--attention", "the transformer's attention over the other objects: softmax, or sigmoid gates whose "
+               f"messages add (default {t.attention})", choices=ATTENTIONS),
+        Option("--input-noise", f"noise injection: input noise in per-step changes (default {t.input_noise:g}: none)",
+               float),
+    ]
