@@ -15,7 +15,17 @@ import pytest
 
 from mpcu.cli import main
 from mpcu.cluster.ray import INSTALL_HINT, connect
-from mpcu.cluster.sweep import MANIFEST, LocalExecutor, RayExecutor, RunSpec, SweepResult, grid, run_grid, sweep
+from mpcu.cluster.sweep import (
+    MANIFEST,
+    LocalExecutor,
+    RayExecutor,
+    RunRecord,
+    RunSpec,
+    SweepResult,
+    grid,
+    run_grid,
+    sweep,
+)
 from mpcu.explore.config import ExploreConfig
 from mpcu.explore.store import EXPLORE_FORMAT, read_curves
 from mpcu.progress import Progress
@@ -108,15 +118,22 @@ def test_a_failing_run_is_retried_then_reported_and_the_others_succeed(ray_clust
     assert "## explore on tower2d: random (1 seeds)" in "\n".join(result.tables)
     # Locally, the same: exceptions retried unless told not to.
     for retry, attempts in ((True, 3), (False, 1)):
-        (record,) = run_grid([specs[1]], LocalExecutor(1), retry_exceptions=retry)
+        calls: list[tuple[Any, list[str]]] = []
+
+        def heard(r: RunRecord | None, rs: list[RunRecord], calls: list[tuple[Any, list[str]]] = calls) -> None:
+            calls.append((r, [x.status for x in rs]))
+
+        (record,) = run_grid([specs[1]], LocalExecutor(1), retry_exceptions=retry, on_change=heard)
         assert (record.status, len(record.attempts)) == ("failed", attempts)
+        # The manifest's writer hears of the grid before anything runs (a driver that dies leaves it on record).
+        assert calls == [(None, ["pending"]), (record, ["failed"])]
 
 
 def test_the_cli_sweeps_on_ray_and_prints_the_table(ray_cluster: Any, local: SweepResult, tmp_path: Path) -> None:
     root = tmp_path / "root"
     shutil.copytree(local.manifest.parent, root)  # seeds 0 and 1 finished: the CLI runs seed 2 as Ray tasks
     cmd = [sys.executable, "-m", "mpcu", "sweep", "--env", "tower2d", "--strategies", "random,mpcu", "--seeds", "3",
-           "--out", str(root), *FLAGS, "--ray", ray_cluster.address]
+           "--out", str(root), *FLAGS, "--ray", ray_cluster.address, "--ray-resources", '{"worker": 1}']
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO_ROOT, env=ray_cluster.env, timeout=300,
                           check=False)
     assert proc.returncode == 0, proc.stderr[-2000:]
@@ -124,6 +141,9 @@ def test_the_cli_sweeps_on_ray_and_prints_the_table(ray_cluster: Any, local: Swe
     assert "sweep of 6 explore runs (ray): 6 succeeded (4 already finished), 0 failed" in proc.stdout
     runs = _manifest(root)["runs"]
     assert [(e["seed"], e["reused"]) for e in runs] == [(0, True)] * 2 + [(1, True)] * 2 + [(2, False)] * 2
+    nodes = connect(ray_cluster.address).nodes()
+    worker = next(n["NodeID"] for n in nodes if n["Alive"] and "worker" in n["Resources"])
+    assert [e["node"] for e in runs[4:]] == [worker] * 2  # pinned by --ray-resources
 
 
 @pytest.mark.parametrize(("args", "flag"), [

@@ -58,7 +58,9 @@ def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *
     todo = sum(not finished(s) for s in specs)
     out(f"explore runs of {env}: {len(specs) - todo} finished, {todo} to run ({workers} at once)")
 
-    def ended(record: RunRecord, _: list[RunRecord]) -> None:
+    def ended(record: RunRecord | None, _: list[RunRecord]) -> None:
+        if record is None:
+            return
         if record.status == "succeeded" and not record.reused:
             out(f"  done {record.spec.out}")
         elif record.status == "failed":

@@ -22,6 +22,7 @@ from mpcu.cli.common import (
     explore_options,
     positive,
     progress_bar,
+    resources,
     train_options,
 )
 from mpcu.cli.sweep import add_parser as sweep_parser
@@ -65,6 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "cluster at ADDRESS (HOST:PORT, or auto); bare --ray: a private Ray on this machine's cores. "
                    "Same file as without")
     g.add_argument("--ray-cpus", type=positive, default=1, help="--ray: CPUs (MuJoCo threads) per task")
+    g.add_argument("--ray-resources", type=resources, metavar="JSON", help="--ray: custom resources each task needs, "
+                   "e.g. '{\"worker\": 1}' (only nodes that offer them simulate)")
     g.set_defaults(func=commands.generate_cmd)
 
     t = sub.add_parser("train", help="train the dynamics and curiosity models",

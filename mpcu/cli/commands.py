@@ -38,6 +38,8 @@ def generate_cmd(args: argparse.Namespace) -> None:
     from mpcu.data import GenerateConfig, generate
 
     config = GenerateConfig(env=args.env, n=args.n, seed=args.seed, chunk=args.chunk)
+    if args.ray is None and args.ray_resources is not None:
+        raise CliError("--ray-resources needs --ray")
     make_env(config.env)
     if args.ray is None:
         with progress_bar("generate", unit="scenario") as on_progress:
@@ -47,7 +49,8 @@ def generate_cmd(args: argparse.Namespace) -> None:
         from mpcu.cluster.ray import RayUnavailable, connect
 
         try:
-            executor = RayExecutor(connect(args.ray or None), num_cpus=args.ray_cpus)
+            options = {"resources": args.ray_resources} if args.ray_resources else None
+            executor = RayExecutor(connect(args.ray or None), num_cpus=args.ray_cpus, options=options)
             with progress_bar("generate", unit="scenario") as on_progress:
                 meta = generate(config, args.out, on_progress=on_progress, executor=executor)
         except (RayUnavailable, RayGenerationError) as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -91,6 +92,21 @@ def non_negative(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {value}")
     return value
+
+
+def resources(text: str) -> dict[str, float]:
+    """An argument type: a JSON object of Ray custom resources each task asks for, e.g. ``{"worker": 1}``."""
+    try:
+        value = json.loads(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a JSON object such as '{{\"worker\": 1}}', got {text!r}") from None
+    if not isinstance(value, dict) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v < float("inf") for v in value.values()):
+        raise argparse.ArgumentTypeError(f"expected a JSON object of non-negative numbers, got {text!r}")
+    clash = sorted({"CPU", "GPU"} & set(value))
+    if clash:
+        raise argparse.ArgumentTypeError(f"{clash[0]} is not a custom resource (CPUs: --ray-cpus)")
+    return {str(k): float(v) for k, v in value.items()}
 
 
 def name_list(choices: Sequence[str]) -> Callable[[str], list[str]]:

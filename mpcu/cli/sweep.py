@@ -21,6 +21,7 @@ from mpcu.cli.common import (
     non_negative,
     positive,
     progress_bar,
+    resources,
     train_options,
 )
 from mpcu.cluster.tasks import AXIS_NAMES, TASKS
@@ -82,6 +83,8 @@ def add_parser(sub: Any) -> None:
     w.add_argument("--ray", nargs="?", const="", metavar="ADDRESS", help="run each as a Ray task on the cluster at "
                    "ADDRESS (HOST:PORT, or auto); bare --ray: a private Ray on this machine's cores")
     w.add_argument("--ray-cpus", type=positive, default=1, help="--ray: CPUs each run's task needs")
+    w.add_argument("--ray-resources", type=resources, metavar="JSON", help="--ray: custom resources each run's task "
+                   "needs, e.g. '{\"worker\": 1}' (only nodes that offer them run it)")
     w.add_argument("--workers", type=positive, default=2, help="local runs at once (without --ray)")
     w.add_argument("--retries", type=non_negative, default=2, help="retries of a failed run (a lost worker or "
                    "node, or an exception), then it is reported failed")
@@ -113,6 +116,8 @@ def sweep_cmd(args: argparse.Namespace) -> int:
     from mpcu.cluster.sweep import Executor, LocalExecutor, RayExecutor, grid, sweep
 
     overrides = _overrides(args)
+    if args.ray is None and args.ray_resources is not None:
+        raise CliError("--ray-resources needs --ray")
     names = getattr(args, AXES[args.kind][2:]) or (["mlp"] if args.kind == "train" else AXIS_NAMES[args.kind])
     specs = grid(args.out, args.env, names, args.seeds, kind=args.kind, **overrides)  # checked, none run
     executor: Executor
@@ -120,7 +125,7 @@ def sweep_cmd(args: argparse.Namespace) -> int:
         executor = LocalExecutor(args.workers)
     else:
         try:
-            executor = RayExecutor(args.ray or None, num_cpus=args.ray_cpus)
+            executor = RayExecutor(args.ray or None, num_cpus=args.ray_cpus, resources=args.ray_resources)
         except RayUnavailable as exc:
             raise CliError(str(exc)) from exc
     with progress_bar(f"sweep {args.kind}", unit="run") as on_progress:

@@ -97,13 +97,15 @@ class RayCluster:
             return 0
         return int(out.stdout.strip() or 0) if out.returncode == 0 else 0
 
-    def wait_for_nodes(self, n: int) -> None:
+    def wait_for_nodes(self, n: int, *, exact: bool = False) -> None:
+        """Until the GCS counts ``n`` alive nodes (at least ``n``; ``exact``: a killed node counted dead too)."""
         deadline = time.monotonic() + self.start_timeout_s
         while time.monotonic() < deadline:
             dead = [name for name, p in self.nodes.items() if p.poll() is not None]
             if dead:
                 raise RuntimeError(f"ray node {dead[0]} exited: see {self.temp_dir / (dead[0] + '.log')}")
-            if self.alive_nodes() >= n:
+            alive = self.alive_nodes()
+            if alive == n or (alive > n and not exact):
                 return
             time.sleep(1.0)
         raise TimeoutError(f"the Ray cluster did not reach {n} nodes in {self.start_timeout_s:.0f} s")
@@ -121,8 +123,9 @@ class RayCluster:
         """Start (or, after :meth:`kill_node`, restart) worker node ``name`` and wait until it has joined."""
         if name in self.nodes:
             raise ValueError(f"node {name} is running")
+        self.wait_for_nodes(len(self.nodes), exact=True)  # a node killed before counted dead first
         self._start_node(name, [f"--address={self.address}"])
-        self.wait_for_nodes(len(self.nodes))
+        self.wait_for_nodes(len(self.nodes), exact=True)
 
     def stop(self) -> None:
         """SIGTERM each node's process group, then SIGKILL what is left after a few seconds; workers first."""

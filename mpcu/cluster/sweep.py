@@ -330,7 +330,8 @@ def _relative(path: Path, root: Path) -> str:
         return str(path)
 
 
-OnChange = Callable[["RunRecord", list["RunRecord"]], None]
+OnChange = Callable[["RunRecord | None", list["RunRecord"]], None]
+"""Told of each run that ended (its record) and, once before any runs, of the whole grid (``None``)."""
 
 
 def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int = 2, retry_exceptions: bool = True,
@@ -338,8 +339,8 @@ def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int =
     """Run every spec not :func:`finished` yet on ``executor``, retrying failed attempts (the module docstring).
 
     ``on_progress`` gets one report per finished run (the reused ones first), ``on_change`` that run's record and
-    every record (the manifest's writer). Returns the records in ``specs``' order; a failed run is a record, never
-    an exception.
+    every record (the manifest's writer), and ``None`` with every record once before the first run starts.
+    Returns the records in ``specs``' order; a failed run is a record, never an exception.
     """
     if max_retries < 0:
         raise ValueError(f"max_retries must be >= 0, got {max_retries}")
@@ -359,6 +360,8 @@ def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int =
         if finished(record.spec):
             record.status, record.reused = "succeeded", True
             ended(record)
+    if on_change is not None:  # before anything runs: a driver that dies leaves the grid on record
+        on_change(None, records)
     pending: dict[Any, RunRecord] = {executor.submit(r.spec): r for r in records if r.status == "pending"}
     try:
         while pending:
