@@ -16,7 +16,7 @@ lint:
 	.venv/bin/hadolint Dockerfile
 
 test: setup lint
-	.venv/bin/python -m pytest -q
+	.venv/bin/python -m pytest -q --durations=15
 
 # The Docker demo built and run with podman (no Docker engine or registry needed; as root).
 docker-smoke:
