@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import secrets
 import signal
 import socket
@@ -89,13 +90,15 @@ class RayCluster:
     def alive_nodes(self) -> int:
         """How many nodes the cluster's GCS says are alive (asked in a fresh interpreter, as a driver would)."""
         probe = ("import ray, sys; ray.init(address=sys.argv[1], logging_level='ERROR', log_to_driver=False); "
-                 "print(sum(n['Alive'] for n in ray.nodes()))")
+                 "print('alive nodes:', sum(n['Alive'] for n in ray.nodes()), flush=True)")
         try:
             out = subprocess.run([sys.executable, "-c", probe, self.address], env=self.env, capture_output=True,
                                  text=True, timeout=60)
         except subprocess.TimeoutExpired:
             return 0
-        return int(out.stdout.strip() or 0) if out.returncode == 0 else 0
+        # Ray's driver may print cluster events (a node marked dead) on the same stdout: read only the answer.
+        found = re.search(r"^alive nodes: (\d+)$", out.stdout, re.MULTILINE)
+        return int(found.group(1)) if out.returncode == 0 and found else 0
 
     def wait_for_nodes(self, n: int, *, exact: bool = False) -> None:
         """Until the GCS counts ``n`` alive nodes (at least ``n``; ``exact``: a killed node counted dead too)."""
