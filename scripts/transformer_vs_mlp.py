@@ -117,6 +117,8 @@ def main() -> None:
     p.add_argument("--mlp-layers", type=int, default=3)
     p.add_argument("--hidden", type=int, default=64, help="the transformer's token width")
     p.add_argument("--layers", type=int, default=2, help="the transformer's attention blocks")
+    p.add_argument("--neighbour-radius", type=float, default=0.0,
+                   help="the transformer's interaction radius, box edges (TrainConfig.neighbour_radius; 0: all pairs)")
     p.add_argument("--cases", type=int, default=300, help="aimed test cases per scene")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
@@ -142,7 +144,8 @@ def main() -> None:
         noise = float(rest[0]) if rest else 0.0
         hidden, layers = sizes[kind]
         config = dataclasses.replace(base, model=kind, hidden=hidden, layers=layers, rollout_steps=int(k),
-                                     input_noise=noise, attention=attention or "softmax")
+                                     input_noise=noise, attention=attention or "softmax",
+                                     neighbour_radius=args.neighbour_radius if kind == "transformer" else 0.0)
         t0 = time.perf_counter()
         trained = train(data, config)
         dyn_seconds = next(r["elapsed_s"] for r in trained.history if r["step"] == config.steps)

@@ -1,4 +1,5 @@
-"""The transformer's sigmoid attention (``ModelConfig.attention``) and noise injection (``TrainConfig.input_noise``)."""
+"""The transformer's sigmoid attention (``ModelConfig.attention``), neighbour radius (``ModelConfig.neighbour_radius``)
+and noise injection (``TrainConfig.input_noise``)."""
 
 from __future__ import annotations
 
@@ -11,9 +12,9 @@ import pytest
 import torch
 
 from mpcu.envs import make_env
-from mpcu.learn.models import ModelConfig, adapt_to_scene, to_model_state
+from mpcu.learn.models import ModelConfig, adapt_to_scene, make_dynamics, to_model_state
 from mpcu.learn.train import TrainConfig, TrainResult, model_config_for, train
-from mpcu.learn.transformer import SIGMOID_BIAS
+from mpcu.learn.transformer import SIGMOID_BIAS, neighbour_envelope
 from mpcu.storage import Dataset, load_dataset, load_run, save_run
 from tests.support import TinyRuns, run_cli, state_dicts_equal
 
@@ -98,9 +99,63 @@ def test_cli_takes_attention_and_noise(tiny: TinyRuns, tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--attention" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     bad = run_cli("train", "--data", path, "--out", tmp_path / "bad", "--input-noise", "-1")
     assert bad.returncode != 0 and "input_noise" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    bad = run_cli("train", "--data", path, "--out", tmp_path / "bad", "--neighbour-radius", "-2")
+    assert bad.returncode != 0 and "neighbour_radius" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()
     ok = run_cli("train", "--data", path, "--out", tmp_path / "run", "--model", "transformer", "--hidden", "32",
-                 "--steps", "10", "--curiosity-steps", "5", "--attention", "sigmoid", "--input-noise", "0.3")
+                 "--steps", "10", "--curiosity-steps", "5", "--attention", "sigmoid", "--input-noise", "0.3",
+                 "--neighbour-radius", "1.9")
     assert ok.returncode == 0, ok.stderr
     models = load_run(tmp_path / "run")
     assert models.config.attention == "sigmoid" and models.meta["train"]["input_noise"] == 0.3
+    assert models.config.neighbour_radius == pytest.approx(0.19) and models.meta["train"]["neighbour_radius"] == 1.9
+
+
+def test_neighbour_envelope_is_one_near_zero_far_and_looks_ahead() -> None:
+    # Rows at x = 0, 0.1, 0.19 and 0.5 m (radius 0.2 m: flat to 0.15, zero from 0.2); row 3 moves at -8 m/s.
+    state = torch.zeros(1, 4, 15)
+    state[0, :, 0] = torch.tensor([0.0, 0.1, 0.19, 0.5])
+    still = neighbour_envelope(state, 0.2, 0.0)[0]
+    assert still[0, 1] == 1.0 and 0.0 < still[0, 2] < 0.1 and still[0, 3] == 0.0
+    torch.testing.assert_close(still, still.T)
+    assert (neighbour_envelope(state, 0.0, 0.05) == 1.0).all()  # radius 0: every pair
+    state[0, 3, 3] = -8.0  # in 0.05 s it comes within 0.1 m of row 0... and passes row 1 and 2 on the way
+    ahead = neighbour_envelope(state, 0.2, 0.05)[0]
+    assert ahead[0, 3] == 1.0 and ahead[1, 3] == 1.0 and still[1, 3] == 0.0
+
+
+@pytest.mark.parametrize("attention", ["softmax", "sigmoid"])
+def test_an_object_beyond_the_radius_changes_no_other_prediction(attention: str) -> None:
+    env = make_env("tower2d-boxes5")
+    config = model_config_for(env, hidden=32, layers=1, kind="transformer", attention=attention,
+                              neighbour_radius=1.9)
+    assert config.neighbour_radius == pytest.approx(0.19) and config.lookahead == env.control_dt
+    torch.manual_seed(0)
+    dynamics = make_dynamics(config)
+    state, action = _tower_state(5, n=2)
+    with torch.no_grad():
+        dynamics.fit_normalisers(state, state + 0.01 * torch.randn_like(state))
+        base = dynamics(state, action).view(2, 6, 15)
+        moved = state.clone()
+        moved[:, 5, 3:6] = torch.tensor([0.0, 0.0, 0.3])  # the top box: a new velocity, still out of reach
+        out = dynamics(moved, action).view(2, 6, 15)
+    # One block carries a change to the neighbours only (box 5 -> 4): the ball and boxes 1-3 never hear of it.
+    torch.testing.assert_close(out[:, :4], base[:, :4], rtol=0, atol=0)
+    assert not torch.allclose(out[:, 4], base[:, 4])
+    everyone = make_dynamics(dataclasses.replace(config, neighbour_radius=0.0, lookahead=0.0))
+    everyone.load_state_dict(dynamics.state_dict())
+    with torch.no_grad():
+        far = everyone(moved, action).view(2, 6, 15)
+        assert not torch.allclose(far[:, 0], everyone(state, action).view(2, 6, 15)[:, 0])
+
+
+def test_neighbour_radius_is_recorded_and_validated(data: Dataset, tmp_path: Path) -> None:
+    result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, neighbour_radius=2.0))
+    assert result.models.config.neighbour_radius == pytest.approx(0.2)
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    assert load_run(tmp_path / "run").config == result.models.config
+    assert ModelConfig().neighbour_radius == 0.0  # checkpoints older than the field: every pair
+    with pytest.raises(ValueError, match=r"^neighbour_radius must be >= 0 \(body sizes\), got -1"):
+        TrainConfig(neighbour_radius=-1.0)
+    with pytest.raises(ValueError, match=r"^lookahead must be >= 0 seconds, got nan"):
+        ModelConfig(lookahead=float("nan"))

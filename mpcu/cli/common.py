@@ -188,6 +188,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
                positive),
         Option("--attention", "the transformer's attention over the other objects: softmax, or sigmoid gates whose "
                f"messages add (default {t.attention})", choices=ATTENTIONS),
+        Option("--neighbour-radius", "the transformer's interaction radius in body sizes, looking one control step "
+               f"ahead (try 1.9; default {t.neighbour_radius:g}: every pair)", float),
         Option("--input-noise", f"noise injection: input noise in per-step changes (default {t.input_noise:g}: none)",
                float),
     ]

@@ -16,6 +16,7 @@ Actions enter one control step at a time, ``[B, A]``, divided by the scene's act
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
@@ -100,12 +101,24 @@ class ModelConfig:
     (checkpoints older than the field), or ``sigmoid``, each pair gated on its own and the messages summed, as
     forces add, so a box with another box above it gets a message it never had to share (Ramapuram et al. 2024's
     sigmoid attention; sum aggregation as in interaction networks)."""
+    neighbour_radius: float = 0.0
+    """Metres: the transformer's objects interact only with those nearer than this (GNS's connectivity radius,
+    Sanchez-Gonzalez et al. 2020), through a smooth envelope that is 1 up to 3/4 of it and 0 beyond, so a taller
+    tower's boxes see the neighbours a three-box tower's had, never a crowd it did not; 0 (checkpoints older than
+    the field): every pair."""
+    lookahead: float = 0.0
+    """Seconds: a pair's distance for :attr:`neighbour_radius` is its closest approach over this much of its
+    relative motion (one control step), so a fast ball is a neighbour of the box it will hit within the step."""
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
             raise ValueError(f"kind must be one of {', '.join(MODEL_KINDS)}, got {self.kind!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
+            raise ValueError(f"neighbour_radius must be >= 0 metres, got {self.neighbour_radius}")
+        if not (math.isfinite(self.lookahead) and self.lookahead >= 0):
+            raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
         if self.kind == "transformer" and len(self.categories) != self.n_objects:
             raise ValueError(f"categories must name each of the {self.n_objects} rows' category, got {self.categories}")
 

@@ -87,6 +87,10 @@ class TrainConfig:
     attention: str = "softmax"
     """The transformer's attention over the other objects, ``softmax`` or ``sigmoid``
     (:attr:`mpcu.learn.models.ModelConfig.attention`); the MLP has none."""
+    neighbour_radius: float = 0.0
+    """The transformer's interaction radius in sizes of the scene's largest body (1.9: a stacked box's neighbours
+    are the boxes on and under it, not the ones beyond), at one control step's lookahead
+    (:attr:`mpcu.learn.models.ModelConfig.neighbour_radius`); 0: every pair interacts. The MLP has none."""
     input_noise: float = 0.0
     """Noise injection (as GNS, Sanchez-Gonzalez et al. 2020): each training input state gets Gaussian noise of
     this many times each feature's per-step change (its std over the training transitions; features that never
@@ -101,6 +105,8 @@ class TrainConfig:
             raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
+            raise ValueError(f"neighbour_radius must be >= 0 (body sizes), got {self.neighbour_radius}")
         if self.model == "transformer" and self.hidden % 4:
             raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
@@ -189,16 +195,19 @@ HEIGHT_CAP_SIZES = 1.5
 
 
 def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
-                     attention: str = "softmax") -> ModelConfig:
-    """The models' sizes and units for a scene (its rows, action scale, translation invariance)."""
+                     attention: str = "softmax", neighbour_radius: float = 0.0) -> ModelConfig:
+    """The models' sizes and units for a scene (its rows, action scale, translation invariance); the
+    transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`)."""
     transformer = kind == "transformer"
     bodies = [r.size for r in env.rows if r.kind == "body"]
+    radius = neighbour_radius * max(bodies) if transformer and bodies else 0.0
     return ModelConfig(
         kind=kind, n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
         action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
         hidden=hidden, layers=layers, categories=env.categories if transformer else (),
         height_cap=HEIGHT_CAP_SIZES * max(bodies) if transformer and bodies else 0.0,
         attention=attention if transformer else "softmax",
+        neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
     )
 
 
@@ -329,7 +338,7 @@ def train(
     gen = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)  # layer initialisation; the one global seed, at the edge
     model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers, kind=config.model,
-                                 attention=config.attention)
+                                 attention=config.attention, neighbour_radius=config.neighbour_radius)
     if init is not None:
         _check_init(init, env, model_cfg)
     if config.rollout_steps > space.steps:

@@ -42,6 +42,25 @@ RELATION_FEATURES = 10
 """``p_j - p_i (3), v_j - v_i (3), |p_j - p_i|``, and ``p_j - p_i`` in ``i``'s body frame (3)."""
 SIGMOID_BIAS = -2.0
 """Added to every sigmoid-attention logit: each pair's gate starts near 0.12, so summed messages start small."""
+ENVELOPE_FLAT = 0.75
+"""The neighbour envelope (:func:`neighbour_envelope`) is 1 up to this fraction of the radius, then falls to 0."""
+
+
+def neighbour_envelope(model_state: torch.Tensor, radius: float, lookahead: float) -> torch.Tensor:
+    """``[B, N (i), N (j)]`` weights of each pair by distance (:attr:`ModelConfig.neighbour_radius`): 1 within
+    ``ENVELOPE_FLAT * radius``, a half cosine down to 0 at ``radius`` (smooth, so planners' gradients stay finite),
+    the distance being the pair's closest approach over ``lookahead`` seconds at its relative velocity. All ones
+    when ``radius`` is 0."""
+    b, n = model_state.shape[:2]
+    if radius <= 0:
+        return model_state.new_ones(b, n, n)
+    pos, vel = model_state[..., 0:3], model_state[..., 3:6]
+    dpos = pos.unsqueeze(1) - pos.unsqueeze(2)
+    dvel = vel.unsqueeze(1) - vel.unsqueeze(2)
+    t = (-(dpos * dvel).sum(-1, keepdim=True) / ((dvel**2).sum(-1, keepdim=True) + 1e-9)).clamp(0.0, lookahead)
+    closest = torch.sqrt(((dpos + dvel * t) ** 2).sum(-1) + 1e-12)
+    x = ((closest / radius - ENVELOPE_FLAT) / (1 - ENVELOPE_FLAT)).clamp(0.0, 1.0)
+    return 0.5 * (1 + torch.cos(math.pi * x))
 
 
 class CategoryNormaliser(nn.Module):
@@ -101,8 +120,10 @@ class _Block(nn.Module):
         # per metre; heads start from a short to a long reach.
         self.decay = nn.Parameter(torch.log(torch.expm1(torch.logspace(math.log10(40.0), math.log10(5.0), heads))))
 
-    def forward(self, tokens: torch.Tensor, relations: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
-        """Tokens ``[B, N, D]`` updated by attention, given relation embeddings ``[B, N (i), N (j), R]``."""
+    def forward(self, tokens: torch.Tensor, relations: torch.Tensor, distance: torch.Tensor,
+                envelope: torch.Tensor) -> torch.Tensor:
+        """Tokens ``[B, N, D]`` updated by attention, given relation embeddings ``[B, N (i), N (j), R]``, the pairs'
+        distances and their :func:`neighbour_envelope` ``[B, N, N]``."""
         b, n, d = tokens.shape
         h, dh = self.heads, d // self.heads
         q, k, v = self.qkv(self.norm_attend(tokens)).chunk(3, dim=-1)
@@ -113,8 +134,12 @@ class _Block(nn.Module):
         logits = logits - nn.functional.softplus(self.decay) * distance.unsqueeze(-1)
         if self.attention == "sigmoid":
             others = ~torch.eye(n, dtype=torch.bool, device=tokens.device)
-            weights = torch.sigmoid(logits + SIGMOID_BIAS) * others[None, :, :, None]
+            weights = torch.sigmoid(logits + SIGMOID_BIAS) * (others * envelope).unsqueeze(-1)
         else:
+            # Weights proportional to envelope * exp(logit): a pair outside the radius gets exactly 0 (its logit
+            # -inf, a constant: no gradient through log 0); each object always has itself, so no row is empty.
+            near = envelope.unsqueeze(-1)
+            logits = logits + torch.where(near > 0, torch.log(near.clamp_min(1e-30)), float("-inf"))
             weights = torch.softmax(logits, dim=2)
         message = (weights.unsqueeze(-1) * values).sum(2).reshape(b, n, d)
         tokens = tokens + self.out(message)
@@ -234,8 +259,9 @@ class TransformerDynamics(Dynamics):
         tokens = self._per_category(self.encoders, torch.cat([x, scaled], dim=-1))
         features = self._relation_features(model_state)
         relations = self.relation_encoder(self.relations(features))
+        envelope = neighbour_envelope(model_state, self.config.neighbour_radius, self.config.lookahead)
         for block in self.blocks:
-            tokens = block(tokens, relations, features[..., 6])
+            tokens = block(tokens, relations, features[..., 6], envelope)
         out = self._per_category(self.decoders, self.norm_out(tokens))
         return out.flatten(start_dim=-2)
 
