@@ -177,6 +177,8 @@ def test_ray_missing_is_the_install_hint_and_writes_nothing(monkeypatch: pytest.
 # ---------------------------------------------------------------- train and evaluate grids
 
 TRAIN: dict[str, Any] = {"n": 120, "steps": 20, "curiosity_steps": 10, "batch_size": 32, "hidden": 32, "test_n": 12}
+SCORED: dict[str, Any] = {**TRAIN, "score_envs": ["tower2d-boxes4"]}
+"""TRAIN, each model also scored on a taller tower."""
 TRAIN_FLAGS = ["--n", "120", "--steps", "20", "--curiosity-steps", "10", "--batch-size", "32", "--hidden", "32",
                "--test-n", "12"]
 
@@ -192,12 +194,13 @@ def _scores(path: Path) -> dict[str, Any]:
 def trained(tmp_path_factory: pytest.TempPathFactory) -> SweepResult:
     """mlp and transformer x 1 seed of tower2d, trained in this process."""
     root = tmp_path_factory.mktemp("train")
-    return sweep(root, grid(root, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **TRAIN), LocalExecutor(1))
+    return sweep(root, grid(root, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **SCORED), LocalExecutor(1))
 
 
 def test_a_train_sweep_writes_run_directories_scored_on_the_test_sets(trained: SweepResult) -> None:
     from mpcu.envs import make_env
     from mpcu.learn.errors import model_errors
+    from mpcu.learn.models import adapt_to_scene
     from mpcu.learn.testsets import fixed_cases
     from mpcu.storage import load_run
 
@@ -215,10 +218,26 @@ def test_a_train_sweep_writes_run_directories_scored_on_the_test_sets(trained: S
         scores = json.loads((run / "scores.json").read_text())
         assert scores["aimed"] == model_errors(models, env, fixed_cases(env, "aimed", 12)).summary()
         assert scores["train"]["heldout_dynamics_pose_error"] > 0
+    # The taller tower: the transformer scored there, the MLP's refusal recorded (it takes 4 objects only).
+    taller = make_env("tower2d-boxes4")
+    transformer = load_run(root / "tower2d" / "transformer-s0")
+    scenes = _scores(root / "tower2d" / "transformer-s0")["scenes"]
+    assert scenes["tower2d-boxes4"]["uniform"] == model_errors(transformer, taller,
+                                                               fixed_cases(taller, "uniform", 12)).summary()
+    with pytest.raises(ValueError) as refusal:
+        adapt_to_scene(load_run(root / "tower2d" / "mlp-s0"), taller)
+    assert _scores(root / "tower2d" / "mlp-s0")["scenes"] == {"tower2d-boxes4": {"refused": str(refusal.value)}}
     table = "\n".join(trained.tables)
     assert "## train on tower2d: mlp (1 seeds), transformer (1 seeds)" in table and "aimed rollout pos" in table
+    assert "### scored on tower2d-boxes4" in table and "aimed rollout pos x own" in table
+    scored = table[table.index("### scored on tower2d-boxes4"):].splitlines()
+    row = next(line.split() for line in scored if line.split()[:1] == ["transformer"])
+    growth = scenes["tower2d-boxes4"]["aimed"]["rollout_position"] / _scores(root / "tower2d" / "transformer-s0")[
+        "aimed"]["rollout_position"]
+    assert f"{growth:.2f}" in row
+    assert any(" ".join(line.split()) == f"mlp 1 {'- ' * 8}refused: {refusal.value}" for line in scored)
     # Again: nothing runs; another kind of sweep in the same root is refused before anything runs.
-    again = sweep(root, grid(root, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **TRAIN), LocalExecutor(1))
+    again = sweep(root, grid(root, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **SCORED), LocalExecutor(1))
     assert all(r.reused for r in again.records) and again.tables == trained.tables
     with pytest.raises(ValueError, match="holds a train sweep: give the explore sweep another --out"):
         sweep(root, grid(root, ["tower2d"], ["random"], 1, **TINY), LocalExecutor(1))
@@ -249,7 +268,7 @@ def test_an_evaluate_sweep_gives_what_evaluate_gives(trained: SweepResult, tmp_p
 
 
 def test_a_train_sweep_on_ray_gives_the_local_scores(ray_cluster: Any, trained: SweepResult, tmp_path: Path) -> None:
-    specs = grid(tmp_path, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **TRAIN)
+    specs = grid(tmp_path, ["tower2d"], ["mlp", "transformer"], 1, kind="train", **SCORED)
     result = sweep(tmp_path, specs, RayExecutor(ray_cluster.address))
     assert [r.status for r in result.records] == ["succeeded"] * 2
     for record in result.records:
@@ -295,6 +314,10 @@ def test_a_ray_sweep_nothing_can_run_is_refused_at_once(ray_cluster: Any, tmp_pa
     (["explore", "--hidden", "32"], "--hidden is for train sweeps, not explore (`mpcu sweep train ...`)"),
     (["evaluate", "--run", "/no/such/run"], "--run /no/such/run is not a run directory (no config.json)"),
     (["train", "--data", "/no/such.npz"], "--data /no/such.npz is not a file"),
+    (["explore", "--score-envs", "tower2d-boxes4"], "--score-envs is for train sweeps, not explore "
+     "(`mpcu sweep train ...`)"),
+    (["train", "--score-envs", "tower2d-boxes4,tower2d"], "score_envs must name other scenes than the run's (tower2d), "
+     "each once, got tower2d-boxes4, tower2d"),
 ])
 def test_an_option_of_another_kind_is_one_line_and_writes_nothing(args: list[str], message: str, tmp_path: Path,
                                                                   capsys: pytest.CaptureFixture[str]) -> None:

@@ -49,6 +49,9 @@ def kind_options() -> dict[str, list[Option]]:
         Option("--data", "a dataset (.npz) every run trains on instead (every node must see it)"),
         *train_options(axis=False),
         Option("--test-n", "cases per fixed test set (default 200)", positive),
+        Option("--score-envs", "other scenes whose fixed test sets score each model too, comma-separated (e.g. "
+               "tower2d-boxes4,tower2d-boxes5: how a transformer of three boxes does on taller towers; the MLP "
+               "refuses another number of objects, and the table says so)", name_list(SCENE_NAMES)),
     ]
     return {"explore": explore_options(), "train": train, "evaluate": evaluate}
 

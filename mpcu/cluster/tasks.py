@@ -8,8 +8,9 @@ it, and knows whether its directory already holds it finished:
   run resumes from its last round).
 * :class:`TrainTask`: ``mpcu train`` of a :class:`~mpcu.learn.train.TrainJobConfig`, as a lab train job does it
   (``n`` scenarios generated with the run's seed into ``dataset.npz``, or a dataset every node sees), then the trained
-  model scored against MuJoCo on the scene's two fixed test sets (:mod:`mpcu.learn.testsets`): a run directory
-  ``mpcu evaluate --run`` and ``mpcu error --run`` take, plus ``scores.json``.
+  model scored against MuJoCo on the scene's two fixed test sets (:mod:`mpcu.learn.testsets`), and on those of any
+  other scenes it names (``score_envs``: a transformer trained on three boxes scored on towers of four and five):
+  a run directory ``mpcu evaluate --run`` and ``mpcu error --run`` take, plus ``scores.json``.
 * :class:`EvaluateTask`: ``mpcu evaluate`` of an :class:`~mpcu.evaluate.EvalJobConfig` on a run directory (``run``,
   every node must see it) or the shipped model: ``summary.json``.
 
@@ -151,13 +152,26 @@ class TrainTask(Task):
     result_file: ClassVar[str] = SCORES
     config: TrainJobConfig
     test_n: int = 200
+    score_envs: tuple[str, ...] = ()
+    """Other scenes whose fixed test sets score the model too (``scores.json``'s ``scenes``); a model that cannot
+    predict one (the MLP on another number of objects) is recorded as refusing it, with the reason."""
 
     def __post_init__(self) -> None:
+        from mpcu.envs import SCENE_NAMES
+
         if self.test_n <= 0:
             raise ValueError(f"test_n must be positive, got {self.test_n}")
+        for name in self.score_envs:
+            if name not in SCENE_NAMES:
+                raise ValueError(f"score_envs: unknown scene {name!r}; choose from {', '.join(SCENE_NAMES)}")
+        if self.config.env in self.score_envs or len(set(self.score_envs)) != len(self.score_envs):
+            raise ValueError(f"score_envs must name other scenes than the run's ({self.config.env}), each once, "
+                             f"got {', '.join(self.score_envs)}")
 
     def config_json(self) -> dict[str, Any]:
-        return {**_plain(self.config), "test_n": self.test_n}
+        # score_envs only when given: run directories written before the field stay this task's.
+        return {**_plain(self.config), "test_n": self.test_n,
+                **({"score_envs": list(self.score_envs)} if self.score_envs else {})}
 
     def finished(self, out: Path) -> bool:
         return self._finished_with_result(out) and (out / "config.json").is_file()
@@ -180,10 +194,18 @@ class TrainTask(Task):
             raise ValueError(f"dataset {data_path} is for {data.meta['env']}, not {cfg.env}")
         result = train(data, cfg.train_config())
         save_run(out, result.models, history=result.history, summary=result.summary)
-        env = make_env(cfg.env)
-        errors = {kind: model_errors(result.models, env, fixed_cases(env, kind, self.test_n)).summary()
-                  for kind in TEST_SETS}
-        write_json(out / SCORES, {"train": result.summary, **errors})
+        def scores(env_name: str) -> dict[str, Any]:
+            env = make_env(env_name)
+            try:
+                return {kind: model_errors(result.models, env, fixed_cases(env, kind, self.test_n)).summary()
+                        for kind in TEST_SETS}
+            except ValueError as exc:  # refused before MuJoCo runs (mpcu.learn.models.adapt_to_scene)
+                if env_name == cfg.env:
+                    raise
+                return {"refused": str(exc)}
+
+        others = {"scenes": {name: scores(name) for name in self.score_envs}} if self.score_envs else {}
+        write_json(out / SCORES, {"train": result.summary, **scores(cfg.env), **others})
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -255,6 +277,33 @@ def report_train(root: Path, env: str, out: Printer) -> dict[str, Any]:
     figures = {m: {c: mean_ci([_num(r, *p) for r in rs]) for c, p in columns.items()} for m, rs in runs.items()}
     table(out, ["model", "seeds", *columns],
           [[m, len(runs[m]), *(fmt_ci(f[c], 1 if c == "train s" else 4) for c in columns)] for m, f in figures.items()])
+    scenes = sorted({name for rs in runs.values() for r in rs for name in r.get("scenes", {})})
+    others = {"scenes": {scene: _report_scene(runs, scene, out) for scene in scenes}} if scenes else {}
+    return {**figures, **others}
+
+
+def _report_scene(runs: dict[str, list[dict[str, Any]]], scene: str, out: Printer) -> dict[str, Any]:
+    """Each model's rollout errors on ``scene``'s test sets (``score_envs``), and each as a multiple of the same
+    run's on its own scene (the growth; mean over seeds of the per-seed ratio), or why the model refused it."""
+    out(f"\n### scored on {scene} (x own: the same run's error on its own scene)")
+    columns = [(k, f) for k in TEST_SETS for f in ("rollout_position", "rollout_rotation")]
+    rows, figures = [], {}
+    for model, rs in runs.items():
+        scored = [r for r in rs if scene in r.get("scenes", {})]
+        refused = [r["scenes"][scene]["refused"] for r in scored if "refused" in r["scenes"][scene]]
+        if refused:
+            figures[model] = {"refused": refused[0]}
+            rows.append([model, len(scored), *(["-"] * (2 * len(columns))), f"refused: {refused[0]}"])
+            continue
+        f: dict[str, Any] = {}
+        for k, name in columns:
+            f[f"{k} {name}"] = mean_ci([_num(r, "scenes", scene, k, name) for r in scored])
+            f[f"{k} {name} x own"] = mean_ci([_num(r, "scenes", scene, k, name) / _num(r, k, name) for r in scored])
+        figures[model] = f
+        rows.append([model, len(scored), *(fmt_ci(v, 4 if i % 2 == 0 else 2) for i, v in enumerate(f.values())), ""])
+    head = [f"{k} {name.replace('rollout_position', 'rollout pos').replace('rollout_rotation', 'rollout rot')}{x}"
+            for k, name in columns for x in ("", " x own")]
+    table(out, ["model", "seeds", *head, "note"], rows)
     return figures
 
 
@@ -281,7 +330,8 @@ def report_kind(kind: str, root: Path, env: str, out: Printer) -> dict[str, Any]
 
 def make_tasks(kind: str, envs: Sequence[str], names: Sequence[str], seeds: Sequence[int],
                **overrides: Any) -> list[Task]:
-    """Every env x seed x name of ``kind`` with ``overrides`` of its config (``test_n`` for train is the task's).
+    """Every env x seed x name of ``kind`` with ``overrides`` of its config (train's ``test_n`` and ``score_envs``
+    are the task's).
 
     Raises:
         ValueError: an unknown kind, or a config its dataclass refuses (unknown scene, strategy, planner, ...).
@@ -289,7 +339,9 @@ def make_tasks(kind: str, envs: Sequence[str], names: Sequence[str], seeds: Sequ
     if kind not in TASKS:
         raise ValueError(f"unknown sweep kind {kind!r}; choose one of {', '.join(TASKS)}")
     cls = TASKS[kind]
-    extra = {"test_n": overrides.pop("test_n")} if kind == "train" and "test_n" in overrides else {}
+    extra = {f: overrides.pop(f) for f in ("test_n", "score_envs") if kind == "train" and f in overrides}
+    if "score_envs" in extra:
+        extra["score_envs"] = tuple(extra["score_envs"])
     config_cls = {"explore": ExploreConfig, "train": TrainJobConfig, "evaluate": EvalJobConfig}[kind]
     return [cls(config=config_cls(env=env, seed=seed, **{cls.axis: name}, **overrides), **extra)
             for env in envs for seed in seeds for name in names]
