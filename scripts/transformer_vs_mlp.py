@@ -7,7 +7,8 @@ the rollout length differ), then is scored on the fixed interaction-rich test se
 (:func:`mpcu.learn.testsets.fixed_cases`, ``aimed``) by :func:`mpcu.learn.errors.model_errors`: the
 20-step open-loop rollout error and the one-step errors of the boxes. The transformer, trained on three
 boxes, is also scored on towers of four and five boxes (the MLP refuses them: its input has a fixed size).
-Each transformer is checked against the best MLP variant.
+Each transformer is checked against the best MLP variant. ``--aimed-fraction F`` trains every model on data
+whose last ``F`` of scenarios are aimed pushes instead of random ones (:func:`with_aimed`).
 
 Two more figures say what a rollout error is worth on this chaotic test set: the error of every model at
 ``HORIZONS`` steps (the targets are at 20), and MuJoCo's own sensitivity (:func:`chaos_floor`): the same
@@ -31,14 +32,14 @@ import torch
 
 from mpcu.data import GenerateConfig, generate
 from mpcu.envs import TowerConfig, TowerEnv, make_env
-from mpcu.envs.base import Env
+from mpcu.envs.base import Env, Layout
 from mpcu.evaluate import Cases
 from mpcu.learn.errors import SimulatedCases, _errors, score_errors, simulate_cases
 from mpcu.learn.models import M_POS, M_ROT, TrainedModels, adapt_to_scene, to_model_state
 from mpcu.learn.testsets import fixed_cases
 from mpcu.learn.train import TrainConfig, train
 from mpcu.sim import simulate
-from mpcu.storage import load_dataset, save_run
+from mpcu.storage import Dataset, load_dataset, save_run
 
 FIGURES = ("rollout_position", "rollout_rotation", "one_step_position", "one_step_rotation", "one_step_pose")
 TARGET_ROLLOUT_RATIO = 0.5
@@ -47,6 +48,9 @@ TARGET_GROWTH = 2.0
 """The issue's target: trained on 3 boxes, its error on 4 and 5 boxes at most this times its error on 3."""
 HORIZONS = (1, 5, 10, 20)
 """Open-loop steps at which the rollout errors are also reported (the scenarios have 20)."""
+AIMED_TRAIN_SEED = 1000
+"""``--aimed-fraction``'s aimed training pushes come from seed ``AIMED_TRAIN_SEED + --seed`` (the test set's is
+:data:`mpcu.learn.testsets.TEST_SEED`)."""
 CHAOS_EPS = (1e-4, 1e-3, 1e-2)
 """Relative force perturbations of :func:`chaos_floor`."""
 
@@ -60,6 +64,23 @@ def tower(boxes: int) -> Env:
         return make_env(name)
     except ValueError:
         return TowerEnv(name, TowerConfig(dims=2, n_boxes=boxes))
+
+
+def with_aimed(data: Dataset, env: Env, fraction: float, *, seed: int) -> Dataset:
+    """``data`` with its last ``fraction`` of scenarios replaced by aimed pushes simulated in MuJoCo: the aimed test
+    set's kind of case (:func:`mpcu.learn.testsets.fixed_cases`) from another seed, so none is a test case."""
+    if not 0 < fraction <= 1:
+        raise SystemExit(f"--aimed-fraction must be in (0, 1], got {fraction}")
+    n = round(fraction * len(data))
+    keep = len(data) - n
+    aimed = fixed_cases(env, "aimed", n=n, seed=seed)
+    qpos, qvel = env.initial_qpos_qvel(aimed.layout)
+    action = env.action_space.project(torch.from_numpy(np.asarray(aimed.action, dtype=float))).numpy()
+    states = simulate(env, qpos, qvel, action, nthread=1).states
+    layout = Layout({f: np.concatenate([data.layout[f][:keep], aimed.layout[f]]) for f in env.layout_fields})
+    return Dataset(states=np.concatenate([data.states[:keep], states.astype(data.states.dtype)]),
+                   action=np.concatenate([data.action[:keep], action.astype(data.action.dtype)]),
+                   layout=layout, meta={**data.meta, "aimed_fraction": fraction, "aimed_seed": seed})
 
 
 def score(models: TrainedModels, env: Env, cases: SimulatedCases) -> dict[str, Any]:
@@ -119,6 +140,8 @@ def main() -> None:
     p.add_argument("--layers", type=int, default=2, help="the transformer's attention blocks")
     p.add_argument("--neighbour-radius", type=float, default=0.0,
                    help="the transformer's interaction radius, box edges (TrainConfig.neighbour_radius; 0: all pairs)")
+    p.add_argument("--aimed-fraction", type=float, default=0.0,
+                   help="share of the training scenarios replaced by aimed pushes (the test set's kind, another seed)")
     p.add_argument("--cases", type=int, default=300, help="aimed test cases per scene")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args()
@@ -128,6 +151,8 @@ def main() -> None:
     if not data_path.is_file():
         generate(GenerateConfig(env="tower2d", n=args.n, seed=args.seed), data_path, nthread=1)
     data = load_dataset(data_path)
+    if args.aimed_fraction:
+        data = with_aimed(data, tower(3), args.aimed_fraction, seed=AIMED_TRAIN_SEED + args.seed)
     base = TrainConfig(steps=args.steps, curiosity_steps=200, batch_size=args.batch_size, seed=args.seed,
                        eval_every=max(1, args.steps // 5))
     sizes = {"mlp": (args.mlp_hidden, args.mlp_layers), "transformer": (args.hidden, args.layers)}
