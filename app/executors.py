@@ -1,4 +1,4 @@
-"""Where a job attempt runs: a spawned process beside the server (``local``, the default) or a Ray task (``ray``).
+"""Where a job attempt runs: a forked process beside the server (``local``, the default) or a Ray task (``ray``).
 
 The :class:`~app.jobs.Supervisor` starts each attempt with an :class:`Executor` and watches the
 :class:`WorkerHandle` it gets back: whether the attempt still runs, stopping it once a cancel's grace is over (the
@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import dataclasses
 import multiprocessing
+import multiprocessing.forkserver
 import multiprocessing.process
 import sys
+import threading
 import time
 from types import ModuleType
 from typing import Any, Protocol
@@ -47,11 +49,24 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+WORKER_PRELOAD = ("app.jobs", "torch", "mujoco", "mpcu.data", "mpcu.evaluate", "mpcu.explore.loop", "mpcu.learn.train")
+"""What the local workers' fork server imports once, so an attempt starts in a fork instead of importing them."""
+
+
 class LocalExecutor:
-    """Each attempt in a ``spawn`` process of this machine (:func:`app.jobs.run_worker`), which dies with the server."""
+    """Each attempt in a process of this machine (:func:`app.jobs.run_worker`), which dies with the server.
+
+    The processes come from a ``forkserver``: a clean process started once (in the background, when this executor
+    is made), which has imported :data:`WORKER_PRELOAD` and forks one worker per attempt, so an attempt starts in
+    milliseconds instead of importing torch and MuJoCo anew as a ``spawn`` process does (about 2.5 s here). The fork
+    server has run no torch or MuJoCo code, so a fork starts with no threads; it exits when the server does (its
+    pipe from the server closes), and each worker dies with its parent (:func:`app.jobs.run_worker`).
+    """
 
     def __init__(self) -> None:
-        self._ctx = multiprocessing.get_context("spawn")
+        self._ctx = multiprocessing.get_context("forkserver")
+        self._ctx.set_forkserver_preload(list(WORKER_PRELOAD))
+        threading.Thread(target=multiprocessing.forkserver.ensure_running, name="mpcu-forkserver", daemon=True).start()
 
     def start(self, spec: WorkerSpec, *, name: str) -> WorkerHandle:
         proc = self._ctx.Process(target=run_worker, args=(spec,), name=name, daemon=False)

@@ -1,9 +1,9 @@
 """Job kinds, their config schemas (the core's own dataclasses) and the worker processes.
 
-A job runs in a worker process (``spawn``, or a Ray task with ``MPCU_EXECUTOR=ray``: :mod:`app.executors`),
-never in the web process, so training never slows the API. The worker reports through the
-:class:`~app.db.JobStore`; the :class:`Supervisor` thread in the web process starts queued jobs under the
-concurrency limit and enforces cancel.
+A job runs in a worker process (forked from a fork server that has imported torch and MuJoCo, or a Ray task
+with ``MPCU_EXECUTOR=ray``: :mod:`app.executors`), never in the web process, so training never slows the API.
+The worker reports through the :class:`~app.db.JobStore`; the :class:`Supervisor` thread in the web process starts
+queued jobs under the concurrency limit and enforces cancel.
 """
 
 from __future__ import annotations
@@ -121,10 +121,26 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
+def _release_fork_server() -> None:
+    """Close this forked worker's copy of the fork server's keep-alive pipe (CPython hands one to every child, so
+    that it could fork its own): the fork server then exits as soon as the server does, not when the last worker
+    does, and takes its workers with it (:func:`_die_with_parent`). Nothing to do in a ``spawn`` process."""
+    from multiprocessing import forkserver
+
+    server = getattr(forkserver, "_forkserver", None)
+    fd = getattr(server, "_forkserver_alive_fd", None)
+    if isinstance(fd, int):
+        with contextlib.suppress(OSError):
+            os.close(fd)
+        server._forkserver_alive_fd = None  # type: ignore[union-attr]
+
+
 def run_worker(spec: WorkerSpec) -> None:
     """Entry point of a local worker process: run one job attempt, record its end state; the worker dies with the
-    server (:func:`_die_with_parent`, and :meth:`_Reporter.should_stop` watches the parent's pid)."""
+    server: with its parent, the fork server (:func:`_die_with_parent`; :meth:`_Reporter.should_stop` also watches
+    the parent's pid), which exits with the server (:func:`_release_fork_server`)."""
     _die_with_parent()
+    _release_fork_server()
     try:
         run_attempt(spec, parent=os.getppid())
     except DiskFullExit:
@@ -508,7 +524,7 @@ class Supervisor:
         self, store: JobStore, jobs_dir: Path, *, max_concurrent: int, rerun_url: str | None, paused: bool = False,
         executor: Executor | None = None,
     ) -> None:
-        """``executor`` starts each attempt (default: a local spawned process, :class:`app.executors.LocalExecutor`);
+        """``executor`` starts each attempt (default: a local forked process, :class:`app.executors.LocalExecutor`);
         the supervisor closes it when it stops."""
         from app.executors import LocalExecutor
 

@@ -107,3 +107,31 @@ def worker_of(data_dir: Path, job_id: str, attempt: int = 1) -> int:
         if f"attempt {attempt} (worker pid " in line:
             return int(line.split("worker pid ")[1].split(")")[0])
     raise AssertionError(f"no worker of attempt {attempt} of job {job_id} in its log")
+
+
+def _stat(pid: int) -> list[str] | None:
+    """``/proc/PID/stat``'s fields after the command name (state first, then the parent's pid), or ``None``."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+
+
+def descendants(pid: int) -> list[int]:
+    """Every live process below ``pid`` (its children, theirs...), from ``/proc``."""
+    parents = {int(p.name): stat[1] for p in Path("/proc").iterdir() if p.name.isdigit()
+               if (stat := _stat(int(p.name))) is not None}
+    out, frontier = [], [str(pid)]
+    while frontier:
+        below = [child for child, parent in parents.items() if parent in frontier]
+        out += below
+        frontier = [str(child) for child in below]
+    return out
+
+
+def wait_gone(pids: list[int], timeout: float = 10.0) -> None:
+    """Wait until none of ``pids`` runs (gone, or a zombie no one reaped yet)."""
+    deadline = time.monotonic() + timeout
+    while running := [p for p in pids if (stat := _stat(p)) is not None and stat[0] != "Z"]:
+        assert time.monotonic() < deadline, f"processes {running} outlived the server"
+        time.sleep(0.05)

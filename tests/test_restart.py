@@ -7,7 +7,7 @@ import signal
 from pathlib import Path
 
 from mpcu.storage import load_dataset, load_run, load_train_state
-from tests.servers import server, start_checkpointed_train, wait, worker_of
+from tests.servers import descendants, server, start_checkpointed_train, wait, wait_gone, worker_of
 
 
 def test_sigkill_restart_interrupted_then_resume_succeeds(tmp_path: Path) -> None:
@@ -20,8 +20,11 @@ def test_sigkill_restart_interrupted_then_resume_succeeds(tmp_path: Path) -> Non
         worker = worker_of(tmp_path, train["id"])
         os.kill(worker, signal.SIGSTOP)
         checkpoint = load_train_state(state).step
-        os.kill(proc.pid, signal.SIGKILL)  # the frozen worker dies with it (PR_SET_PDEATHSIG)
+        below = descendants(proc.pid)  # the worker, the fork server it came from, ...
+        assert worker in below and len(below) >= 2, below
+        os.kill(proc.pid, signal.SIGKILL)  # the fork server exits with it, the frozen worker with that (PDEATHSIG)
         proc.wait(timeout=10)
+        wait_gone(below)
     with server(tmp_path) as (_, c):
         jobs = {j["id"]: j for j in c.get("/api/jobs").json()["jobs"]}
         assert set(jobs) == {gen["id"], train["id"]}  # all jobs listed
