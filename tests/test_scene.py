@@ -577,15 +577,15 @@ def test_scrubbing_time_pauses_and_places_the_bodies(scene: SceneServer) -> None
 def test_the_3d_scene_and_a_new_layout(scene: SceneServer) -> None:
     client, session = connect(scene)
     with client:
-        before = client.count()
+        before, plans = client.count(), session.plans_done
         client.send(_messages.GuiUpdateMessage(gui_uuid(client, "GuiDropdownMessage", "Scene"), {"value": "tower3d"}))
-        wait_until(lambda: session.recorder.plans[-1].env == "tower3d")
+        # The count, not the record: the record is logged a moment before the count moves, and a drag read
+        # against the old count would take the new layout's own plan for the drag's.
+        wait_until(lambda: session.plans_done > plans and session.recorder.plans[-1].env == "tower3d")
         gizmo = [m for m in client.messages[before:] if m.type == "TransformControlsMessage"][-1]
         assert gizmo.body["props"]["active_axes"] == [True, True, True]
-        plans = session.plans_done
         force = np.array([10.0, -12.0, 8.0])
-        drag_to(client, session, force)
-        wait_until(lambda: session.plans_done > plans)
+        drag_and_plan(client, session, force)
         np.testing.assert_allclose(session.recorder.plans[-1].dragged, force, atol=1e-9)
         assert session.recorder.plans[-1].model == "default-tower3d"
         centre = session.drawing.centre.copy()
