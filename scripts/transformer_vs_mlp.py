@@ -84,10 +84,12 @@ def with_aimed(data: Dataset, env: Env, fraction: float, *, seed: int) -> Datase
 
 
 def score(models: TrainedModels, env: Env, cases: SimulatedCases) -> dict[str, Any]:
-    """``score_errors(...).summary()`` on the scene's simulated test cases plus the errors at :data:`HORIZONS`,
+    """``score_errors(...).summary()`` on the scene's simulated test cases, each target's rollout errors
+    (``per_object``) and the errors at :data:`HORIZONS`,
     or why the model refused the scene."""
     try:
-        out = score_errors(models, env, cases).summary()
+        errors = score_errors(models, env, cases)
+        out = {**errors.summary(), "per_object": errors.per_object()}
         bound = adapt_to_scene(models, env).dynamics
     except ValueError as exc:
         return {"refused": str(exc)}

@@ -57,6 +57,27 @@ def test_rollout_error_is_the_open_loop_prediction_against_mujoco() -> None:
     np.testing.assert_allclose(errors.rollout_position, by_hand.numpy(), rtol=1e-5)
 
 
+def test_per_object_errors_are_each_targets_own_and_average_to_the_rollout_error() -> None:
+    env = make_env("tower2d")
+    models = load_run(default_run_dir("tower2d"))
+    cases = fixed_cases(env, "aimed", 6)
+    errors = model_errors(models, env, cases)
+    assert errors.objects == tuple(env.rows[i].name for i in env.targets) == ("box0", "box1", "box2")
+    qpos, qvel = env.initial_qpos_qvel(cases.layout)
+    action = env.action_space.project(torch.from_numpy(cases.action)).numpy()
+    true = to_model_state(torch.from_numpy(simulate(env, qpos, qvel, action).states).float())
+    with torch.no_grad():
+        end = models.dynamics.rollout(true[:, 0], env.action_space.per_step(torch.from_numpy(action).float()))[:, -1]
+    per = errors.per_object()
+    for k, row in enumerate(env.targets):
+        by_hand = (end[:, row, M_POS] - true[:, -1, row, M_POS]).norm(dim=-1) / env.rows[row].size
+        np.testing.assert_allclose(per[env.rows[row].name]["rollout_position"], by_hand.mean().item(), rtol=1e-5)
+        np.testing.assert_allclose(errors.object_rollout_position[:, k], by_hand.numpy(), rtol=1e-5)
+    summary = errors.summary()
+    np.testing.assert_allclose(np.mean([e["rollout_position"] for e in per.values()]), summary["rollout_position"])
+    np.testing.assert_allclose(np.mean([e["rollout_rotation"] for e in per.values()]), summary["rollout_rotation"])
+
+
 def test_a_model_of_another_scene_is_refused() -> None:
     env = make_env("tower3d")
     with pytest.raises(ValueError, match="trained on tower2d"):
@@ -75,6 +96,9 @@ def test_cli_scores_a_cases_file_and_refuses_bad_input(tmp_path: Path) -> None:
     summary = json.loads(proc.stdout)
     assert summary["env"] == "tower2d" and summary["cases"] == 3
     assert summary["rollout_rotation"] >= 0
+    assert list(summary["per_object"]) == ["box0", "box1", "box2"]
+    plain = run_cli("error", "--env", "tower2d", "--cases", cases)
+    assert plain.returncode == 0 and "per target: box0 " in plain.stdout, plain.stderr
     bad_inputs: list[tuple[list[str | Path], str]] = [
         (["--env", "tower3d", "--cases", cases], "not 'tower3d'"),
         (["--env", "tower2d", "--cases", cases, "--episodes", "3"], "give one of"),

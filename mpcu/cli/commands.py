@@ -147,13 +147,16 @@ def error_cmd(args: argparse.Namespace) -> None:
     else:
         cases = held_out_cases(env, args.episodes or 200, seed=args.seed)
     models = load_run(args.run or default_run_dir(args.env))
-    s = {"env": env.name, **model_errors(models, env, cases).summary()}
+    errors = model_errors(models, env, cases)
+    s = {"env": env.name, **errors.summary(), "per_object": errors.per_object()}
     if args.json:
         print(json.dumps(s, indent=2))
     else:
         print(f"{s['cases']} {s['env']} cases ({s['hits']} hits): one-step pose error {s['one_step_pose']:.4f}; "
               f"targets one-step {s['one_step_position']:.4f} sizes / {s['one_step_rotation']:.4f} rad, "
               f"rollout at the end {s['rollout_position']:.4f} sizes / {s['rollout_rotation']:.4f} rad")
+        print("rollout at the end, per target: " + ", ".join(
+            f"{name} {e['rollout_position']:.4f} / {e['rollout_rotation']:.4f}" for name, e in s["per_object"].items()))
 
 
 def mpc_cmd(args: argparse.Namespace) -> None:

@@ -47,18 +47,32 @@ class CaseErrors:
     """Open-loop rotation error of the targets at the scenario's end, radians."""
     hit: np.ndarray[Any, np.dtype[np.bool_]]
     """Whether the case's action moved a target in MuJoCo."""
+    objects: tuple[str, ...]
+    """The target rows' names (:attr:`~mpcu.envs.base.Row.name`), in the order of the per-object errors."""
+    object_rollout_position: FloatArray
+    """``[B, K]`` each target's open-loop position error at the end, in its size."""
+    object_rollout_rotation: FloatArray
+    """``[B, K]`` each target's open-loop rotation error at the end, radians."""
 
     def summary(self) -> dict[str, Any]:
         """Means over all cases, hits and misses (``None`` where a group is empty)."""
         out: dict[str, Any] = {"cases": len(self.hit), "hits": int(self.hit.sum())}
         groups = {"": np.ones_like(self.hit), "_hits": self.hit, "_misses": ~self.hit}
         for field in dataclasses.fields(self):
-            if field.name == "hit":
+            if field.name == "hit" or field.name == "objects" or field.name.startswith("object_"):
                 continue
             values = getattr(self, field.name)
             for suffix, mask in groups.items():
                 out[f"{field.name}{suffix}"] = float(values[mask].mean()) if mask.any() else None
         return out
+
+    def per_object(self) -> dict[str, dict[str, float]]:
+        """Each target's mean rollout errors over all cases, by name: where in the scene a model goes wrong (a
+        tower's top box, say). Their mean over objects is :meth:`summary`'s ``rollout_position`` and
+        ``rollout_rotation``."""
+        return {name: {"rollout_position": float(self.object_rollout_position[:, k].mean()),
+                       "rollout_rotation": float(self.object_rollout_rotation[:, k].mean())}
+                for k, name in enumerate(self.objects)}
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -131,6 +145,9 @@ def score_errors(models: TrainedModels, env: Env, cases: SimulatedCases) -> Case
         rollout_position=roll_pos.mean(-1).numpy().astype(float),
         rollout_rotation=roll_rot.mean(-1).numpy().astype(float),
         hit=cases.hit,
+        objects=tuple(env.rows[i].name for i in targets),
+        object_rollout_position=roll_pos.numpy().astype(float),
+        object_rollout_rotation=roll_rot.numpy().astype(float),
     )
 
 
