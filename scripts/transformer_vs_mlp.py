@@ -35,7 +35,7 @@ from mpcu.envs import TowerConfig, TowerEnv, make_env
 from mpcu.envs.base import Env, Layout
 from mpcu.evaluate import Cases
 from mpcu.learn.errors import SimulatedCases, _errors, score_errors, simulate_cases
-from mpcu.learn.models import M_POS, M_ROT, TrainedModels, adapt_to_scene, to_model_state
+from mpcu.learn.models import M_POS, M_ROT, TrainedModels, adapt_to_scene
 from mpcu.learn.testsets import fixed_cases
 from mpcu.learn.train import TrainConfig, train
 from mpcu.sim import simulate
@@ -115,12 +115,9 @@ def chaos_floor(env: Env, cases: Cases, true: SimulatedCases, eps: float) -> dic
     return horizon_errors(env, other.true, true.true)
 
 
-def stay_put(env: Env, cases: int) -> dict[str, float]:
+def stay_put(env: Env, cases: SimulatedCases) -> dict[str, float]:
     """The errors of predicting no motion at all (every box where it started): what a rollout error is worth."""
-    test = fixed_cases(env, "aimed", n=cases)
-    qpos, qvel = env.initial_qpos_qvel(test.layout)
-    action = env.action_space.project(torch.from_numpy(np.asarray(test.action, dtype=float))).numpy()
-    true = to_model_state(torch.from_numpy(simulate(env, qpos, qvel, action, nthread=1).states).float())
+    true = cases.true
     targets = list(env.targets)
     sizes = torch.tensor([env.rows[i].size for i in targets])
     moved = true[:, -1, targets] - true[:, 0, targets]
@@ -163,8 +160,8 @@ def main() -> None:
     simulated = {boxes: simulate_cases(env, tests[boxes], nthread=1) for boxes, env in scenes.items()}
     floors = {str(boxes): {f"{eps:g}": chaos_floor(env, tests[boxes], simulated[boxes], eps) for eps in CHAOS_EPS}
               for boxes, env in scenes.items()}
-    results: dict[str, Any] = {"args": vars(args), "models": {}, "chaos_floor": floors,
-                               "stay_put": {str(boxes): stay_put(env, args.cases) for boxes, env in scenes.items()}}
+    still = {str(boxes): stay_put(env, simulated[boxes]) for boxes, env in scenes.items()}
+    results: dict[str, Any] = {"args": vars(args), "models": {}, "chaos_floor": floors, "stay_put": still}
     for variant in args.variants.split(","):
         model, k, *rest = variant.split(":")
         kind, _, attention = model.partition("-")
