@@ -286,7 +286,8 @@ def _report_scene(runs: dict[str, list[dict[str, Any]]], scene: str, out: Printe
     """Each model's rollout errors on ``scene``'s test sets (``score_envs``), and each as a multiple of the same
     run's on its own scene (the growth; mean over seeds of the per-seed ratio), or why the model refused it."""
     out(f"\n### scored on {scene} (x own: the same run's error on its own scene)")
-    columns = [(k, f) for k in TEST_SETS for f in ("rollout_position", "rollout_rotation")]
+    labels = {"rollout_position": "rollout pos", "rollout_rotation": "rollout rot"}
+    columns = [(k, f) for k in TEST_SETS for f in labels]
     rows, figures = [], {}
     for model, rs in runs.items():
         scored = [r for r in rs if scene in r.get("scenes", {})]
@@ -301,8 +302,7 @@ def _report_scene(runs: dict[str, list[dict[str, Any]]], scene: str, out: Printe
             f[f"{k} {name} x own"] = mean_ci([_num(r, "scenes", scene, k, name) / _num(r, k, name) for r in scored])
         figures[model] = f
         rows.append([model, len(scored), *(fmt_ci(v, 4 if i % 2 == 0 else 2) for i, v in enumerate(f.values())), ""])
-    head = [f"{k} {name.replace('rollout_position', 'rollout pos').replace('rollout_rotation', 'rollout rot')}{x}"
-            for k, name in columns for x in ("", " x own")]
+    head = [f"{k} {labels[name]}{x}" for k, name in columns for x in ("", " x own")]
     table(out, ["model", "seeds", *head, "note"], rows)
     return figures
 
