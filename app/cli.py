@@ -83,7 +83,7 @@ def serve(args: argparse.Namespace) -> int:
         sys.stderr.write(f"mpcu: error: {exc}; stop it first, or set MPCU_DATA_DIR to another directory\n")
         return core_cli.EXIT_USAGE
     if settings.executor == "ray":  # Ray installed and the cluster reachable, before anything starts
-        from app.executors import ray_task_options
+        from app.jobs.executors import ray_task_options
         from mpcu.cluster.ray import NoNodeFits, RayUnavailable, check_fits, connect, require_ray
 
         try:

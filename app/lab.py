@@ -11,10 +11,11 @@ from typing import Annotated, Any
 from fastapi import Depends, HTTPException, Request
 
 from app.db import JobStore, Status, StoreFullError
-from app.executors import make_executor
 from app.feed import JobFeed
 from app.gateway import Gateway, GatewayError, RequestHead, Upstream, forward_to
-from app.jobs import Supervisor, redact_paths
+from app.jobs.executors import make_executor
+from app.jobs.supervisor import Supervisor
+from app.jobs.worker import redact_paths
 from app.security import AccessPolicy
 from app.settings import Settings
 
@@ -65,7 +66,7 @@ class Lab:
         self.supervisor.start()
 
     def _start_scene(self, rerun_grpc: str | None) -> None:
-        from app.jobs import has_shipped_model, resolve_model
+        from app.jobs.kinds import has_shipped_model, resolve_model
         from app.scene import ModelCatalog, SceneServer
         from app.scene.draw import scene_envs
 

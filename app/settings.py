@@ -64,7 +64,7 @@ class Settings(BaseSettings):
     """Jobs running at once; the rest queue."""
     # -- executor --
     executor: Literal["local", "ray"] = "local"
-    """Where job attempts run (``app/executors.py``): ``local``, a forked process beside the server, or ``ray``, one
+    """Where job attempts run (:mod:`app.jobs.executors`): ``local``, a worker process by the server, or ``ray``, one
     Ray task per attempt on the cluster at ``ray_address`` (needs ``pip install 'mpcu-lab[ray]'``). With ``ray``,
     ``data_dir`` must be shared storage that every node sees at the same path (NFS or the like, with working file
     locks): workers read their job from its SQLite store and write progress, end states and artifacts there; every

@@ -13,7 +13,7 @@ import torch
 from fastapi.testclient import TestClient
 
 from app.db import JobStore, Status, TransitionError
-from app.jobs import has_shipped_model
+from app.jobs.kinds import has_shipped_model
 from app.main import create_app
 from app.settings import Settings
 from mpcu.envs import ENV_NAMES, make_env

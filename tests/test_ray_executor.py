@@ -17,7 +17,7 @@ from typing import Any
 import httpx
 import pytest
 
-from app.executors import ray_task_options
+from app.jobs.executors import ray_task_options
 from mpcu.cluster.local import driver_env, group_pids
 from mpcu.cluster.ray import INSTALL_HINT
 from tests.servers import server, wait, worker_of

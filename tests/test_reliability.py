@@ -23,7 +23,7 @@ from fastapi.testclient import TestClient
 
 from app.db import JobStore, Status, allowed_actions
 from app.feed import EventStream
-from app.jobs import describe_error, redact_paths
+from app.jobs.worker import describe_error, redact_paths
 from app.main import create_app
 from tests.servers import server, start_checkpointed_train, wait, worker_of
 from tests.test_api import TINY_TRAIN, make_settings, wait_for
@@ -119,7 +119,7 @@ def test_a_killed_train_worker_fails_then_resumes_from_its_checkpoint(tmp_path: 
         train = {"id": train_id}
         os.kill(worker_of(tmp_path, train["id"]), signal.SIGKILL)
         failed = wait(c, train["id"], lambda j: j["status"] == "failed")
-        assert "killed by SIGKILL" in failed["error"] and "resume continues from its last checkpoint" in failed["error"]
+        assert "killed by SIGKILL" in failed["error"] and "resume continues from the last checkpoint" in failed["error"]
         assert failed["actions"] == ["resume", "delete"]
         checkpoint = torch_step(state)  # what is on disk now is where the resume must start
         assert c.post(f"/api/jobs/{train['id']}/resume").status_code == 200

@@ -17,7 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.db import Status, allowed_actions, finite
-from app.jobs import KINDS, ExploreSchema
+from app.jobs.kinds import KINDS, ExploreSchema
 from app.lab import JOB_ID, Lab, LabDep
 from app.routes.jobs import MAX_ROUNDS, JobRequest, create_job
 from mpcu.bench.explore import CURVE_METRICS, mean_ci

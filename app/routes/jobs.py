@@ -17,7 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from app.db import JobBusyError, QueueFullError, Status, TransitionError, allowed_actions
 from app.feed import EventStream
-from app.jobs import KINDS, RESUMES_FROM, has_shipped_model
+from app.jobs.kinds import KINDS, RESUMES_FROM, has_shipped_model
 from app.lab import JOB_ID, Lab, LabDep, job_or_404
 
 PAGE, MAX_PAGE = 100, 500
@@ -33,7 +33,7 @@ class JobRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     kind: Literal["generate", "train", "evaluate", "explore"]
-    """One of :data:`app.jobs.KINDS` (checked at import: the list cannot drift from the kinds the workers run)."""
+    """One of :data:`app.jobs.kinds.KINDS` (checked at import: the list cannot drift from the kinds the workers run)."""
     config: dict[str, Any] = Field(default_factory=dict)
 
 

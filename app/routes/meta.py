@@ -17,7 +17,8 @@ from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, JSONResponse
 
 import mpcu
-from app.jobs import EVAL_EPISODES, KINDS, has_shipped_model, shipped_models
+from app.jobs.kinds import KINDS, has_shipped_model, shipped_models
+from app.jobs.runners import EVAL_EPISODES
 from app.lab import Lab, LabDep
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.learn.models import MODEL_KINDS

@@ -1,9 +1,9 @@
 """Where a job attempt runs: a forked process beside the server (``local``, the default) or a Ray task (``ray``).
 
-The :class:`~app.jobs.Supervisor` starts each attempt with an :class:`Executor` and watches the
+The :class:`~app.jobs.supervisor.Supervisor` starts each attempt with an :class:`Executor` and watches the
 :class:`WorkerHandle` it gets back: whether the attempt still runs, stopping it once a cancel's grace is over (the
 cooperative cancel goes through the store either way), and why it ended when it recorded no end state. Both run the
-same worker, :func:`app.jobs.run_attempt`: it reads its job from the store under ``MPCU_DATA_DIR`` and writes its
+same worker, :func:`app.jobs.worker.run_attempt`: it reads its job from the store under ``MPCU_DATA_DIR`` and writes its
 progress, end state and artifacts there, so on Ray every node must see that folder at the same path (shared storage).
 A Ray task is never retried by Ray (``max_retries=0``): when its worker or node dies, the job fails and the user's
 ``resume`` decides, as with a local worker.
@@ -21,7 +21,7 @@ import time
 from types import ModuleType
 from typing import Any, Protocol
 
-from app.jobs import EXIT_DISK_FULL, DiskFullExit, WorkerSpec, exit_reason, run_attempt, run_worker
+from app.jobs.worker import EXIT_DISK_FULL, DiskFullExit, WorkerSpec, exit_reason, run_attempt, run_worker
 
 
 class WorkerHandle(Protocol):
@@ -49,18 +49,19 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
-WORKER_PRELOAD = ("app.jobs", "torch", "mujoco", "mpcu.data", "mpcu.evaluate", "mpcu.explore.loop", "mpcu.learn.train")
+WORKER_PRELOAD = ("app.jobs.worker", "app.jobs.runners", "torch", "mujoco", "mpcu.data", "mpcu.evaluate",
+                  "mpcu.explore.loop", "mpcu.learn.train")
 """What the local workers' fork server imports once, so an attempt starts in a fork instead of importing them."""
 
 
 class LocalExecutor:
-    """Each attempt in a process of this machine (:func:`app.jobs.run_worker`), which dies with the server.
+    """Each attempt in a process of this machine (:func:`app.jobs.worker.run_worker`), which dies with the server.
 
     The processes come from a ``forkserver``: a clean process started once (in the background, when this executor
     is made), which has imported :data:`WORKER_PRELOAD` and forks one worker per attempt, so an attempt starts in
     milliseconds instead of importing torch and MuJoCo anew as a ``spawn`` process does (about 2.5 s here). The fork
     server has run no torch or MuJoCo code, so a fork starts with no threads; it exits when the server does (its
-    pipe from the server closes), and each worker dies with its parent (:func:`app.jobs.run_worker`).
+    pipe from the server closes), and each worker dies with its parent (:func:`app.jobs.worker.run_worker`).
     """
 
     def __init__(self) -> None:
@@ -196,11 +197,12 @@ def _first_line(exc: BaseException) -> str:
 
 
 def ray_attempt(spec: WorkerSpec, lab_ip: str | None) -> int:
-    """A job's Ray task: :func:`app.jobs.run_attempt` in this Ray worker, with the CPUs Ray gave it, and without the
-    parent-death watch (the server is no parent here: when it dies, Ray ends its tasks, and an attempt that outlives
-    it stops at its next report, which the next server's store refuses). The live rerun stream goes to the lab's
-    loopback proxy, so only a task on the lab's own machine keeps it (the ``.rrd`` recording is written either way).
-    Returns the worker's exit status (0, or :data:`app.jobs.EXIT_DISK_FULL`)."""
+    """A job's Ray task: :func:`app.jobs.worker.run_attempt` in this Ray worker, with the CPUs Ray gave it, and
+    without the parent-death watch (the server is no parent here: when it dies, Ray ends its tasks, and an attempt
+    that outlives it stops at its next report, which the next server's store refuses). The live rerun stream goes to
+    the lab's loopback proxy, so only a task on the lab's own machine keeps it (the ``.rrd`` recording is written
+    either way).
+    Returns the worker's exit status (0, or :data:`app.jobs.worker.EXIT_DISK_FULL`)."""
     from mpcu.cluster.ray import require_ray
 
     ray = require_ray()
