@@ -20,6 +20,7 @@ from mpcu.cli.common import (
     Parser,
     add_options,
     explore_options,
+    model_options,
     positive,
     progress_bar,
     resources,
@@ -28,7 +29,6 @@ from mpcu.cli.common import (
 from mpcu.cli.sweep import add_parser as sweep_parser
 from mpcu.envs import ENV_NAMES, SCENE_NAMES
 from mpcu.explore.config import STRATEGY_NAMES
-from mpcu.plan.planners import PLANNERS
 
 __all__ = ["EXIT_USAGE", "CliError", "HelpFormatter", "build_parser", "main", "progress_bar"]
 
@@ -84,9 +84,7 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("evaluate", help="plan actions and measure interaction in MuJoCo",
                        description="Plan each case's action with a planner over the curiosity objective, simulate "
                        "it in MuJoCo and report interaction rates before and after planning.")
-    v.add_argument("--env", required=True, choices=ENV_NAMES, help="the scene")
-    v.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
-    v.add_argument("--run", help="run directory (default: the shipped model)")
+    model_options(v, ENV_NAMES, planner=True)
     v.add_argument("--cases", help='JSON file {"env": ..., "cases": [{<layout arrays>, "action": [H][A]}, ...]}; '
                    "format with an example per scene in mpcu/evaluate.py's docstring")
     v.add_argument("--episodes", type=positive, help="random held-out cases (default 200)")
@@ -123,8 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("error", help="a model's one-step and rollout errors vs MuJoCo",
                        description="A dynamics model's one-step and open-loop rollout errors against MuJoCo on "
                        "given cases, held-out episodes or a fixed test set.")
-    r.add_argument("--env", required=True, choices=SCENE_NAMES, help="the scene")
-    r.add_argument("--run", help="run directory (default: the shipped model)")
+    model_options(r, SCENE_NAMES, planner=False)
     r.add_argument("--cases", help="cases file, as for evaluate (each case's action is simulated and predicted)")
     r.add_argument("--episodes", type=positive, help="random held-out cases (default 200)")
     r.add_argument("--seed", type=int, default=0, help="seed of the random held-out cases")
@@ -137,9 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("mpc", help="goal-reaching MPC in closed loop",
                        description="Goal-reaching MPC in closed loop: plan with the dynamics model, act k steps in "
                        "MuJoCo, re-plan from the true state; success is judged in MuJoCo.")
-    c.add_argument("--env", required=True, choices=ENV_NAMES, help="the scene")
-    c.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
-    c.add_argument("--run", help="run directory (default: the shipped model)")
+    model_options(c, ENV_NAMES, planner=True)
     c.add_argument("--episodes", type=positive, help="random reachable goals (default 100)")
     c.add_argument("--seed", type=int, default=0, help="seed of the goals and the planner")
     c.add_argument("--budget", type=positive, help="model transitions per re-plan (one candidate costs T = 20; "

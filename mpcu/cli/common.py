@@ -14,6 +14,7 @@ from typing import Any, NoReturn
 from tqdm import tqdm
 
 from mpcu.learn.models import ATTENTIONS, MODEL_KINDS
+from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
 EXIT_USAGE = 2
@@ -134,6 +135,15 @@ class Option:
     @property
     def dest(self) -> str:
         return self.flag.removeprefix("--").replace("-", "_")
+
+
+def model_options(parser: argparse.ArgumentParser, scenes: Sequence[str], *, planner: bool) -> None:
+    """What every command that uses a trained model takes: its scene, (``planner``) how actions are searched, and
+    the run directory (the scene's shipped model by default)."""
+    parser.add_argument("--env", required=True, choices=scenes, help="the scene")
+    if planner:
+        parser.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
+    parser.add_argument("--run", help="run directory (default: the shipped model)")
 
 
 def add_options(parser: argparse.ArgumentParser, options: Sequence[Option]) -> None:
