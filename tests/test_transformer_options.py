@@ -99,14 +99,17 @@ def test_cli_takes_attention_and_noise(tiny: TinyRuns, tmp_path: Path) -> None:
     assert bad.returncode == 2 and "--attention" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     bad = run_cli("train", "--data", path, "--out", tmp_path / "bad", "--input-noise", "-1")
     assert bad.returncode != 0 and "input_noise" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    bad = run_cli("train", "--data", path, "--out", tmp_path / "bad", "--layers", "0")
+    assert bad.returncode == 2 and "--layers" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     bad = run_cli("train", "--data", path, "--out", tmp_path / "bad", "--neighbour-radius", "-2")
     assert bad.returncode != 0 and "neighbour_radius" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "bad").exists()
     ok = run_cli("train", "--data", path, "--out", tmp_path / "run", "--model", "transformer", "--hidden", "32",
                  "--steps", "10", "--curiosity-steps", "5", "--attention", "sigmoid", "--input-noise", "0.3",
-                 "--neighbour-radius", "1.9")
+                 "--neighbour-radius", "1.9", "--layers", "2")
     assert ok.returncode == 0, ok.stderr
     models = load_run(tmp_path / "run")
+    assert models.config.layers == 2 and len(models.dynamics.blocks) == 2  # type: ignore[arg-type]
     assert models.config.attention == "sigmoid" and models.meta["train"]["input_noise"] == 0.3
     assert models.config.neighbour_radius == pytest.approx(0.19) and models.meta["train"]["neighbour_radius"] == 1.9
 

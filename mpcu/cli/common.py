@@ -191,6 +191,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
         Option("--batch-size", f"scenarios per optimiser step (default {t.batch_size})", positive),
         Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {t.hidden})",
                positive),
+        Option("--layers", f"the MLP's hidden layers, the transformer's attention blocks (default {t.layers})",
+               positive),
         *([Option("--seed", f"seed of the split, initialisation and batches (default {t.seed})", int),
            Option("--model", f"dynamics model: mlp (a fixed N) or transformer (any N; default {t.model})",
                   choices=MODEL_KINDS)] if axis else []),
