@@ -173,7 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return serve(parsed)
     rc = core_cli.main(args)
     if rc == 0 and parsed.command == "explore":
-        from app.explore_record import record_explore
+        from app.recording.explore import record_explore
 
         print(f"wrote {record_explore(parsed.out)} (rerun recording)")
     return rc

@@ -39,8 +39,8 @@ from app.recording import (
     rpy_to_quaternion,
     verify_rrd,
 )
+from app.recording.trajectories import _link_poses, legend_markdown, scene_shapes
 from app.settings import Settings
-from app.trajectories import _link_poses, legend_markdown, scene_shapes
 from app.viewer import LiveViewer, rerun_cli
 from mpcu.envs import make_env
 from mpcu.evaluate import held_out_cases, world_force

@@ -69,7 +69,7 @@ EXPLORE_HEADLINE = ("scenarios", "aimed_one_step_pose", "uniform_one_step_pose",
 def _run_explore(cfg: ExploreConfig, job_dir: Path, rep: Reporter, spec: WorkerSpec) -> dict[str, Any]:
     """The loop into the job's folder (its run directory): progress in rounds, each finished round's metrics in the
     progress and in ``explore.rrd``. A resumed job continues from its last finished round (``curves.json``)."""
-    from app.explore_record import ExploreRecorder
+    from app.recording.explore import ExploreRecorder
     from mpcu.explore.loop import explore
     from mpcu.explore.store import read_curves
     from mpcu.progress import Progress

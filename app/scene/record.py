@@ -31,9 +31,9 @@ import rerun.blueprint as rrb
 import rerun_bindings as bindings
 
 from app.palette import CHOSEN_RGB, USER_RGB, curiosity_colours
-from app.recording import _accepts_connections
+from app.recording.trajectories import GHOST_STYLE, POST_STYLE, PRE_STYLE, SceneShapes, legend_markdown, send_trajectory
 from app.scene.errormap import ErrorMapRecord, send_error_map
-from app.trajectories import GHOST_STYLE, POST_STYLE, PRE_STYLE, SceneShapes, legend_markdown, send_trajectory
+from app.viewer import accepts_connections
 from mpcu.envs.actions import ActionSpace
 from mpcu.plan.probe import Trial
 from mpcu.state import FloatArray
@@ -81,7 +81,7 @@ class PlanRecord:
     space: ActionSpace
     """The scene's action space (names and unit of the actions in the readout)."""
     shapes: SceneShapes
-    """How the scene's rows are drawn (:func:`app.trajectories.scene_shapes`)."""
+    """How the scene's rows are drawn (:func:`app.recording.trajectories.scene_shapes`)."""
     control_dt: float
 
 
@@ -200,7 +200,7 @@ class SceneRecorder:
         self._layout_sent_at = -np.inf
         self._closed = False
         self._live: rr.RecordingStream | None = None
-        if live_url is not None and _accepts_connections(live_url):
+        if live_url is not None and accepts_connections(live_url):
             live = new_stream(application_id, self.recording_id)
             try:
                 _with_blueprint(application_id, _blueprint(0, 0),

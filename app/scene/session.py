@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import viser
 
+from app.recording.trajectories import scene_shapes
 from app.scene.catalog import ModelCatalog, ModelLoadError
 from app.scene.drag import DragFrame, body_positions, make_frame, scene_envs
 from app.scene.draw import SceneDrawing
 from app.scene.errormap import ErrorMapView
 from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_scene, shown
 from app.scene.record import PlanRecord, SceneRecorder, SessionArchive, release_streams
-from app.trajectories import scene_shapes
 from mpcu.envs import make_env
 from mpcu.plan.planners import Plan
 from mpcu.plan.probe import NonFiniteError, Probe, Trial

@@ -3,7 +3,7 @@ guarded front (:mod:`~app.viewer.guarded`), and each train job's own recording s
 URL (:mod:`~app.viewer.recordings`; :func:`job_viewer_url`)."""
 
 from app.viewer.guarded import GuardedViewer, job_viewer_url, viewer_route
-from app.viewer.live import LiveViewer, RecordingError, free_loopback_port, port_open, rerun_cli
+from app.viewer.live import LiveViewer, RecordingError, accepts_connections, free_loopback_port, port_open, rerun_cli
 from app.viewer.recordings import (
     JOB_RECORDING,
     PROXY_READS,
@@ -14,5 +14,5 @@ from app.viewer.recordings import (
 )
 
 __all__ = ["JOB_RECORDING", "PROXY_READS", "RECORDINGS_PATH", "RECORDING_KEY", "GuardedViewer", "LiveViewer",
-           "RecordingError", "RecordingFiles", "ViewerPolicy", "free_loopback_port", "job_viewer_url", "port_open",
-           "rerun_cli", "viewer_route"]
+           "RecordingError", "RecordingFiles", "ViewerPolicy", "accepts_connections", "free_loopback_port",
+           "job_viewer_url", "port_open", "rerun_cli", "viewer_route"]

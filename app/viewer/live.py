@@ -16,7 +16,7 @@ from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import IO
-from urllib.parse import quote
+from urllib.parse import quote, urlsplit
 
 import rerun as rr
 
@@ -52,6 +52,15 @@ def port_open(host: str, port: int, *, timeout_s: float = 0.25) -> bool:
     with contextlib.suppress(OSError), socket.create_connection((host, port), timeout=timeout_s):
         return True
     return False
+
+def accepts_connections(url: str) -> bool:
+    """Whether the host and port of ``url`` (a live viewer's gRPC URL) accept a TCP connection now (true when the URL
+    names no port): a recording streams there only if so, and otherwise to its file alone."""
+    parts = urlsplit(url)
+    if parts.hostname is None or parts.port is None:
+        return True
+    return port_open(parts.hostname, parts.port, timeout_s=0.5)
+
 
 class LiveViewer:
     """The rerun web viewer and its gRPC proxy, served by the rerun CLI on one address (127.0.0.1 by default).

@@ -1,7 +1,7 @@
 """How a scene's rows are drawn in rerun: shapes from the scene's MjModel, then trajectories of poses, in the
 colours of :mod:`app.palette` (the viser scene's), and the legend of those colours.
 
-Shared by the training recording (:mod:`app.recording`) and the 3-D scene's recorder
+Shared by the training recording (:mod:`app.recording.train`) and the 3-D scene's recorder
 (:mod:`app.scene.record`).
 """
 

@@ -14,14 +14,13 @@ import re
 from pathlib import Path
 from types import TracebackType
 from typing import Any
-from urllib.parse import urlsplit
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from app.trajectories import SceneShapes, scene_shapes, send_trajectory
-from app.viewer import port_open
+from app.recording.trajectories import SceneShapes, scene_shapes, send_trajectory
+from app.viewer import accepts_connections
 from mpcu.envs import make_env
 from mpcu.explore.store import read_curves
 from mpcu.storage import atomic_path
@@ -164,9 +163,7 @@ class ExploreRecorder:
         sinks: list[rr.FileSink | rr.GrpcSink] = [rr.FileSink(self.path)]
         self._live = False
         if live_url is not None:
-            parts = urlsplit(live_url)
-            self._live = parts.hostname is None or parts.port is None or port_open(parts.hostname, parts.port,
-                                                                                     timeout_s=0.5)
+            self._live = accepts_connections(live_url)
             if self._live:
                 sinks.append(rr.GrpcSink(live_url))
             else:

@@ -1,4 +1,4 @@
-"""Rerun recordings of training jobs (``.rrd`` file plus an optional live stream) and the local live viewer.
+"""The rerun recording of a train job (``.rrd`` file plus an optional live stream).
 
 What a train job's recording holds, and on which timeline:
 
@@ -18,8 +18,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import re
-import subprocess
 import threading
 import time
 from collections.abc import Mapping
@@ -29,162 +27,32 @@ from typing import TYPE_CHECKING, Any
 from urllib.parse import urlsplit
 
 import numpy as np
-import numpy.typing as npt
 import rerun as rr
 import rerun.blueprint as rrb
 
 from app import palette
-from app.palette import LegendEntry
-from app.trajectories import (
-    GHOST_STYLE,
-    POST_STYLE,
-    PRE_STYLE,
-    log_legend,
-    scene_shapes,
-    send_trajectory,
+from app.recording.layout import (
+    ARROW_METRES,
+    STEP_TIMELINE,
+    TRAIN_LEGEND,
+    FloatArray,
+    blueprint,
+    choice_tab,
+    entity_part,
+    measured_at_evaluations,
+    metric_entity_path,
+    readout,
+    scenario_tab,
 )
-from app.viewer import JOB_RECORDING, RecordingError, port_open, rerun_cli
-from mpcu.state import rpy_to_quat
+from app.recording.trajectories import GHOST_STYLE, POST_STYLE, PRE_STYLE, log_legend, scene_shapes, send_trajectory
+from app.viewer import accepts_connections
 
 if TYPE_CHECKING:
     from mpcu.envs import Env, Layout
     from mpcu.learn.models import TrainedModels
     from mpcu.plan.probe import Trial
 
-__all__ = [
-    "JOB_RECORDING",
-    "TRAIN_LEGEND",
-    "RecordingError",
-    "TrainRecorder",
-    "metric_entity_path",
-    "rpy_to_quaternion",
-    "verify_rrd",
-]
-
-FloatArray = npt.NDArray[np.floating[Any]]
-
-STEP_TIMELINE = "step"
-"""Sequence timeline of the training metrics: each model's own optimiser step (see the module docstring)."""
-ARROW_METRES = 0.5
-"""Arrow length of the largest action (the 3-D scene's ``ARROW_LENGTH``)."""
-DYNAMICS_LOSSES = ("+ /loss/**", "- /loss/curiosity", "- /loss/curiosity_val", "- /loss/heldout_curiosity")
-"""The dynamics model's plot: every loss but the curiosity model's."""
-CURIOSITY_LOSSES = ("+ /loss/curiosity", "+ /loss/curiosity_val", "+ /loss/heldout_curiosity")
-TRAIN_LEGEND: tuple[LegendEntry, ...] = (
-    LegendEntry("start action", palette.USER_RGB, "where MPCu's ascent started: the held-out case's random action"),
-    LegendEntry("MPCu's choice", palette.CHOSEN_RGB, "the action the gradient ascent ended at"),
-    LegendEntry("pre-MPCu", palette.PRE_RGB, "MuJoCo with the start action (grey, translucent)"),
-    LegendEntry("post-MPCu", palette.POST_PATH_RGB, "MuJoCo with MPCu's choice: its paths (bodies in their own "
-                "colours); in the calibration scatter, a held-out scenario where an object moved"),
-    LegendEntry("model's ghost", palette.GHOST_RGB, "the dynamics model's prediction of MPCu's choice "
-                "(magenta wireframe)"),
-)
-"""The train recording's legend: :data:`app.palette.LEGEND`'s colours, worded for what this recording draws."""
-
-_ENTITY_PART = re.compile(r"[^A-Za-z0-9_.\-]+")
 _log = logging.getLogger(__name__)
-
-
-def metric_entity_path(key: str, *, phase: str | None = None) -> str:
-    """Entity path of one progress metric.
-
-    ``*_loss`` goes under ``loss/`` (``heldout_dynamics_loss`` -> ``loss/heldout_dynamics``), ``*_pose_error``
-    under ``pose_error/``, ``lr`` is ``lr/<phase>`` (each model has its own schedule; ``lr`` without a phase) and
-    any other key lands under ``metrics/`` so it is still recorded.
-    """
-    name = _ENTITY_PART.sub("_", key).strip("_") or "unnamed"
-    for suffix, group in (("_loss", "loss"), ("_pose_error", "pose_error")):
-        if name.endswith(suffix) and len(name) > len(suffix):
-            return f"{group}/{name.removesuffix(suffix)}"
-    if name == "lr":
-        return "lr" if phase is None else f"lr/{_ENTITY_PART.sub('_', phase).strip('_') or 'unnamed'}"
-    return f"metrics/{name}"
-
-
-EVERY_FEW_STEPS = frozenset({"dynamics_loss", "curiosity_loss", "lr"})
-"""The figures of :func:`mpcu.learn.train.train`'s training reports (every few steps); the others are measured at
-evaluations only and are drawn with markers too, so that one evaluation still shows."""
-
-
-def _measured_at_evaluations(key: str) -> bool:
-    return key not in EVERY_FEW_STEPS
-
-
-def rpy_to_quaternion(rpy: FloatArray) -> FloatArray:
-    """Quaternions ``(x, y, z, w)`` (rerun's order) ``[..., 4]`` from roll, pitch, yaw ``[..., 3]``.
-
-    The rotation is ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, the layout of ``mpcu/state.py``.
-    """
-    return np.roll(rpy_to_quat(rpy), -1, axis=-1)
-
-
-def _blueprint(tabs: list[rrb.Container | rrb.View]) -> rrb.Blueprint:
-    """Default layout: each model's losses (by its own optimiser step) and the learning rates on the left; on the
-    right MPCu's chosen scenarios and the calibration (a tab each), the legend and the evaluation."""
-    scenes: rrb.Container | rrb.View = (rrb.Tabs(*tabs, active_tab=0) if tabs else
-                                        rrb.Spatial3DView(origin="choices", name="MPCu's choices (after training)"))
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Vertical(
-                rrb.TimeSeriesView(origin="/", contents=list(DYNAMICS_LOSSES),
-                                   name="dynamics model: loss by its optimiser step"),
-                rrb.TimeSeriesView(origin="/", contents=list(CURIOSITY_LOSSES),
-                                   name="curiosity model: loss by its optimiser step"),
-                rrb.TimeSeriesView(origin="pose_error", name="dynamics model: pose error"),
-                rrb.TimeSeriesView(origin="/", contents=["+ /lr/**", "+ /metrics/**"], name="learning rates"),
-            ),
-            rrb.Vertical(
-                scenes,
-                rrb.Horizontal(rrb.TextDocumentView(origin="legend", name="legend"),
-                               rrb.TextDocumentView(origin="evaluation", name="evaluation")),
-                row_shares=[5, 2],
-            ),
-            column_shares=[2, 3],
-        ),
-        # Open on `step` at its end: every curve drawn, MPCu's choices standing where MuJoCo left them; the
-        # `time` timeline (the choices playing) is one click away in the time panel's timeline menu.
-        rrb.TimePanel(timeline=STEP_TIMELINE, state="collapsed", play_state="following"),
-        rrb.BlueprintPanel(state="collapsed"),
-        rrb.SelectionPanel(state="collapsed"),
-    )
-
-
-def _choice_tab(k: int, *, joints: bool) -> rrb.Container:
-    view = rrb.Spatial3DView(origin=f"choices/{k}", name=f"choice {k}")
-    parts: list[rrb.Container | rrb.View] = [view]
-    shares = [3]
-    if joints:
-        parts.append(rrb.TimeSeriesView(origin=f"choices/{k}/post/joints", name="joint angles (rad; time)"))
-        shares.append(1)
-    parts.append(rrb.TextDocumentView(origin=f"choices/{k}/readout", name="readout"))
-    shares.append(1)
-    return rrb.Vertical(*parts, row_shares=shares, name=f"MPCu's choice {k}")
-
-
-def _scenario_tab(k: int, *, joints: bool) -> rrb.Container | rrb.View:
-    view = rrb.Spatial3DView(origin=f"scenarios/{k}", name=f"scenario {k}")
-    if not joints:
-        return view
-    return rrb.Vertical(view, rrb.TimeSeriesView(origin=f"scenarios/{k}/joints", name="joint angles (rad)"),
-                        row_shares=[3, 1], name=f"scenario {k}")
-
-
-def _readout(pre: Trial, post: Trial, env: Env) -> str:
-    """Markdown table of one choice: its start and chosen actions, as the curiosity model and MuJoCo saw them."""
-    space = env.action_space
-
-    def action(t: Trial) -> str:
-        a = np.asarray(t.action)
-        return np.array2string(a.reshape(-1) if space.horizon == 1 else a, precision=2)
-
-    rows = [("action (" + ", ".join(space.names) + f"; {space.unit})", action),
-            ("predicted curiosity (log error)", lambda t: f"{t.predicted_log_error:.3f}"),
-            ("dynamics model's actual log error", lambda t: f"{t.actual_log_error:.3f}"),
-            ("interaction in MuJoCo", lambda t: "yes" if t.interacted else "no"),
-            ("objects moved", lambda t: f"{t.objects_moved} of {len(t.outcome.targets)}")]
-    lines = ["| | start (pre-MPCu) | MPCu's choice (post) |", "|---|---|---|"]
-    lines += [f"| {name} | {get(pre)} | {get(post)} |" for name, get in rows]
-    return "\n".join(lines)
 
 
 class TrainRecorder:
@@ -242,12 +110,12 @@ class TrainRecorder:
         self._last_flush = time.monotonic()
         self._stream = rr.RecordingStream(application_id, recording_id=recording_id)
         sinks: list[rr.FileSink | rr.GrpcSink] = [rr.FileSink(self.path)]
-        self._live = live_url is not None and _accepts_connections(live_url)
+        self._live = live_url is not None and accepts_connections(live_url)
         if live_url is not None and not self._live:
             _log.warning("rerun live server %s is unreachable; recording to %s only", live_url, self.path)
         if self._live and live_url is not None:
             sinks.append(rr.GrpcSink(live_url))
-        self._stream.set_sinks(*sinks, default_blueprint=_blueprint([]))
+        self._stream.set_sinks(*sinks, default_blueprint=blueprint([]))
         log_legend(self._stream, "legend", TRAIN_LEGEND)
 
     @property
@@ -286,7 +154,7 @@ class TrainRecorder:
                     self._named.add(path)
                     name = f"lr ({phase})" if path.startswith("lr/") else key
                     styles: list[Any] = [rr.SeriesLines(names=name)]
-                    if _measured_at_evaluations(key):
+                    if measured_at_evaluations(key):
                         styles.append(rr.SeriesPoints(names=name, marker_sizes=3.0))
                     self._stream.log(path, *styles, static=True)
             due = time.monotonic() - self._last_flush >= self.flush_interval_s
@@ -313,7 +181,7 @@ class TrainRecorder:
                 shown = f"{value:.6g}" if isinstance(value, float) else str(value)
                 rows.append(f"| {key} | {shown} |")
                 if isinstance(value, int | float):
-                    name = _ENTITY_PART.sub("_", key).strip("_") or "unnamed"
+                    name = entity_part(key)
                     self._stream.send_columns(
                         f"evaluation/{name}",
                         indexes=[rr.TimeColumn(STEP_TIMELINE, sequence=[at])],
@@ -376,9 +244,9 @@ class TrainRecorder:
                         self._stream.log(f"{root}/force/{name}", rr.Arrows3D(
                             origins=[origin], vectors=[force * scale], colors=[rgb], radii=[shapes.size / 12]),
                             static=True)
-                self._stream.log(f"{root}/readout", rr.TextDocument(_readout(pre, post, env),
+                self._stream.log(f"{root}/readout", rr.TextDocument(readout(pre, post, env),
                                                                     media_type=rr.MediaType.MARKDOWN), static=True)
-                self._tabs["choices"].append(_choice_tab(k, joints=bool(shapes.joints)))
+                self._tabs["choices"].append(choice_tab(k, joints=bool(shapes.joints)))
             self._send_layout()
         return trials
 
@@ -469,7 +337,7 @@ class TrainRecorder:
             self._check_open()
             for k in range(arr.shape[0]):
                 send_trajectory(self._stream, f"scenarios/{k}", arr[k], shapes=shapes, control_dt=env.control_dt)
-                self._tabs["scenarios"].append(_scenario_tab(k, joints=bool(shapes.joints)))
+                self._tabs["scenarios"].append(scenario_tab(k, joints=bool(shapes.joints)))
             self._send_layout()
 
     def close(self) -> None:
@@ -501,7 +369,7 @@ class TrainRecorder:
 
     def _send_layout(self) -> None:
         """The blueprint with every tab logged so far (under ``_lock``)."""
-        self._stream.send_blueprint(_blueprint([tab for tabs in self._tabs.values() for tab in tabs]))
+        self._stream.send_blueprint(blueprint([tab for tabs in self._tabs.values() for tab in tabs]))
 
     def _check_open(self) -> None:
         if self._closed:
@@ -518,32 +386,3 @@ class TrainRecorder:
         self._steps = {}
         self._values = {}
         self._last_flush = time.monotonic()
-
-
-def verify_rrd(path: Path, *, timeout_s: float = 120.0) -> None:
-    """Check that the installed rerun loads ``path`` completely (``rerun rrd verify``, footers included).
-
-    Raises:
-        RecordingError: the file is missing or fails verification; the message carries the CLI's output.
-    """
-    if not Path(path).is_file():
-        raise RecordingError(f"no recording at {path}")
-    done = subprocess.run(
-        [str(rerun_cli()), "rrd", "verify", str(path)],
-        capture_output=True,
-        text=True,
-        timeout=timeout_s,
-        stdin=subprocess.DEVNULL,
-        check=False,
-    )
-    if done.returncode != 0:
-        output = (done.stdout + done.stderr).strip()
-        raise RecordingError(f"rerun rrd verify {path} failed (exit {done.returncode}): {output}")
-
-
-def _accepts_connections(url: str) -> bool:
-    """Whether the host and port of ``url`` accept a TCP connection now (true when the URL names no port)."""
-    parts = urlsplit(url)
-    if parts.hostname is None or parts.port is None:
-        return True
-    return port_open(parts.hostname, parts.port, timeout_s=0.5)
