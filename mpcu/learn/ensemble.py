@@ -23,7 +23,7 @@ from torch import nn
 from mpcu.checks import NonFiniteError
 from mpcu.learn.models import Dynamics, DynamicsModel, ModelConfig, relative_inputs
 from mpcu.learn.targets import Transitions
-from mpcu.learn.train import _lr_at
+from mpcu.learn.train import lr_at
 
 
 class Ensemble:
@@ -206,7 +206,7 @@ def train_ensemble(members: Sequence[Dynamics], data: Transitions, *, generators
     n = len(data.state)
     for step in range(steps):
         for group in opt.param_groups:
-            group["lr"] = _lr_at(step, steps, lr)
+            group["lr"] = lr_at(step, steps, lr)
         idx = torch.stack([torch.randint(n, (batch_size,), generator=g) for g in generators])  # [E, B]
         state, action, after = data.state[idx], data.action[idx], data.next_state[idx]
         per_member = ((ensemble(state, action) - ensemble.normalised_delta(state, after)) ** 2).mean((1, 2))

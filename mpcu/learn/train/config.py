@@ -1,0 +1,176 @@
+"""What a training run is asked to do and what it hands back: :class:`TrainConfig` (and the lab's
+:class:`TrainJobConfig`), the checkpoint :class:`TrainState`, :class:`TrainResult`, and the models' sizes for a
+scene (:func:`model_config_for`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from mpcu.checks import LR_LIMIT, check_seed
+from mpcu.envs import check_env_name
+from mpcu.envs.base import Env
+from mpcu.learn.models import ATTENTIONS, MODEL_KINDS, ModelConfig, TrainedModels
+from mpcu.learn.targets import HeldoutPairs
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """What ``mpcu train`` does; the defaults are the shipped ``default`` preset."""
+
+    steps: int = 12000
+    """Optimiser steps of the dynamics model."""
+    curiosity_steps: int = 6000
+    """Optimiser steps of the curiosity model."""
+    batch_size: int = 1024
+    """Transitions (dynamics) or scenarios (curiosity) per step."""
+    lr: float = 2e-3
+    """Peak learning rate of Adam; cosine decay to 5% of it."""
+    holdout: float = 0.1
+    """Fraction of scenarios held out from both models, for evaluation and calibration."""
+    curiosity_fraction: float = 0.2
+    """Fraction of scenarios kept from the dynamics model, on whose errors the curiosity model trains."""
+    seed: int = 0
+    """Seed of the split, initialisation and batches."""
+    hidden: int = 256
+    """Hidden width of the dynamics model (the transformer's token width: 64-128 is plenty)."""
+    layers: int = 3
+    """Hidden layers of the dynamics model (the transformer's attention blocks: 2-3)."""
+    eval_every: int = 500
+    """Steps between held-out evaluations."""
+    model: str = "mlp"
+    """The dynamics architecture: ``mlp`` (flattened state, a fixed ``N``) or ``transformer`` (tokens, any ``N``)."""
+    rollout_steps: int = 1
+    """Control steps of each training window: 1 learns single steps; ``k > 1`` learns ``k``-step open-loop
+    rollouts from true states (each step's target: the change back to the true state; ``batch_size // k``
+    windows per step, so each step still sees ``batch_size`` transitions)."""
+    attention: str = "softmax"
+    """The transformer's attention over the other objects, ``softmax`` or ``sigmoid``
+    (:attr:`mpcu.learn.models.ModelConfig.attention`); the MLP has none."""
+    neighbour_radius: float = 0.0
+    """The transformer's interaction radius in sizes of the scene's largest body (1.9: a stacked box's neighbours
+    are the boxes on and under it, not the ones beyond), at one control step's lookahead
+    (:attr:`mpcu.learn.models.ModelConfig.neighbour_radius`); 0: every pair interacts. The MLP has none."""
+    input_noise: float = 0.0
+    """Noise injection (as GNS, Sanchez-Gonzalez et al. 2020): each training input state gets Gaussian noise of
+    this many times each feature's per-step change (its std over the training transitions; features that never
+    change get none), and the target is the change from the noisy state to the true next one, so the model
+    learns to pull a drifting rollout back instead of compounding its own errors. 0: clean inputs."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "curiosity_steps", "batch_size", "hidden", "layers", "eval_every", "rollout_steps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
+        if self.attention not in ATTENTIONS:
+            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
+            raise ValueError(f"neighbour_radius must be >= 0 (body sizes), got {self.neighbour_radius}")
+        if self.model == "transformer" and self.hidden % 4:
+            raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
+        if not (0.0 < self.holdout < 1.0):
+            raise ValueError(f"holdout must be in (0, 1), got {self.holdout}")
+        if not (0.0 < self.curiosity_fraction < 1.0 - self.holdout):
+            raise ValueError(f"curiosity_fraction must be in (0, 1 - holdout), got {self.curiosity_fraction}")
+        if not (math.isfinite(self.lr) and 0 < self.lr <= LR_LIMIT):
+            raise ValueError(f"lr must be in (0, {LR_LIMIT:g}], got {self.lr}")
+        if not (math.isfinite(self.input_noise) and 0.0 <= self.input_noise <= 10.0):
+            raise ValueError(f"input_noise must be in [0, 10], got {self.input_noise}")
+        check_seed(self.seed)
+
+
+PRESET_OVERRIDES: dict[str, dict[str, Any]] = {}
+"""Per-scene changes to :class:`TrainConfig` for ``mpcu train --preset default`` (the shipped models)."""
+
+
+def default_preset(env: str) -> TrainConfig:
+    """The config the shipped model of scene ``env`` was trained with."""
+    return dataclasses.replace(TrainConfig(), **PRESET_OVERRIDES.get(env, {}))
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainJobConfig(TrainConfig):
+    """A training request as the lab takes it: where the data comes from, plus :class:`TrainConfig`."""
+
+    env: str = "tower2d"
+    """Registered scene name."""
+    n: int = 5000
+    """Scenarios to generate first (seed ``seed``) when ``data`` is not given."""
+    data: str | None = None
+    """A dataset to train on instead (in the lab: the id of a succeeded generate job)."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        check_env_name(self.env)
+        if self.n <= 0:
+            raise ValueError(f"n must be positive, got {self.n}")
+
+    def train_config(self) -> TrainConfig:
+        """The :class:`TrainConfig` part."""
+        return TrainConfig(**{f.name: getattr(self, f.name) for f in dataclasses.fields(TrainConfig)})
+
+
+PHASES = ("dynamics", "curiosity")
+"""The phases :func:`train` reports through ``on_progress``, in order; each counts its own optimiser ``"steps"``."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainResult:
+    """Trained models plus the loss histories (one row per evaluation)."""
+
+    models: TrainedModels
+    history: list[dict[str, float]]
+    summary: dict[str, float]
+    heldout: HeldoutPairs | None = None
+    """The held-out calibration's pairs (``summary``'s ``heldout_curiosity_spearman`` and ``_bias`` are theirs)."""
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class TrainState:
+    """Everything needed to continue a dynamics-phase training run where it stopped.
+
+    Emitted at every held-out evaluation through ``on_checkpoint``; passed back as ``resume``.
+    The curiosity phase is short (seconds) and reruns from its start on resume.
+    """
+
+    step: int
+    """Dynamics optimiser steps done."""
+    dynamics: dict[str, Any]
+    """The dynamics model's ``state_dict()``."""
+    optimizer: dict[str, Any]
+    """The dynamics optimiser's ``state_dict()``."""
+    rng: torch.Tensor
+    """The batch generator's state."""
+    history: list[dict[str, float]]
+    """Rows reported so far."""
+
+
+CheckpointFn = Callable[[TrainState], None]
+
+
+HEIGHT_CAP_SIZES = 1.5
+"""The transformer's height cap (:attr:`ModelConfig.height_cap`) in sizes of the scene's largest body: the floor
+(``z = 0`` in every scene) touches a body, or is reached in one control step, only below about that."""
+
+
+def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
+                     attention: str = "softmax", neighbour_radius: float = 0.0) -> ModelConfig:
+    """The models' sizes and units for a scene (its rows, action scale, translation invariance); the
+    transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`)."""
+    transformer = kind == "transformer"
+    bodies = [r.size for r in env.rows if r.kind == "body"]
+    radius = neighbour_radius * max(bodies) if transformer and bodies else 0.0
+    return ModelConfig(
+        kind=kind, n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
+        action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
+        hidden=hidden, layers=layers, categories=env.categories if transformer else (),
+        height_cap=HEIGHT_CAP_SIZES * max(bodies) if transformer and bodies else 0.0,
+        attention=attention if transformer else "softmax",
+        neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
+    )
+
