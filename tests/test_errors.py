@@ -57,7 +57,7 @@ def test_rollout_error_is_the_open_loop_prediction_against_mujoco() -> None:
     np.testing.assert_allclose(errors.rollout_position, by_hand.numpy(), rtol=1e-5)
 
 
-def test_per_object_errors_are_each_targets_own_and_average_to_the_rollout_error() -> None:
+def test_per_object_errors_are_each_targets_own_and_average_to_the_summary() -> None:
     env = make_env("tower2d")
     models = load_run(default_run_dir("tower2d"))
     cases = fixed_cases(env, "aimed", 6)
@@ -66,16 +66,23 @@ def test_per_object_errors_are_each_targets_own_and_average_to_the_rollout_error
     qpos, qvel = env.initial_qpos_qvel(cases.layout)
     action = env.action_space.project(torch.from_numpy(cases.action)).numpy()
     true = to_model_state(torch.from_numpy(simulate(env, qpos, qvel, action).states).float())
+    per_step = env.action_space.per_step(torch.from_numpy(action).float())
     with torch.no_grad():
-        end = models.dynamics.rollout(true[:, 0], env.action_space.per_step(torch.from_numpy(action).float()))[:, -1]
+        end = models.dynamics.rollout(true[:, 0], per_step)[:, -1]
+        one = models.dynamics.step(true[:, :-1].flatten(0, 1), per_step.flatten(0, 1)).view(true[:, 1:].shape)
     per = errors.per_object()
     for k, row in enumerate(env.targets):
         by_hand = (end[:, row, M_POS] - true[:, -1, row, M_POS]).norm(dim=-1) / env.rows[row].size
         np.testing.assert_allclose(per[env.rows[row].name]["rollout_position"], by_hand.mean().item(), rtol=1e-5)
         np.testing.assert_allclose(errors.object_rollout_position[:, k], by_hand.numpy(), rtol=1e-5)
+        by_hand = ((one[:, :, row, M_POS] - true[:, 1:, row, M_POS]).norm(dim=-1) / env.rows[row].size).mean(1)
+        np.testing.assert_allclose(errors.object_one_step_position[:, k], by_hand.numpy(), rtol=1e-5)
+        np.testing.assert_allclose(per[env.rows[row].name]["one_step_position"], by_hand.mean().item(), rtol=1e-5)
     summary = errors.summary()
     np.testing.assert_allclose(np.mean([e["rollout_position"] for e in per.values()]), summary["rollout_position"])
     np.testing.assert_allclose(np.mean([e["rollout_rotation"] for e in per.values()]), summary["rollout_rotation"])
+    for name in ("one_step_position", "one_step_rotation"):
+        np.testing.assert_allclose(np.mean([e[name] for e in per.values()]), summary[name], rtol=1e-6)
 
 
 def test_a_model_of_another_scene_is_refused() -> None:
@@ -98,7 +105,8 @@ def test_cli_scores_a_cases_file_and_refuses_bad_input(tmp_path: Path) -> None:
     assert summary["rollout_rotation"] >= 0
     assert list(summary["per_object"]) == ["box0", "box1", "box2"]
     plain = run_cli("error", "--env", "tower2d", "--cases", cases)
-    assert plain.returncode == 0 and "per target: box0 " in plain.stdout, plain.stderr
+    assert plain.returncode == 0, plain.stderr
+    assert "per target, one-step and rollout at the end: box0 " in plain.stdout
     bad_inputs: list[tuple[list[str | Path], str]] = [
         (["--env", "tower3d", "--cases", cases], "not 'tower3d'"),
         (["--env", "tower2d", "--cases", cases, "--episodes", "3"], "give one of"),

@@ -155,8 +155,9 @@ def error_cmd(args: argparse.Namespace) -> None:
         print(f"{s['cases']} {s['env']} cases ({s['hits']} hits): one-step pose error {s['one_step_pose']:.4f}; "
               f"targets one-step {s['one_step_position']:.4f} sizes / {s['one_step_rotation']:.4f} rad, "
               f"rollout at the end {s['rollout_position']:.4f} sizes / {s['rollout_rotation']:.4f} rad")
-        print("rollout at the end, per target: " + ", ".join(
-            f"{name} {e['rollout_position']:.4f} / {e['rollout_rotation']:.4f}" for name, e in s["per_object"].items()))
+        print("per target, one-step and rollout at the end: " + ", ".join(
+            f"{name} {e['one_step_position']:.4f} / {e['one_step_rotation']:.4f} and {e['rollout_position']:.4f} / "
+            f"{e['rollout_rotation']:.4f}" for name, e in s["per_object"].items()))
 
 
 def mpc_cmd(args: argparse.Namespace) -> None:

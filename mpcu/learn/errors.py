@@ -53,6 +53,11 @@ class CaseErrors:
     """``[B, K]`` each target's open-loop position error at the end, in its size."""
     object_rollout_rotation: FloatArray
     """``[B, K]`` each target's open-loop rotation error at the end, radians."""
+    object_one_step_position: FloatArray
+    """``[B, K]`` each target's mean one-step position error over the scenario, in its size (from MuJoCo's true
+    state every step: where the model is wrong before its errors compound)."""
+    object_one_step_rotation: FloatArray
+    """``[B, K]`` each target's mean one-step rotation error over the scenario, radians."""
 
     def summary(self) -> dict[str, Any]:
         """Means over all cases, hits and misses (``None`` where a group is empty)."""
@@ -67,10 +72,12 @@ class CaseErrors:
         return out
 
     def per_object(self) -> dict[str, dict[str, float]]:
-        """Each target's mean rollout errors over all cases, by name: where in the scene a model goes wrong (a
-        tower's top box, say). Their mean over objects is :meth:`summary`'s ``rollout_position`` and
-        ``rollout_rotation``."""
-        return {name: {"rollout_position": float(self.object_rollout_position[:, k].mean()),
+        """Each target's mean one-step and rollout errors over all cases, by name: where in the scene a model goes
+        wrong (a tower's top box, say), and whether already in one step. Their means over objects are
+        :meth:`summary`'s figures of the same names."""
+        return {name: {"one_step_position": float(self.object_one_step_position[:, k].mean()),
+                       "one_step_rotation": float(self.object_one_step_rotation[:, k].mean()),
+                       "rollout_position": float(self.object_rollout_position[:, k].mean()),
                        "rollout_rotation": float(self.object_rollout_rotation[:, k].mean())}
                 for k, name in enumerate(self.objects)}
 
@@ -148,6 +155,8 @@ def score_errors(models: TrainedModels, env: Env, cases: SimulatedCases) -> Case
         objects=tuple(env.rows[i].name for i in targets),
         object_rollout_position=roll_pos.numpy().astype(float),
         object_rollout_rotation=roll_rot.numpy().astype(float),
+        object_one_step_position=one_pos.mean(1).numpy().astype(float),
+        object_one_step_rotation=one_rot.mean(1).numpy().astype(float),
     )
 
 
