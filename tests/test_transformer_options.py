@@ -1,5 +1,5 @@
-"""The transformer's sigmoid attention (``ModelConfig.attention``), neighbour radius (``ModelConfig.neighbour_radius``)
-and noise injection (``TrainConfig.input_noise``)."""
+"""The transformer's sigmoid attention (``ModelConfig.attention``), neighbour radius (``ModelConfig.neighbour_radius``),
+integrated positions (``ModelConfig.kinematic_dt``) and noise injection (``TrainConfig.input_noise``)."""
 
 from __future__ import annotations
 
@@ -106,12 +106,14 @@ def test_cli_takes_attention_and_noise(tiny: TinyRuns, tmp_path: Path) -> None:
     assert not (tmp_path / "bad").exists()
     ok = run_cli("train", "--data", path, "--out", tmp_path / "run", "--model", "transformer", "--hidden", "32",
                  "--steps", "10", "--curiosity-steps", "5", "--attention", "sigmoid", "--input-noise", "0.3",
-                 "--neighbour-radius", "1.9", "--layers", "2")
+                 "--neighbour-radius", "1.9", "--layers", "2", "--positions", "integrated")
     assert ok.returncode == 0, ok.stderr
     models = load_run(tmp_path / "run")
     assert models.config.layers == 2 and len(models.dynamics.blocks) == 2  # type: ignore[arg-type]
     assert models.config.attention == "sigmoid" and models.meta["train"]["input_noise"] == 0.3
     assert models.config.neighbour_radius == pytest.approx(0.19) and models.meta["train"]["neighbour_radius"] == 1.9
+    assert models.config.kinematic_dt == make_env("tower2d").control_dt
+    assert models.meta["train"]["positions"] == "integrated"
 
 
 def test_neighbour_envelope_is_one_near_zero_far_and_looks_ahead() -> None:
@@ -162,3 +164,39 @@ def test_neighbour_radius_is_recorded_and_validated(data: Dataset, tmp_path: Pat
         TrainConfig(neighbour_radius=-1.0)
     with pytest.raises(ValueError, match=r"^lookahead must be >= 0 seconds, got nan"):
         ModelConfig(lookahead=float("nan"))
+
+
+def test_integrated_positions_follow_the_velocities(data: Dataset) -> None:
+    """The position change is the velocities' trapezoid plus the decoded residual, and on MuJoCo's own transitions
+    that trapezoid already explains most of it (the residual is what contact does): the prior is in the state's
+    units and the scene's control step, else the residual would be as large as the change."""
+    env = make_env("tower2d")
+    config = model_config_for(env, hidden=32, layers=1, kind="transformer", positions="integrated")
+    assert config.kinematic_dt == env.control_dt > 0
+    dyn = make_dynamics(config)
+    states = to_model_state(torch.from_numpy(np.asarray(data.states, dtype=np.float32)))
+    before, after = states[:, :-1].reshape(-1, *states.shape[2:]), states[:, 1:].reshape(-1, *states.shape[2:])
+    dyn.fit_normalisers(before, after)
+    torch.testing.assert_close(dyn.integrate(before, dyn.normalised_delta(before, after)), after)
+    moved = (after - before)[..., 0:3]
+    residual = moved - 0.5 * env.control_dt * (before[..., 3:6] + after[..., 3:6])
+    assert residual.norm(dim=-1).mean() < 0.2 * moved.norm(dim=-1).mean()
+    with torch.no_grad():
+        change = dyn.step(before[:8], torch.full((8, 2), 20.0)) - before[:8]
+        decoded = dyn.deltas.inverse(dyn(before[:8], torch.full((8, 2), 20.0)).view(change.shape), dyn.row_slots)
+    follow = 0.5 * env.control_dt * (2 * before[:8, :, 3:6] + change[..., 3:6])
+    torch.testing.assert_close(change[..., 0:3], follow + decoded[..., 0:3])
+
+
+def test_integrated_positions_are_recorded_and_validated(data: Dataset, tmp_path: Path) -> None:
+    result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, positions="integrated"))
+    assert result.models.config.kinematic_dt == make_env("tower2d").control_dt
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    assert load_run(tmp_path / "run").config == result.models.config
+    assert ModelConfig().kinematic_dt == 0.0  # checkpoints older than the field: positions learned
+    # The MLP learns its positions: its config keeps 0 whatever the train config says.
+    assert model_config_for(make_env("tower2d"), hidden=32, layers=1, positions="integrated").kinematic_dt == 0.0
+    with pytest.raises(ValueError, match=r"^positions must be one of learned, integrated, got 'euler'$"):
+        TrainConfig(positions="euler")
+    with pytest.raises(ValueError, match=r"^kinematic_dt must be >= 0 seconds, got -0.1$"):
+        ModelConfig(kinematic_dt=-0.1)

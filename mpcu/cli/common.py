@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.models import ATTENTIONS, MODEL_KINDS
+from mpcu.learn.models import ATTENTIONS, MODEL_KINDS, POSITIONS
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -202,6 +202,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
                f"messages add (default {t.attention})", choices=ATTENTIONS),
         Option("--neighbour-radius", "the transformer's interaction radius in body sizes, looking one control step "
                f"ahead (try 1.9; default {t.neighbour_radius:g}: every pair)", float),
+        Option("--positions", "the transformer's position change: learned, or integrated from its velocities plus "
+               f"a learned residual (default {t.positions})", choices=POSITIONS),
         Option("--input-noise", f"noise injection: input noise in per-step changes (default {t.input_noise:g}: none)",
                float),
     ]

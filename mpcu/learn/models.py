@@ -32,6 +32,8 @@ MODEL_KINDS = ("mlp", "transformer")
 """The dynamics architectures :func:`make_dynamics` builds."""
 ATTENTIONS = ("softmax", "sigmoid")
 """How the transformer weighs the other objects (:attr:`ModelConfig.attention`)."""
+POSITIONS = ("learned", "integrated")
+"""How the transformer predicts a position change (:attr:`ModelConfig.kinematic_dt`, ``TrainConfig.positions``)."""
 M_POS = slice(0, 3)
 M_ROT = slice(6, 12)
 
@@ -109,6 +111,12 @@ class ModelConfig:
     lookahead: float = 0.0
     """Seconds: a pair's distance for :attr:`neighbour_radius` is its closest approach over this much of its
     relative motion (one control step), so a fast ball is a neighbour of the box it will hit within the step."""
+    kinematic_dt: float = 0.0
+    """Seconds (one control step): when above 0, the transformer's positions follow its velocities. A row's position
+    change is the trapezoid ``dt * (v + v') / 2`` of its velocity and its predicted next velocity, plus a learned
+    residual (what contact does within the step), so a rollout moves each body as far as its predicted velocity says,
+    also at speeds a taller tower's upper boxes reach and training never showed; 0 (checkpoints older than the
+    field): the position change is learned on its own, as every other feature's."""
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -119,6 +127,8 @@ class ModelConfig:
             raise ValueError(f"neighbour_radius must be >= 0 metres, got {self.neighbour_radius}")
         if not (math.isfinite(self.lookahead) and self.lookahead >= 0):
             raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
+        if not (math.isfinite(self.kinematic_dt) and self.kinematic_dt >= 0):
+            raise ValueError(f"kinematic_dt must be >= 0 seconds, got {self.kinematic_dt}")
         if self.kind == "transformer" and len(self.categories) != self.n_objects:
             raise ValueError(f"categories must name each of the {self.n_objects} rows' category, got {self.categories}")
 

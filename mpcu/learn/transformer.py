@@ -18,7 +18,9 @@ boxes it predicts a tower of five. One control step, for model states ``[B, N, 1
    sigmoid per pair over the other objects, whose messages then add up (:attr:`ModelConfig.attention`).
 3. **decode**: each token's category MLP outputs its row's normalised state change (a residual, like
    :class:`mpcu.learn.models.DynamicsModel`), un-normalised per category (features constant in the
-   training data stay constant: :class:`CategoryNormaliser`).
+   training data stay constant: :class:`CategoryNormaliser`). With ``config.kinematic_dt`` the position change
+   is the trapezoid of the row's velocity and its predicted next velocity plus a decoded residual, so
+   positions follow velocities by construction.
 
 Every weight and normaliser is per category or shared, none per row, so which rows a model predicts is
 only a binding (:meth:`TransformerDynamics.bind_rows`), not part of its weights. The action embedding
@@ -265,17 +267,35 @@ class TransformerDynamics(Dynamics):
         out = self._per_category(self.decoders, self.norm_out(tokens))
         return out.flatten(start_dim=-2)
 
+    def _follow(self, model_state: torch.Tensor, next_velocity: torch.Tensor) -> torch.Tensor:
+        """The position change ``[..., N, 3]`` a row's velocities imply over one control step (the trapezoid, in the
+        state's units: metres, or radians for a joint row, whose velocity is in the same slot)."""
+        return 0.5 * self.config.kinematic_dt * (model_state[..., 3:6] + next_velocity)
+
+    def _change(self, model_state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
+        """What the decoders learn, un-normalised: the state change, positions less what velocities imply
+        (:attr:`ModelConfig.kinematic_dt`)."""
+        change = next_state - model_state
+        if self.config.kinematic_dt > 0:
+            residual = change[..., 0:3] - self._follow(model_state, next_state[..., 3:6])
+            change = torch.cat([residual, change[..., 3:]], dim=-1)
+        return change
+
     def normalised_delta(self, model_state: torch.Tensor, next_state: torch.Tensor) -> torch.Tensor:
-        delta: torch.Tensor = self.deltas(next_state - model_state, self.row_slots)
+        delta: torch.Tensor = self.deltas(self._change(model_state, next_state), self.row_slots)
         return delta.flatten(start_dim=-2)
 
     def integrate(self, model_state: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-        return model_state + self.deltas.inverse(delta.view(model_state.shape), self.row_slots)
+        change = self.deltas.inverse(delta.view(model_state.shape), self.row_slots)
+        if self.config.kinematic_dt > 0:
+            follow = self._follow(model_state, model_state[..., 3:6] + change[..., 3:6])
+            change = torch.cat([change[..., 0:3] + follow, change[..., 3:]], dim=-1)
+        return model_state + change
 
     def fit_normalisers(self, model_state: torch.Tensor, next_state: torch.Tensor) -> None:
         self._check_rows(model_state)
         self.inputs.fit(self._relative(model_state), self.row_slots)
-        self.deltas.fit(next_state - model_state, self.row_slots)
+        self.deltas.fit(self._change(model_state, next_state), self.row_slots)
         n = model_state.shape[-2]
         pairs = self._relation_features(model_state)[:, ~torch.eye(n, dtype=torch.bool)]  # i != j
         self.relations.fit(pairs)

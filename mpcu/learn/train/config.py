@@ -14,7 +14,7 @@ import torch
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
 from mpcu.envs.base import Env
-from mpcu.learn.models import ATTENTIONS, MODEL_KINDS, ModelConfig, TrainedModels
+from mpcu.learn.models import ATTENTIONS, MODEL_KINDS, POSITIONS, ModelConfig, TrainedModels
 from mpcu.learn.targets import HeldoutPairs
 
 
@@ -55,6 +55,10 @@ class TrainConfig:
     """The transformer's interaction radius in sizes of the scene's largest body (1.9: a stacked box's neighbours
     are the boxes on and under it, not the ones beyond), at one control step's lookahead
     (:attr:`mpcu.learn.models.ModelConfig.neighbour_radius`); 0: every pair interacts. The MLP has none."""
+    positions: str = "learned"
+    """How the transformer predicts a position change (:data:`mpcu.learn.models.POSITIONS`): ``learned`` as every
+    other feature's, or ``integrated``, the trapezoid of the velocity and the predicted next velocity over one
+    control step plus a learned residual (:attr:`mpcu.learn.models.ModelConfig.kinematic_dt`). The MLP learns it."""
     input_noise: float = 0.0
     """Noise injection (as GNS, Sanchez-Gonzalez et al. 2020): each training input state gets Gaussian noise of
     this many times each feature's per-step change (its std over the training transitions; features that never
@@ -71,6 +75,8 @@ class TrainConfig:
             raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
         if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
             raise ValueError(f"neighbour_radius must be >= 0 (body sizes), got {self.neighbour_radius}")
+        if self.positions not in POSITIONS:
+            raise ValueError(f"positions must be one of {', '.join(POSITIONS)}, got {self.positions!r}")
         if self.model == "transformer" and self.hidden % 4:
             raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
@@ -159,9 +165,11 @@ HEIGHT_CAP_SIZES = 1.5
 
 
 def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
-                     attention: str = "softmax", neighbour_radius: float = 0.0) -> ModelConfig:
+                     attention: str = "softmax", neighbour_radius: float = 0.0,
+                     positions: str = "learned") -> ModelConfig:
     """The models' sizes and units for a scene (its rows, action scale, translation invariance); the
-    transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`)."""
+    transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`) and its
+    ``positions`` (:attr:`TrainConfig.positions`: ``integrated`` integrates over the scene's control step)."""
     transformer = kind == "transformer"
     bodies = [r.size for r in env.rows if r.kind == "body"]
     radius = neighbour_radius * max(bodies) if transformer and bodies else 0.0
@@ -172,5 +180,6 @@ def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
         height_cap=HEIGHT_CAP_SIZES * max(bodies) if transformer and bodies else 0.0,
         attention=attention if transformer else "softmax",
         neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
+        kinematic_dt=env.control_dt if transformer and positions == "integrated" else 0.0,
     )
 
