@@ -14,7 +14,7 @@ import torch
 from mpcu.envs import make_env
 from mpcu.learn.models import ModelConfig, adapt_to_scene, make_dynamics, to_model_state
 from mpcu.learn.train import TrainConfig, TrainResult, model_config_for, train
-from mpcu.learn.transformer import SIGMOID_BIAS, neighbour_envelope
+from mpcu.learn.transformer import SIGMOID_BIAS, TransformerDynamics, neighbour_envelope
 from mpcu.storage import Dataset, load_dataset, load_run, save_run
 from tests.support import TinyRuns, run_cli, state_dicts_equal
 
@@ -174,6 +174,7 @@ def test_integrated_positions_follow_the_velocities(data: Dataset) -> None:
     config = model_config_for(env, hidden=32, layers=1, kind="transformer", positions="integrated")
     assert config.kinematic_dt == env.control_dt > 0
     dyn = make_dynamics(config)
+    assert isinstance(dyn, TransformerDynamics)
     states = to_model_state(torch.from_numpy(np.asarray(data.states, dtype=np.float32)))
     before, after = states[:, :-1].reshape(-1, *states.shape[2:]), states[:, 1:].reshape(-1, *states.shape[2:])
     dyn.fit_normalisers(before, after)
