@@ -14,11 +14,10 @@ from typing import Any
 import pytest
 
 from mpcu.cli import main
+from mpcu.cluster.executors import LocalExecutor, RayExecutor
 from mpcu.cluster.ray import INSTALL_HINT, connect
 from mpcu.cluster.sweep import (
     MANIFEST,
-    LocalExecutor,
-    RayExecutor,
     RunRecord,
     RunSpec,
     SweepResult,

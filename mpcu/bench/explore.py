@@ -52,7 +52,8 @@ def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *
     """Run (or resume) every strategy x seed of ``env`` under ``root``, ``workers`` processes at once (the grid
     runner of ``mpcu sweep``, :func:`mpcu.cluster.sweep.run_grid`, on local processes). A run that still fails after
     its retries is reported, and the others go on."""
-    from mpcu.cluster.sweep import LocalExecutor, RunRecord, finished, grid, run_grid
+    from mpcu.cluster.executors import LocalExecutor
+    from mpcu.cluster.sweep import RunRecord, finished, grid, run_grid
 
     specs = grid(root, [env], strategies, seeds, **overrides)
     todo = sum(not finished(s) for s in specs)

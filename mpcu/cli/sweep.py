@@ -115,8 +115,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def sweep_cmd(args: argparse.Namespace) -> int:
+    from mpcu.cluster.executors import Executor, LocalExecutor, RayExecutor
     from mpcu.cluster.ray import RayUnavailable
-    from mpcu.cluster.sweep import Executor, LocalExecutor, RayExecutor, grid, sweep
+    from mpcu.cluster.sweep import grid, sweep
 
     overrides = _overrides(args)
     if args.ray is None and args.ray_resources is not None:
