@@ -182,6 +182,12 @@ def test_integrated_positions_follow_the_velocities(data: Dataset) -> None:
     moved = (after - before)[..., 0:3]
     residual = moved - 0.5 * env.control_dt * (before[..., 3:6] + after[..., 3:6])
     assert residual.norm(dim=-1).mean() < 0.2 * moved.norm(dim=-1).mean()
+    # The residual is scaled by the whole position change's spread, so a position error weighs in the loss as it
+    # does with learned positions (not 1/residual-spread times more).
+    for k in range(len(dyn.category_ids)):
+        rows = moved[:, dyn.row_slots == k].reshape(-1, 3).double()
+        spread = torch.where(rows.std(0) > 1e-6, rows.std(0), torch.ones(3, dtype=torch.float64)).float()
+        torch.testing.assert_close(dyn.deltas.std[k, 0:3], spread)
     with torch.no_grad():
         change = dyn.step(before[:8], torch.full((8, 2), 20.0)) - before[:8]
         decoded = dyn.deltas.inverse(dyn(before[:8], torch.full((8, 2), 20.0)).view(change.shape), dyn.row_slots)

@@ -20,7 +20,8 @@ boxes it predicts a tower of five. One control step, for model states ``[B, N, 1
    :class:`mpcu.learn.models.DynamicsModel`), un-normalised per category (features constant in the
    training data stay constant: :class:`CategoryNormaliser`). With ``config.kinematic_dt`` the position change
    is the trapezoid of the row's velocity and its predicted next velocity plus a decoded residual, so
-   positions follow velocities by construction.
+   positions follow velocities by construction; the residual is normalised by the whole position change's
+   spread, so the loss weighs a position error as it does when positions are learned.
 
 Every weight and normaliser is per category or shared, none per row, so which rows a model predicts is
 only a binding (:meth:`TransformerDynamics.bind_rows`), not part of its weights. The action embedding
@@ -296,6 +297,13 @@ class TransformerDynamics(Dynamics):
         self._check_rows(model_state)
         self.inputs.fit(self._relative(model_state), self.row_slots)
         self.deltas.fit(self._change(model_state, next_state), self.row_slots)
+        if self.config.kinematic_dt > 0:
+            # The residual is scaled as the whole position change is, so the loss weighs a position error as
+            # learned positions do, not by the (far smaller) residual's spread.
+            whole = CategoryNormaliser(*self.deltas.std.shape)
+            whole.fit(next_state - model_state, self.row_slots)
+            self.deltas.std[:, 0:3] = torch.where(self.deltas.varies[:, 0:3] > 0, whole.std[:, 0:3],
+                                                  self.deltas.std[:, 0:3])
         n = model_state.shape[-2]
         pairs = self._relation_features(model_state)[:, ~torch.eye(n, dtype=torch.bool)]  # i != j
         self.relations.fit(pairs)
