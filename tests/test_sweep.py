@@ -324,3 +324,25 @@ def test_an_option_of_another_kind_is_one_line_and_writes_nothing(args: list[str
     assert code == 2
     assert capsys.readouterr().err == f"mpcu: error: {message}\n"
     assert not (tmp_path / "root").exists()
+
+
+def _torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def test_local_workers_run_torch_on_one_thread_each(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Forked from a process that had imported torch with its default threads, each worker still runs one."""
+    import torch
+
+    from mpcu.cluster.executors import worker_pool
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        with worker_pool(2) as pool:
+            assert [pool.submit(_torch_threads).result() for _ in range(4)] == [1, 1, 1, 1]
+    finally:
+        torch.set_num_threads(before)

@@ -10,6 +10,7 @@ import concurrent.futures as cf
 import dataclasses
 import os
 import socket
+import sys
 import time
 from collections.abc import Collection
 from concurrent.futures.process import BrokenProcessPool
@@ -100,6 +101,23 @@ class Executor(Protocol):
         ...
 
 
+def worker_pool(workers: int) -> cf.ProcessPoolExecutor:
+    """``workers`` processes, each running torch on ``OMP_NUM_THREADS`` threads (1 unless set)."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    return cf.ProcessPoolExecutor(max_workers=workers, initializer=_worker_threads)
+
+
+def _worker_threads() -> None:
+    """A forked worker inherits torch's thread pool from a parent that had imported torch before the variable was
+    set (measured: 2 threads per worker on 2 cores, two workers oversubscribing them): size it again."""
+    if "torch" in sys.modules:
+        try:
+            threads = int(os.environ["OMP_NUM_THREADS"])
+        except (KeyError, ValueError):
+            return
+        sys.modules["torch"].set_num_threads(max(1, threads))
+
+
 class LocalExecutor:
     """``workers`` local processes at once (``OMP_NUM_THREADS=1`` unless set); one worker runs in this process."""
 
@@ -119,8 +137,7 @@ class LocalExecutor:
             self._queued[handle] = spec
         else:
             if self._pool is None:
-                os.environ.setdefault("OMP_NUM_THREADS", "1")
-                self._pool = cf.ProcessPoolExecutor(max_workers=self.workers)
+                self._pool = worker_pool(self.workers)
             handle = self._pool.submit(run_one, spec.task, str(spec.out))
         self._submitted[handle] = time.perf_counter()
         return handle
