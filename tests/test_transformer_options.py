@@ -207,3 +207,71 @@ def test_integrated_positions_are_recorded_and_validated(data: Dataset, tmp_path
         TrainConfig(positions="euler")
     with pytest.raises(ValueError, match=r"^kinematic_dt must be >= 0 seconds, got -0.1$"):
         ModelConfig(kinematic_dt=-0.1)
+
+
+def test_the_height_cap_looks_ahead_along_a_falling_body(data: Dataset, tmp_path: Path) -> None:
+    """Above the cap every height looks alike, unless the body falls far enough to pass under it within the
+    lookahead: then its token sees the lowest height it reaches, so a low cap still shows the floor coming."""
+    env = make_env("tower2d")
+    config = model_config_for(env, hidden=32, layers=1, kind="transformer", height_cap=1.0, height_lookahead=1.0)
+    assert config.height_cap == pytest.approx(0.1) and config.height_lookahead == env.control_dt
+    now = make_dynamics(dataclasses.replace(config, height_lookahead=0.0))
+    ahead = make_dynamics(config)
+    assert isinstance(now, TransformerDynamics) and isinstance(ahead, TransformerDynamics)
+    state, _ = _tower_state(3, n=1)
+    state = state.repeat(3, 1, 1)
+    state[:, 3, 2] = 0.5  # the top box, far above the 0.1 m cap...
+    state[1, 3, 5] = -2.0  # ...falling: 0.1 m in one 0.05 s step, still above the cap
+    state[2, 3, 5] = -9.0  # ...falling: 0.45 m in one step, to 0.05 m, under it
+    for dyn in (now, ahead):
+        assert torch.allclose(dyn._relative(state)[0, 3, 2], torch.tensor(0.1), atol=1e-3)
+    torch.testing.assert_close(now._relative(state)[:, 3, 2], now._relative(state)[:1, 3, 2].expand(3))
+    z = ahead._relative(state)[:, 3, 2]
+    assert abs(float(z[1]) - 0.1) < 1e-3 and abs(float(z[2]) - 0.05) < 1e-3
+    # Rising bodies look no lower; the MLP has no cap; both are recorded and validated.
+    state[1, 3, 5] = 9.0
+    assert abs(float(ahead._relative(state)[1, 3, 2]) - 0.1) < 1e-3
+    assert model_config_for(env, hidden=32, layers=1, height_cap=1.0, height_lookahead=1.0).height_lookahead == 0.0
+    result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, height_cap=1.0,
+                                             height_lookahead=1.0))
+    assert result.models.config.height_cap == pytest.approx(0.1)
+    assert result.models.config.height_lookahead == env.control_dt
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    assert load_run(tmp_path / "run").config == result.models.config
+    assert ModelConfig().height_lookahead == 0.0  # checkpoints older than the field: the height now
+    with pytest.raises(ValueError, match=r"^height_cap must be >= 0 \(body sizes\), got -1"):
+        TrainConfig(height_cap=-1.0)
+    with pytest.raises(ValueError, match=r"^height_lookahead must be in \[0, 10\] control steps, got 11"):
+        TrainConfig(height_lookahead=11.0)
+    with pytest.raises(ValueError, match=r"^height_lookahead must be >= 0 seconds, got -1"):
+        ModelConfig(height_lookahead=-1.0)
+
+
+def test_asinh_inputs_are_recorded_and_validated(data: Dataset, tmp_path: Path) -> None:
+    """``--inputs asinh``: the encoders see ``asinh`` of the normalised token and relation features (nearly linear
+    within a spread, logarithmic beyond); the MLP keeps linear inputs whatever the train config says."""
+    env = make_env("tower2d")
+    config = model_config_for(env, hidden=32, layers=1, kind="transformer", inputs="asinh")
+    assert config.input_scale == "asinh"
+    assert model_config_for(env, hidden=32, layers=1, inputs="asinh").input_scale == "linear"
+    x = torch.tensor([0.0, 0.1, 30.0])
+    squash = make_dynamics(config)
+    assert isinstance(squash, TransformerDynamics)
+    torch.testing.assert_close(squash._scale(x), torch.asinh(x))
+    linear = make_dynamics(dataclasses.replace(config, input_scale="linear"))
+    assert isinstance(linear, TransformerDynamics)
+    torch.testing.assert_close(linear._scale(x), x)
+    linear.load_state_dict(squash.state_dict())
+    state, action = _tower_state(3)
+    state[:, 3, 5] = -2.5  # the top box falling fast: far out in its normalised vertical velocity
+    with torch.no_grad():
+        assert not torch.allclose(squash(state, action), linear(state, action))
+    result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, inputs="asinh"))
+    assert result.models.config.input_scale == "asinh"
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    assert load_run(tmp_path / "run").config == result.models.config
+    assert ModelConfig().input_scale == "linear"  # checkpoints older than the field
+    with pytest.raises(ValueError, match=r"^inputs must be one of linear, asinh, got 'log'$"):
+        TrainConfig(inputs="log")
+    with pytest.raises(ValueError, match=r"^input_scale must be one of linear, asinh, got 'log'$"):
+        ModelConfig(input_scale="log")

@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.models import ATTENTIONS, MODEL_KINDS, POSITIONS
+from mpcu.learn.models import ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -202,8 +202,14 @@ def train_options(*, axis: bool = True) -> list[Option]:
                f"messages add (default {t.attention})", choices=ATTENTIONS),
         Option("--neighbour-radius", "the transformer's interaction radius in body sizes, looking one control step "
                f"ahead (try 1.9; default {t.neighbour_radius:g}: every pair)", float),
+        Option("--height-cap", "the transformer's height cap in body sizes: its tokens see anything higher as this "
+               f"high (default {t.height_cap:g}; 0: none)", float),
+        Option("--height-lookahead", "control steps the capped height looks ahead along a falling body's velocity "
+               f"(default {t.height_lookahead:g}: the height now)", float),
         Option("--positions", "the transformer's position change: learned, or integrated from its velocities plus "
                f"a learned residual (default {t.positions})", choices=POSITIONS),
+        Option("--inputs", "how the transformer scales its normalised inputs: linear, or asinh (logarithmic beyond "
+               f"about one spread; default {t.inputs})", choices=INPUT_SCALES),
         Option("--input-noise", f"noise injection: input noise in per-step changes (default {t.input_noise:g}: none)",
                float),
     ]

@@ -33,6 +33,8 @@ MODEL_KINDS = ("mlp", "transformer")
 ATTENTIONS = ("softmax", "sigmoid")
 """How the transformer weighs the other objects (:attr:`ModelConfig.attention`)."""
 POSITIONS = ("learned", "integrated")
+INPUT_SCALES = ("linear", "asinh")
+"""How the transformer scales its normalised inputs (:attr:`ModelConfig.input_scale`)."""
 """How the transformer predicts a position change (:attr:`ModelConfig.kinematic_dt`, ``TrainConfig.positions``)."""
 M_POS = slice(0, 3)
 M_ROT = slice(6, 12)
@@ -98,6 +100,10 @@ class ModelConfig:
     height_cap: float = 0.0
     """Metres: the transformer's tokens see heights ``z`` above this as this (smoothly), so the floor acts only on
     what is near it and a taller tower's upper boxes are told apart by their relations alone; 0 for the MLP."""
+    height_lookahead: float = 0.0
+    """Seconds: the capped height is the lowest the row's centre reaches over this much of its vertical velocity,
+    ``min(z, z + v_z t)``, so a box falling from above the cap still sees the floor it will reach within the step;
+    0 (checkpoints older than the field): the height now."""
     attention: str = "softmax"
     """The transformer's weights over the other objects (:data:`ATTENTIONS`): ``softmax``, normalised over them
     (checkpoints older than the field), or ``sigmoid``, each pair gated on its own and the messages summed, as
@@ -111,6 +117,11 @@ class ModelConfig:
     lookahead: float = 0.0
     """Seconds: a pair's distance for :attr:`neighbour_radius` is its closest approach over this much of its
     relative motion (one control step), so a fast ball is a neighbour of the box it will hit within the step."""
+    input_scale: str = "linear"
+    """How the transformer sees its normalised inputs (:data:`INPUT_SCALES`; tokens and relations alike): ``linear``
+    (checkpoints older than the field), or ``asinh``: linear within about one spread of the mean, logarithmic
+    beyond, so a box falling faster than any in training (a taller tower's top box: 2.7 m/s, 27 spreads of a
+    box's vertical velocity, where three-box data hardly pass 12) is an input the encoders have nearly seen."""
     kinematic_dt: float = 0.0
     """Seconds (one control step): when above 0, the transformer's positions follow its velocities. A row's position
     change is the trapezoid ``dt * (v + v') / 2`` of its velocity and its predicted next velocity, plus a learned
@@ -123,6 +134,10 @@ class ModelConfig:
             raise ValueError(f"kind must be one of {', '.join(MODEL_KINDS)}, got {self.kind!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        if self.input_scale not in INPUT_SCALES:
+            raise ValueError(f"input_scale must be one of {', '.join(INPUT_SCALES)}, got {self.input_scale!r}")
+        if not (math.isfinite(self.height_lookahead) and self.height_lookahead >= 0):
+            raise ValueError(f"height_lookahead must be >= 0 seconds, got {self.height_lookahead}")
         if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
             raise ValueError(f"neighbour_radius must be >= 0 metres, got {self.neighbour_radius}")
         if not (math.isfinite(self.lookahead) and self.lookahead >= 0):

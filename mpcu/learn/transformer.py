@@ -245,7 +245,10 @@ class TransformerDynamics(Dynamics):
         if cap > 0:
             # A smooth min(z, cap), soft over the last 15% of it: gradients stay continuous for the planners.
             soft = 0.15 * cap
-            z = cap - soft * nn.functional.softplus((cap - out[..., 2:3]) / soft)
+            z = out[..., 2:3]
+            if self.config.height_lookahead > 0:
+                z = z + self.config.height_lookahead * out[..., 5:6].clamp(max=0.0)  # the lowest over the lookahead
+            z = cap - soft * nn.functional.softplus((cap - z) / soft)
             out = torch.cat([out[..., :2], z, out[..., 3:]], dim=-1)
         return out
 
@@ -257,16 +260,20 @@ class TransformerDynamics(Dynamics):
         """
         self._check_rows(model_state)
         b, n = model_state.shape[:2]
-        x = self.inputs(self._relative(model_state), self.row_slots)
+        x = self._scale(self.inputs(self._relative(model_state), self.row_slots))
         scaled = (action / self.action_scale).unsqueeze(1).expand(b, n, action.shape[-1])
         tokens = self._per_category(self.encoders, torch.cat([x, scaled], dim=-1))
         features = self._relation_features(model_state)
-        relations = self.relation_encoder(self.relations(features))
+        relations = self.relation_encoder(self._scale(self.relations(features)))
         envelope = neighbour_envelope(model_state, self.config.neighbour_radius, self.config.lookahead)
         for block in self.blocks:
             tokens = block(tokens, relations, features[..., 6], envelope)
         out = self._per_category(self.decoders, self.norm_out(tokens))
         return out.flatten(start_dim=-2)
+
+    def _scale(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised inputs as the encoders see them (:attr:`ModelConfig.input_scale`)."""
+        return torch.asinh(x) if self.config.input_scale == "asinh" else x
 
     def _follow(self, model_state: torch.Tensor, next_velocity: torch.Tensor) -> torch.Tensor:
         """The position change ``[..., N, 3]`` a row's velocities imply over one control step (the trapezoid, in the

@@ -14,8 +14,12 @@ import torch
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
 from mpcu.envs.base import Env
-from mpcu.learn.models import ATTENTIONS, MODEL_KINDS, POSITIONS, ModelConfig, TrainedModels
+from mpcu.learn.models import ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS, ModelConfig, TrainedModels
 from mpcu.learn.targets import HeldoutPairs
+
+HEIGHT_CAP_SIZES = 1.5
+"""The transformer's height cap (:attr:`ModelConfig.height_cap`) in sizes of the scene's largest body: the floor
+(``z = 0`` in every scene) touches a body, or is reached in one control step, only below about that."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -55,10 +59,22 @@ class TrainConfig:
     """The transformer's interaction radius in sizes of the scene's largest body (1.9: a stacked box's neighbours
     are the boxes on and under it, not the ones beyond), at one control step's lookahead
     (:attr:`mpcu.learn.models.ModelConfig.neighbour_radius`); 0: every pair interacts. The MLP has none."""
+    height_cap: float = HEIGHT_CAP_SIZES
+    """The transformer's height cap in sizes of the scene's largest body
+    (:attr:`mpcu.learn.models.ModelConfig.height_cap`): its tokens see any height above it as it, so the floor acts
+    only on what is near it; 0: no cap. The MLP has none."""
+    height_lookahead: float = 0.0
+    """Control steps over which the capped height looks ahead along the row's downward velocity
+    (:attr:`mpcu.learn.models.ModelConfig.height_lookahead`), so a low cap still shows a falling box the floor it
+    reaches within the step; 0: the height now."""
     positions: str = "learned"
     """How the transformer predicts a position change (:data:`mpcu.learn.models.POSITIONS`): ``learned`` as every
     other feature's, or ``integrated``, the trapezoid of the velocity and the predicted next velocity over one
     control step plus a learned residual (:attr:`mpcu.learn.models.ModelConfig.kinematic_dt`). The MLP learns it."""
+    inputs: str = "linear"
+    """How the transformer scales its normalised inputs (:data:`mpcu.learn.models.INPUT_SCALES`): ``linear``, or
+    ``asinh``, logarithmic beyond about one spread (:attr:`mpcu.learn.models.ModelConfig.input_scale`). The MLP's
+    are linear."""
     input_noise: float = 0.0
     """Noise injection (as GNS, Sanchez-Gonzalez et al. 2020): each training input state gets Gaussian noise of
     this many times each feature's per-step change (its std over the training transitions; features that never
@@ -75,6 +91,12 @@ class TrainConfig:
             raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
         if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
             raise ValueError(f"neighbour_radius must be >= 0 (body sizes), got {self.neighbour_radius}")
+        if not (math.isfinite(self.height_cap) and self.height_cap >= 0):
+            raise ValueError(f"height_cap must be >= 0 (body sizes), got {self.height_cap}")
+        if not (math.isfinite(self.height_lookahead) and 0 <= self.height_lookahead <= 10):
+            raise ValueError(f"height_lookahead must be in [0, 10] control steps, got {self.height_lookahead}")
+        if self.inputs not in INPUT_SCALES:
+            raise ValueError(f"inputs must be one of {', '.join(INPUT_SCALES)}, got {self.inputs!r}")
         if self.positions not in POSITIONS:
             raise ValueError(f"positions must be one of {', '.join(POSITIONS)}, got {self.positions!r}")
         if self.model == "transformer" and self.hidden % 4:
@@ -159,17 +181,15 @@ class TrainState:
 CheckpointFn = Callable[[TrainState], None]
 
 
-HEIGHT_CAP_SIZES = 1.5
-"""The transformer's height cap (:attr:`ModelConfig.height_cap`) in sizes of the scene's largest body: the floor
-(``z = 0`` in every scene) touches a body, or is reached in one control step, only below about that."""
-
-
 def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
                      attention: str = "softmax", neighbour_radius: float = 0.0,
-                     positions: str = "learned") -> ModelConfig:
+                     positions: str = "learned", height_cap: float = HEIGHT_CAP_SIZES,
+                     height_lookahead: float = 0.0, inputs: str = "linear") -> ModelConfig:
     """The models' sizes and units for a scene (its rows, action scale, translation invariance); the
     transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`) and its
-    ``positions`` (:attr:`TrainConfig.positions`: ``integrated`` integrates over the scene's control step)."""
+    ``positions`` (:attr:`TrainConfig.positions`: ``integrated`` integrates over the scene's control step), its
+    ``height_cap`` in body sizes and ``height_lookahead`` in control steps (:attr:`TrainConfig.height_cap`), and how
+    it scales its ``inputs`` (:attr:`TrainConfig.inputs`)."""
     transformer = kind == "transformer"
     bodies = [r.size for r in env.rows if r.kind == "body"]
     radius = neighbour_radius * max(bodies) if transformer and bodies else 0.0
@@ -177,9 +197,11 @@ def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
         kind=kind, n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
         action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
         hidden=hidden, layers=layers, categories=env.categories if transformer else (),
-        height_cap=HEIGHT_CAP_SIZES * max(bodies) if transformer and bodies else 0.0,
+        height_cap=height_cap * max(bodies) if transformer and bodies else 0.0,
+        height_lookahead=height_lookahead * env.control_dt if transformer and bodies and height_cap else 0.0,
         attention=attention if transformer else "softmax",
         neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
         kinematic_dt=env.control_dt if transformer and positions == "integrated" else 0.0,
+        input_scale=inputs if transformer else "linear",
     )
 
