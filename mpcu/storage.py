@@ -103,6 +103,38 @@ def write_json(path: str | os.PathLike[str], obj: Any) -> None:
         tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
 
 
+def config_json(config: Any) -> dict[str, Any]:
+    """A config dataclass as the JSON it is written as (tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(config)))  # type: ignore[no-any-return]
+
+
+def config_differences(stored: Any, config: Any, mine: dict[str, Any] | None = None) -> list[str]:
+    """The fields in which ``stored``, a config written earlier as JSON, is not ``config`` (written as ``mine``, by
+    default its :func:`config_json`); every field when ``stored`` is no JSON object. A field the class gained since
+    reads as its default: a run made before the field existed ran as its default does (every new config field
+    keeps the old behaviour there), so it resumes."""
+    mine = config_json(config) if mine is None else mine
+    if not isinstance(stored, dict):
+        return sorted(mine)
+    defaults = config_json_defaults(type(config))
+    return sorted(k for k in set(mine) | set(stored)
+                  if not (k in stored and k in mine and stored[k] == mine[k])
+                  and not (k not in stored and k in defaults and defaults[k] == mine[k]))
+
+
+def same_config(stored: Any, config: Any, mine: dict[str, Any] | None = None) -> bool:
+    """Whether ``stored`` is ``config`` (:func:`config_differences` finds none)."""
+    return not config_differences(stored, config, mine)
+
+
+def config_json_defaults(cls: type) -> dict[str, Any]:
+    """The JSON of each field of dataclass ``cls`` that has a default."""
+    fields = dataclasses.fields(cls)
+    defaults = {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
+    defaults |= {f.name: f.default_factory() for f in fields if f.default_factory is not dataclasses.MISSING}
+    return json.loads(json.dumps(defaults))  # type: ignore[no-any-return]
+
+
 class DatasetWriter:
     """Streams a dataset to disk chunk by chunk, so memory stays bounded by one chunk.
 

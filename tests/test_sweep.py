@@ -25,10 +25,11 @@ from mpcu.cluster.sweep import (
     run_grid,
     sweep,
 )
+from mpcu.envs import make_env
 from mpcu.explore.config import ExploreConfig
-from mpcu.explore.store import EXPLORE_FORMAT, read_curves
+from mpcu.explore.store import EXPLORE_FORMAT, load_state, read_curves
 from mpcu.progress import Progress
-from mpcu.storage import write_json
+from mpcu.storage import config_differences, config_json, write_json
 from tests.support import REPO_ROOT
 
 TINY: dict[str, Any] = {"rounds": 1, "per_round": 20, "initial": 40, "steps": 20, "curiosity_steps": 10, "test_n": 20,
@@ -346,3 +347,35 @@ def test_local_workers_run_torch_on_one_thread_each(monkeypatch: pytest.MonkeyPa
             assert [pool.submit(_torch_threads).result() for _ in range(4)] == [1, 1, 1, 1]
     finally:
         torch.set_num_threads(before)
+
+
+def test_runs_written_before_a_config_field_existed_are_still_theirs(local: SweepResult, tmp_path: Path) -> None:
+    """A field a config class gains later reads as its default in runs written before it (each new field's default
+    keeps the old behaviour), so those runs count as finished and resume; a stored value that differs does not."""
+    spec = grid(local.manifest.parent, ["tower2d"], ["random"], 1, **TINY)[0]
+    old = tmp_path / "old"
+    shutil.copytree(spec.out, old)
+    curves = read_curves(old)
+    assert curves["config"]["mix"] == ExploreConfig.mix  # a field with a default, at its default in this run
+    del curves["config"]["mix"]
+    write_json(old / "curves.json", curves)
+    assert spec.task.finished(old)
+    assert load_state(old, spec.config, make_env("tower2d")).rows == curves["rows"]
+    assert config_differences(curves["config"], spec.config) == []
+    # Another value of it, an unknown field, a field missing that this run does not have at its default: not this
+    # run's.
+    assert curves["config"]["rounds"] != ExploreConfig.rounds
+    for changed in ({**curves["config"], "mix": 0.25}, {**curves["config"], "colour": "red"},
+                    {k: v for k, v in curves["config"].items() if k != "rounds"}):
+        write_json(old / "curves.json", {**curves, "config": changed})
+        assert not spec.task.finished(old)
+        with pytest.raises(ValueError, match=r"another config \((mix|colour|rounds) differ\)"):
+            load_state(old, spec.config, make_env("tower2d"))
+    assert config_differences(None, spec.config) == sorted(config_json(spec.config))
+    # A train run's task.json alike (checked before anything is trained).
+    train = grid(tmp_path, ["tower2d"], ["transformer"], 1, kind="train", n=40, steps=5, curiosity_steps=5)[0]
+    task = json.loads(json.dumps({"kind": "train", "config": train.task.config_json()}))
+    del task["config"]["inputs"]
+    assert train.task._is_mine(task)
+    assert not train.task._is_mine({**task, "config": {**task["config"], "inputs": "asinh"}})
+    assert not train.task._is_mine({**task, "kind": "evaluate"})

@@ -38,18 +38,13 @@ from mpcu.learn.models import MODEL_KINDS
 from mpcu.learn.testsets import TESTSET_KINDS
 from mpcu.learn.train import TrainJobConfig
 from mpcu.plan.planners import PLANNERS
-from mpcu.storage import write_json
+from mpcu.storage import config_json, same_config, write_json
 
 Printer = Callable[[str], None]
 TASK_FILE = "task.json"
 SCORES = "scores.json"
 SUMMARY = "summary.json"
 TEST_SETS = TESTSET_KINDS
-
-
-def _plain(config: Any) -> dict[str, Any]:
-    """A config dataclass as the JSON it is written as (tuples as lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(config)))  # type: ignore[no-any-return]
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -80,7 +75,7 @@ class Task:
         return f"{self.env}/{self.name}-s{self.seed}"
 
     def config_json(self) -> dict[str, Any]:
-        return _plain(self.config)
+        return config_json(self.config)
 
     def labels(self) -> dict[str, Any]:
         """What the manifest names the run by."""
@@ -100,16 +95,20 @@ class Task:
     def _claim(self, out: Path) -> None:
         """Write ``task.json``, or check that the one there is this run's."""
         here = _read(out / TASK_FILE)
-        mine = {"kind": self.kind, "config": self.config_json()}
         if here is None:
-            write_json(out / TASK_FILE, mine)
-        elif here != mine:
+            write_json(out / TASK_FILE, {"kind": self.kind, "config": self.config_json()})
+        elif not self._is_mine(here):
             raise ValueError(f"{out} holds a {here.get('kind', 'foreign')} run of another config: give this sweep "
                              "another --out")
 
+    def _is_mine(self, task: dict[str, Any] | None) -> bool:
+        """Whether ``task`` (a ``task.json``) is this run's: its kind and config, fields added since at their
+        defaults (:func:`mpcu.storage.same_config`)."""
+        return (task is not None and task.get("kind") == self.kind
+                and same_config(task.get("config"), self.config, self.config_json()))
+
     def _finished_with_result(self, out: Path) -> bool:
-        return (_read(out / TASK_FILE) == {"kind": self.kind, "config": self.config_json()}
-                and _read(out / self.result_file) is not None)
+        return self._is_mine(_read(out / TASK_FILE)) and _read(out / self.result_file) is not None
 
 
 def _read(path: Path) -> dict[str, Any] | None:
@@ -134,7 +133,7 @@ class ExploreTask(Task):
             blob = read_curves(out)
         except ValueError:
             return False
-        return blob.get("config") == self.config_json() and len(blob["rows"]) == self.config.rounds + 1
+        return same_config(blob.get("config"), self.config) and len(blob["rows"]) == self.config.rounds + 1
 
     def run(self, out: Path) -> None:
         from mpcu.explore.loop import explore
@@ -170,7 +169,7 @@ class TrainTask(Task):
 
     def config_json(self) -> dict[str, Any]:
         # score_envs only when given: run directories written before the field stay this task's.
-        return {**_plain(self.config), "test_n": self.test_n,
+        return {**config_json(self.config), "test_n": self.test_n,
                 **({"score_envs": list(self.score_envs)} if self.score_envs else {})}
 
     def finished(self, out: Path) -> bool:

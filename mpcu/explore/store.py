@@ -23,7 +23,7 @@ import numpy as np
 from mpcu.envs.base import Env, Layout
 from mpcu.explore.config import ExploreConfig
 from mpcu.learn.models import TrainedModels
-from mpcu.storage import atomic_path, load_run, save_run, write_json
+from mpcu.storage import atomic_path, config_differences, config_json, load_run, save_run, write_json
 
 EXPLORE_FORMAT = 1
 CURVES = "curves.json"
@@ -57,10 +57,6 @@ class RunState:
             action=np.concatenate([self.action, action]) if len(self.action) else action, layout=merged,
             split=np.concatenate([self.split, split]),
             origin=np.concatenate([self.origin, np.full(len(action), round_, dtype=np.int16)]))
-
-
-def _config_json(config: ExploreConfig) -> dict[str, Any]:
-    return json.loads(json.dumps(dataclasses.asdict(config)))  # type: ignore[no-any-return]
 
 
 def empty_state(env: Env) -> RunState:
@@ -98,8 +94,8 @@ def load_state(out: Path, config: ExploreConfig, env: Env) -> RunState:
     if not (out / CURVES).exists():
         return empty_state(env)
     blob = read_curves(out)
-    if blob.get("config") != _config_json(config):
-        differ = sorted(k for k, v in _config_json(config).items() if blob.get("config", {}).get(k) != v)
+    differ = config_differences(blob.get("config"), config)
+    if differ:
         raise ValueError(f"{out} holds an explore run with another config ({', '.join(differ)} differ): "
                          "choose another --out or the same settings to resume it")
     rows: list[dict[str, Any]] = blob["rows"]
@@ -130,4 +126,4 @@ def save_state(out: Path, config: ExploreConfig, state: RunState) -> None:
         arrays: dict[str, Any] = {"states": state.states, "action": state.action, "split": state.split,
                                   "origin": state.origin, **{f"layout.{k}": v for k, v in state.layout.items()}}
         np.savez(f, **arrays)
-    write_json(out / CURVES, {"format": EXPLORE_FORMAT, "config": _config_json(config), "rows": state.rows})
+    write_json(out / CURVES, {"format": EXPLORE_FORMAT, "config": config_json(config), "rows": state.rows})
