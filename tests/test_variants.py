@@ -1,4 +1,5 @@
-"""Scene variants (mpcu.envs.VARIANTS): taller towers and the white-noise distractor scene (mpcu.envs.distractor)."""
+"""Scene variants (mpcu.envs.VARIANTS): taller towers, the white-noise distractor scene (mpcu.envs.distractor) and
+lifted towers."""
 
 from __future__ import annotations
 
@@ -33,6 +34,7 @@ from tests.support import Array, plain_replay
 
 TALL = ("tower2d-boxes4", "tower2d-boxes5", "tower3d-boxes4", "tower3d-boxes5")
 NOISE = "tower2d-noise"
+LIFT = "tower2d-lift"
 DISTRACTOR_ROW = 4
 
 
@@ -358,3 +360,34 @@ def test_the_distractor_export_replays_with_plain_mujoco_and_numpy() -> None:
 def _simulated(env: DistractorEnv, qpos: Array, qvel: Array, action: Array) -> tuple[Array, Array]:
     rollouts = simulate(env, qpos, qvel, action, nthread=1)
     return rollouts.states, rollouts.qpos
+
+
+# -- lifted towers ------------------------------------------------------------------------------
+def test_a_lifted_tower_starts_at_rest_above_its_place_and_lands_stacked() -> None:
+    env, flat = _tower(LIFT), _tower("tower2d")
+    assert env.layout_fields == {**flat.layout_fields, "lift": 1} and "lift" not in flat.layout_fields
+    layout, qpos, qvel = _start(env, 64, seed=3)
+    same = flat.sample_layouts(64, generator=np.random.default_rng(3))  # the other fields drawn as tower2d draws them
+    assert all(np.array_equal(layout[k], same[k]) for k in same)
+    lift = layout["lift"][:, 0]
+    lifted = lift > 0
+    assert 0.3 < lifted.mean() < 0.7 and lift.max() <= env.config.max_lift
+    stacked = env.box_edge * (0.5 + np.arange(3))
+    np.testing.assert_allclose(env.box_positions(qpos)[..., 2], stacked + lift[:, None], atol=2e-3)
+    assert not qvel.any()
+    rollouts = simulate(env, qpos, qvel, np.zeros((64, 1, 2)), nthread=1)
+    states = rollouts.states
+    speed = np.linalg.norm(states[:, :, 1:, 3:6], axis=-1).max(axis=(1, 2))
+    # Free fall from the lift: the fastest recorded speed is g times the fall's time sqrt(2 lift / g), to within one
+    # recording interval (the states are 0.05 s apart; upper boxes land a moment after the lowest); a standing tower
+    # never moves.
+    g, fall = 9.81, np.sqrt(2 * lift / 9.81)
+    high = lift > 0.1
+    assert (np.abs(speed[high] - g * fall[high]) <= g * env.control_dt).all() and speed[~lifted].max() < 1e-2
+    np.testing.assert_allclose(states[:, -1, 1:, 2], np.broadcast_to(stacked, (64, 3)), atol=5e-3)
+    outcome = env.measure(states, rollouts.qpos)
+    assert (outcome.interacted == (lift > 0.1 * env.box_edge)).all()  # it moved as far as it fell
+    assert not outcome.events["toppled"].any()  # landed standing: toppling is against the standing tower
+    bad = Layout({**layout, "lift": np.where(np.arange(64) == 5, -0.01, lift)[:, None]})
+    with pytest.raises(ValueError, match=r"^case 5: lift must be in \[0, 0.3\] m, got -0.01$"):
+        env.validate_layout(bad)

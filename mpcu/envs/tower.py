@@ -84,6 +84,12 @@ class TowerConfig:
     """Smallest ball-to-tower surface gap, metres (just not touching)."""
     max_gap: float = 0.8
     """Largest ball-to-tower surface gap, metres (eight box edges)."""
+    max_lift: float = 0.0
+    """Metres: a share :attr:`lift_share` of the layouts start with the whole tower lifted by up to this much
+    (uniform) above where it rests, at rest, so it falls as the ball is pushed: boxes as fast as a taller tower's
+    and stacks landing (``tower2d-lift``); 0: every tower stands on the floor (no ``lift`` layout field)."""
+    lift_share: float = 0.5
+    """The share of the layouts lifted when :attr:`max_lift` is above 0."""
 
 
 class TowerEnv(SceneFacts):
@@ -116,7 +122,7 @@ class TowerEnv(SceneFacts):
                        for b in self.box_bodies))
         self.targets = tuple(range(1, 1 + config.n_boxes))
         d = 1 if planar else 2
-        self.layout_fields = {"ball": d, "tower": d}
+        self.layout_fields = {"ball": d, "tower": d, **({"lift": 1} if config.max_lift > 0 else {})}
         self.translation_dims = d
         axes = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)) if planar else ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
         self.view = ViewHints(
@@ -133,6 +139,7 @@ class TowerEnv(SceneFacts):
         self._ball_geoms = geoms_of(self.model, ["ball"])
         self._box_geoms = geoms_of(self.model, list(self.box_bodies))
         self._rest_qpos = self._settle()
+        self._rest_top_z = float(self.box_positions(self._rest_qpos[None])[0, -1, 2])
 
     # -- layouts -------------------------------------------------------------------------
     def sample_layouts(self, n: int, *, generator: np.random.Generator) -> Layout:
@@ -148,7 +155,11 @@ class TowerEnv(SceneFacts):
             bearing = generator.uniform(-np.pi, np.pi, size=n)
             direction = np.stack([np.cos(bearing), np.sin(bearing)], axis=-1)
             offset = direction * _distance_for_gap(direction, c.box_edge / 2, c.ball_radius + gap)[:, None]
-        return Layout({"ball": tower + offset, "tower": tower})
+        fields = {"ball": tower + offset, "tower": tower}
+        if c.max_lift > 0:
+            lifted = generator.random(n) < c.lift_share
+            fields["lift"] = np.where(lifted, generator.uniform(0.0, c.max_lift, size=n), 0.0)[:, None]
+        return Layout(fields)
 
     def validate_layout(self, layout: Layout) -> None:
         check_layout_fields(layout, self.layout_fields)
@@ -157,6 +168,12 @@ class TowerEnv(SceneFacts):
         bad = np.nonzero(clearance < self.config.ball_radius - 1e-9)[0]
         if bad.size:
             raise ValueError(f"case {int(bad[0])}: the ball overlaps the tower")
+        if "lift" in layout:
+            lift = layout["lift"][:, 0]
+            bad = np.nonzero(~((lift >= 0) & (lift <= self.config.max_lift)))[0]
+            if bad.size:
+                raise ValueError(f"case {int(bad[0])}: lift must be in [0, {self.config.max_lift:g}] m, "
+                                 f"got {lift[bad[0]]:g}")
 
     def initial_qpos_qvel(self, layout: Layout) -> tuple[FloatArray, FloatArray]:
         b = len(layout)
@@ -171,6 +188,10 @@ class TowerEnv(SceneFacts):
             for i in range(self.config.n_boxes):
                 start = nqb * (i + 1)
                 qpos[:, start : start + 2] += layout["tower"]
+        if "lift" in layout:
+            up = 1 if self.dims == 2 else 2  # z among a body's coordinates
+            for i in range(self.config.n_boxes):
+                qpos[:, nqb * (i + 1) + up] += layout["lift"][:, 0]
         return qpos, np.zeros((b, self.model.nv))
 
     # -- state ---------------------------------------------------------------------------
@@ -208,9 +229,10 @@ class TowerEnv(SceneFacts):
         return held_ctrl(self.action_space, action, self.steps_per_control)
 
     def measure(self, states: FloatArray, qpos: FloatArray) -> Outcome:
-        """Boxes moved; ``toppled``: the top box ended below half its starting height; ``contact``: ball on a box."""
+        """Boxes moved; ``toppled``: the top box ended below half its height in the standing tower; ``contact``: ball
+        on a box."""
         top_z = states[:, :, self.targets[-1], 2]
-        events = {"toppled": top_z[:, -1] < 0.5 * top_z[:, 0],
+        events = {"toppled": top_z[:, -1] < 0.5 * self._rest_top_z,
                   "contact": contact_between(self.model, qpos, self._ball_geoms, self._box_geoms)}
         return displacement_outcome(self.rows, self.targets, states, events)
 
