@@ -120,8 +120,9 @@ class ModelConfig:
     input_scale: str = "linear"
     """How the transformer sees its normalised inputs (:data:`INPUT_SCALES`; tokens and relations alike): ``linear``
     (checkpoints older than the field), or ``asinh``: linear within about one spread of the mean, logarithmic
-    beyond, so a box falling faster than any in training (a taller tower's top box: 2.7 m/s, 27 spreads of a
-    box's vertical velocity, where three-box data hardly pass 12) is an input the encoders have nearly seen."""
+    beyond, so a box falling faster than any in training is an input the encoders have nearly seen (a box falling at
+    2 m/s, as a taller tower's top box does, is 27 spreads of a box's vertical velocity, 0.073 m/s, out; 99% of
+    three-box box transitions stay within about 12)."""
     kinematic_dt: float = 0.0
     """Seconds (one control step): when above 0, the transformer's positions follow its velocities. A row's position
     change is the trapezoid ``dt * (v + v') / 2`` of its velocity and its predicted next velocity, plus a learned
