@@ -1,8 +1,9 @@
 """Scene variants (mpcu.envs.VARIANTS): taller towers, the white-noise distractor scene (mpcu.envs.distractor) and
-lifted towers."""
+lifted towers, at rest, falling, or leaning and turning."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -35,6 +36,8 @@ from tests.support import Array, plain_replay
 TALL = ("tower2d-boxes4", "tower2d-boxes5", "tower3d-boxes4", "tower3d-boxes5")
 NOISE = "tower2d-noise"
 LIFT = "tower2d-lift"
+DROP = "tower2d-drop"
+TOPPLE = "tower2d-topple"
 DISTRACTOR_ROW = 4
 
 
@@ -391,3 +394,70 @@ def test_a_lifted_tower_starts_at_rest_above_its_place_and_lands_stacked() -> No
     bad = Layout({**layout, "lift": np.where(np.arange(64) == 5, -0.01, lift)[:, None]})
     with pytest.raises(ValueError, match=r"^case 5: lift must be in \[0, 0.3\] m, got -0.01$"):
         env.validate_layout(bad)
+
+
+def test_a_dropped_tower_starts_falling_as_one_and_lands_stacked() -> None:
+    env, lift = _tower(DROP), _tower(LIFT)
+    assert env.layout_fields == {**lift.layout_fields, "drop": 1}
+    layout, qpos, qvel = _start(env, 64, seed=3)
+    lifted = layout["lift"][:, 0] > 0
+    drop = layout["drop"][:, 0]
+    low, high = env.config.drop_speed
+    assert ((drop >= low) & (drop <= high))[lifted].all() and not drop[~lifted].any()
+    # Every box of a lifted tower falls at the one speed from the start; nothing else moves.
+    speeds = qvel.reshape(64, -1, 3)
+    np.testing.assert_array_equal(speeds[:, 1:, 1], -np.broadcast_to(drop[:, None], (64, 3)))
+    assert not speeds[:, 0].any() and not speeds[..., [0, 2]].any()
+    rollouts = simulate(env, qpos, qvel, np.zeros((64, 1, 2)), nthread=1)
+    states = rollouts.states
+    # No box of a lifted tower is ever at rest in the air before it lands: its first recorded state already falls.
+    assert (states[lifted, 0, 1:, 5] < -low + 1e-9).all()
+    # It lands faster than from rest: at up to sqrt(drop^2 + 2 g lift), to within one recording interval.
+    g = 9.81
+    landing = np.sqrt(drop**2 + 2 * g * layout["lift"][:, 0])
+    speed = np.linalg.norm(states[:, :, 1:, 3:6], axis=-1).max(axis=(1, 2))
+    high_ones = layout["lift"][:, 0] > 0.1
+    assert (np.abs(speed[high_ones] - landing[high_ones]) <= g * env.control_dt).all()
+    np.testing.assert_allclose(states[:, -1, 1:, 2], np.broadcast_to(env.box_edge * (0.5 + np.arange(3)), (64, 3)),
+                               atol=5e-3)
+    bad = Layout({**layout, "drop": np.where(np.arange(64) == int(np.argmin(lifted)), 0.5, drop)[:, None]})
+    with pytest.raises(ValueError, match=r"^case \d+: drop must be in \[0, 1.5\] m/s, and 0 for a tower on the floor"):
+        env.validate_layout(bad)
+    with pytest.raises(ValueError, match=r"^drop_speed must be a range 0 <= low <= high m/s, got \(1.0, 0.5\)$"):
+        TowerEnv("bad", dataclasses.replace(env.config, drop_speed=(1.0, 0.5)))
+    with pytest.raises(ValueError, match=r"^lift_share must be in \[0, 1\], got 1.5$"):
+        TowerEnv("bad", dataclasses.replace(env.config, lift_share=1.5))
+
+
+def test_a_toppling_stack_starts_leaning_away_from_the_ball_and_turning_rigidly() -> None:
+    env, drop = _tower(TOPPLE), _tower(DROP)
+    assert env.layout_fields == {**drop.layout_fields, "tilt": 1, "spin": 1}
+    layout, qpos, qvel = _start(env, 64, seed=4)
+    lift, tilt, spin = (layout[k][:, 0] for k in ("lift", "tilt", "spin"))
+    lifted = lift > 0
+    assert (tilt[lifted] <= env.config.max_tilt).all() and (np.abs(spin[lifted]) <= env.config.max_spin).all()
+    assert not tilt[~lifted].any() and not spin[~lifted].any() and tilt[lifted].max() > 0.5
+    pos, vel = qpos[:, 3:12].reshape(64, 3, 3), qvel[:, 3:12].reshape(64, 3, 3)  # the boxes' (x, z, angle)
+    side = np.sign(layout["ball"][:, 0] - layout["tower"][:, 0])
+    # Every box is turned by the one angle, the stack leaning away from the ball, and stays one box apart from the
+    # next (a rigid stack); each box's velocity is the rigid turning about its bottom edge plus the drop.
+    np.testing.assert_allclose(pos[..., 2], np.broadcast_to((-side * tilt)[:, None], (64, 3)), atol=1e-3)
+    gaps = np.linalg.norm(np.diff(pos[..., :2], axis=1), axis=-1)
+    np.testing.assert_allclose(gaps, env.box_edge, atol=2e-3)
+    lean = np.sign(pos[:, 2, 0] - pos[:, 0, 0])
+    assert (lean[tilt > 0.01] == -side[tilt > 0.01]).all()
+    np.testing.assert_array_equal(vel[..., 2], np.broadcast_to(spin[:, None], (64, 3)))
+    dpos, dvel = np.diff(pos[..., :2], axis=1), np.diff(vel[..., :2], axis=1)
+    np.testing.assert_allclose(dvel, np.stack([spin[:, None] * dpos[..., 1], -spin[:, None] * dpos[..., 0]], -1),
+                               atol=1e-9)
+    # It meets neither the floor nor the ball: MuJoCo finds no deeper contact than a standing tower's.
+    data = mujoco.MjData(env.model)
+    for k in range(64):
+        data.qpos[:], data.qvel[:] = qpos[k], qvel[k]
+        mujoco.mj_forward(env.model, data)
+        assert all(c.dist > -1e-3 for c in data.contact[: data.ncon])
+    bad = Layout({**layout, "tilt": np.where(np.arange(64) == int(np.argmin(lifted)), 0.2, tilt)[:, None]})
+    with pytest.raises(ValueError, match=r"^case \d+: tilt must be in \[0, 0.8\] rad, and 0 for a tower on the floor"):
+        env.validate_layout(bad)
+    with pytest.raises(ValueError, match=r"^max_tilt and max_spin are for planar towers \(dims 2\) only$"):
+        TowerEnv("bad", dataclasses.replace(env.config, dims=3))

@@ -33,12 +33,16 @@ VARIANTS: dict[str, Callable[[int | None], Env]] = {
     "tower3d-boxes5": tower_variant("tower3d-boxes5", TowerConfig(dims=3, n_boxes=5)),
     "tower2d-noise": make_tower2d_noise,
     "tower2d-lift": tower_variant("tower2d-lift", TowerConfig(dims=2, max_lift=0.3)),
+    "tower2d-drop": tower_variant("tower2d-drop", TowerConfig(dims=2, max_lift=0.3, drop_speed=(0.25, 1.5))),
+    "tower2d-topple": tower_variant("tower2d-topple", TowerConfig(dims=2, max_lift=0.3, drop_speed=(0.25, 1.5),
+                                                                  max_tilt=0.8, max_spin=6.0)),
 }
 """Research variants of the main scenes, without shipped models, each under its own name (checkpoints
 and datasets record it): taller towers, ``tower2d`` with a randomly shaken distractor box (the
 white-noise trap, :mod:`mpcu.envs.distractor`), and ``tower2d`` whose tower starts lifted in half the layouts
-(:attr:`mpcu.envs.tower.TowerConfig.max_lift`: three-box data with boxes as fast as a taller tower's). Factories
-as in :data:`REGISTRY`."""
+(:attr:`mpcu.envs.tower.TowerConfig.max_lift`: three-box data with boxes as fast as a taller tower's), at rest
+(``tower2d-lift``), already falling (``tower2d-drop``: no box ever rests in the air), or falling, leaning and turning
+as a taller tower's upper boxes do when it topples (``tower2d-topple``). Factories as in :data:`REGISTRY`."""
 
 MAX_HORIZON = 200
 """Most action steps a scene may have at any horizon (10 s of arm control)."""

@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from mpcu.envs._arm import ArmConfig, ArmEnv
-from mpcu.envs.base import Camera, Row, ViewHints
+from mpcu.envs.base import Camera, Row, ViewHints, mjcf_head
 from mpcu.state import Category, FloatArray
 
 GRAVITY = 9.81
@@ -92,10 +92,7 @@ def _build_mjcf(name: str, c: Arm2dConfig) -> str:
     # sphere slides on joint friction, not on contacts with the table.
     arm_geom = f'contype="2" conaffinity="0" friction="{c.contact_friction} 0.005 0.0001" rgba="0.3 0.3 0.35 1"'
     joint = f'type="hinge" axis="0 0 1" limited="true" armature="{c.armature}"'
-    return f"""<mujoco model="{name}">
-  <compiler angle="radian"/>
-  <option timestep="{c.timestep}" integrator="implicitfast"/>
-  <visual><global offwidth="640" offheight="480"/></visual>
+    return f"""{mjcf_head(name, c.timestep)}
   <worldbody>
     <light pos="0 -1 2" dir="0 0.5 -1"/>
     <geom name="table" type="plane" size="0 0 0.05" contype="1" conaffinity="1" rgba="0.8 0.8 0.8 1"/>

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from mpcu.envs._arm import ArmConfig, ArmEnv
-from mpcu.envs.base import BoolArray, Camera, Row, ViewHints
+from mpcu.envs.base import BoolArray, Camera, Row, ViewHints, mjcf_head
 from mpcu.state import Category, FloatArray
 
 JOINTS = ("base_yaw", "shoulder", "elbow", "wrist_pitch", "wrist_roll")
@@ -130,11 +130,7 @@ def _build_mjcf(name: str, c: Arm3dConfig) -> str:
         f'<body name="box{i}" pos="0.8 0 {e + 2 * e * i}"><freejoint name="box{i}_free"/><geom name="box{i}" '
         f'type="box" size="{e} {e} {e}" mass="{c.box_mass}" {obj} rgba="0.85 0.45 0.2 1"/></body>'
         for i in range(3))
-    return f"""<mujoco model="{name}">
-  <compiler angle="radian"/>
-  <option timestep="{c.timestep}" integrator="implicitfast"/>
-  <default><geom friction="{c.friction} 0.005 0.0001" condim="3"/></default>
-  <visual><global offwidth="640" offheight="480"/></visual>
+    return f"""{mjcf_head(name, c.timestep, c.friction)}
   <worldbody>
     <light pos="0 -1.5 2.5" dir="0 0.6 -1"/>
     <geom name="table" type="plane" size="0 0 0.05" contype="1" conaffinity="3" rgba="0.8 0.8 0.8 1"/>

@@ -354,6 +354,16 @@ def contact_between(model: mujoco.MjModel, qpos: FloatArray, geoms_a: set[int], 
     return out
 
 
+def mjcf_head(name: str, timestep: float, friction: float | None = None) -> str:
+    """The opening every scene's MJCF shares: model name, radians, the physics step with the implicit-fast
+    integrator, the default geom friction (``None``: MuJoCo's) and the offscreen size the renders use."""
+    default = "" if friction is None else \
+        f'\n  <default><geom friction="{friction} 0.005 0.0001" condim="3"/></default>'
+    return (f'<mujoco model="{name}">\n  <compiler angle="radian"/>\n'
+            f'  <option timestep="{timestep}" integrator="implicitfast"/>{default}\n'
+            '  <visual><global offwidth="640" offheight="480"/></visual>')
+
+
 def geoms_of(model: mujoco.MjModel, bodies: tuple[str, ...] | list[str]) -> set[int]:
     """Geom ids of the named bodies."""
     ids = {mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies}

@@ -56,7 +56,8 @@ from typing import Any
 import numpy as np
 
 from mpcu.envs.base import BoolArray, Layout, Outcome, Row, contact_between, geoms_of
-from mpcu.envs.tower import TowerConfig, TowerEnv, _build_mjcf, _one_push
+from mpcu.envs.tower import TowerConfig, TowerEnv, _one_push
+from mpcu.envs.tower_mjcf import tower_mjcf
 from mpcu.state import Category, FloatArray
 
 SEED_SCALE = 2**53
@@ -244,7 +245,7 @@ class DistractorEnv(TowerEnv):
         # The cord's force is ctrl times its length (a gain affine in length): ctrl is its stiffness.
         actuators = (f'\n    <general name="shaker" tendon="cord" gaintype="affine" gainprm="0 1 0" '
                      f'forcelimited="true" forcerange="{-k.max_pull:g} {k.max_pull:g}"/>')
-        return _build_mjcf(self.name, c, extra_bodies=bodies, extra_actuators=actuators, extra_sections=tendon)
+        return tower_mjcf(self.name, c, extra_bodies=bodies, extra_actuators=actuators, extra_sections=tendon)
 
     def _canonical_qpos(self) -> FloatArray:
         q = super()._canonical_qpos()

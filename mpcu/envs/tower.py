@@ -2,7 +2,9 @@
 
 ``tower2d`` is the replica of the paper's Box2D scene (every body moves in the vertical x-z
 plane, the action is ``(fx, fz)``); ``tower3d`` is the same objects in 3-D with a 3-D force.
-The variants ``tower2d-boxes4`` ... ``tower3d-boxes5`` (:func:`tower_variant`) stack four or five boxes.
+The variants ``tower2d-boxes4`` ... ``tower3d-boxes5`` (:func:`tower_variant`) stack four or five boxes;
+``tower2d-lift``, ``tower2d-drop`` and ``tower2d-topple`` start half their towers lifted: at rest, falling, or
+falling, leaning and turning (:class:`TowerConfig`). The MJCF is :mod:`mpcu.envs.tower_mjcf`'s.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from mpcu.envs.base import (
     displacement_outcome,
     geoms_of,
 )
+from mpcu.envs.tower_mjcf import tower_mjcf
 from mpcu.state import (
     ANGVEL,
     CATEGORY,
@@ -90,6 +93,18 @@ class TowerConfig:
     and stacks landing (``tower2d-lift``); 0: every tower stands on the floor (no ``lift`` layout field)."""
     lift_share: float = 0.5
     """The share of the layouts lifted when :attr:`max_lift` is above 0."""
+    drop_speed: tuple[float, float] = (0.0, 0.0)
+    """m/s: a lifted tower starts falling, all its boxes at one downward speed uniform in this range (layout field
+    ``drop``), as if dropped from higher up a moment ago (``tower2d-drop``), so no box ever rests in the air: a box at
+    rest on another at rest always stays, as in a standing tower; ``(0, 0)``: a lifted tower starts at rest (no
+    ``drop`` field)."""
+    max_tilt: float = 0.0
+    """Radians: a lifted tower also starts leaning away from the ball, turned rigidly about its bottom edge on that
+    side by an angle uniform in ``[0, max_tilt]`` (layout field ``tilt``; planar towers only); 0: upright."""
+    max_spin: float = 0.0
+    """Radians per second: a lifted tower also starts turning about that edge at a rate uniform in
+    ``[-max_spin, max_spin]`` (layout field ``spin``), as the upper boxes of a taller, toppling tower do
+    (``tower2d-topple``; planar towers only); 0: not turning."""
 
 
 class TowerEnv(SceneFacts):
@@ -98,6 +113,15 @@ class TowerEnv(SceneFacts):
     def __init__(self, name: str, config: TowerConfig) -> None:
         if config.dims not in (2, 3):
             raise ValueError(f"dims must be 2 or 3, got {config.dims}")
+        if not 0.0 <= config.lift_share <= 1.0:
+            raise ValueError(f"lift_share must be in [0, 1], got {config.lift_share}")
+        low, high = config.drop_speed
+        if not 0.0 <= low <= high:
+            raise ValueError(f"drop_speed must be a range 0 <= low <= high m/s, got {config.drop_speed}")
+        if not (config.max_tilt >= 0 and config.max_spin >= 0):
+            raise ValueError(f"max_tilt and max_spin must be >= 0, got {config.max_tilt}, {config.max_spin}")
+        if config.dims == 3 and (config.max_tilt > 0 or config.max_spin > 0):
+            raise ValueError("max_tilt and max_spin are for planar towers (dims 2) only")
         self.name = name
         self.config = config
         self.dims = config.dims
@@ -122,7 +146,8 @@ class TowerEnv(SceneFacts):
                        for b in self.box_bodies))
         self.targets = tuple(range(1, 1 + config.n_boxes))
         d = 1 if planar else 2
-        self.layout_fields = {"ball": d, "tower": d, **({"lift": 1} if config.max_lift > 0 else {})}
+        self.layout_fields = {"ball": d, "tower": d, **({"lift": 1} if config.max_lift > 0 else {}),
+                              **{name: 1 for name, _, _ in self._lifted_fields()}}
         self.translation_dims = d
         axes = ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)) if planar else ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
         self.view = ViewHints(
@@ -159,6 +184,9 @@ class TowerEnv(SceneFacts):
         if c.max_lift > 0:
             lifted = generator.random(n) < c.lift_share
             fields["lift"] = np.where(lifted, generator.uniform(0.0, c.max_lift, size=n), 0.0)[:, None]
+            ranges = {"drop": c.drop_speed, "tilt": (0.0, c.max_tilt), "spin": (-c.max_spin, c.max_spin)}
+            for name, _, _ in self._lifted_fields():
+                fields[name] = np.where(lifted, generator.uniform(*ranges[name], size=n), 0.0)[:, None]
         return Layout(fields)
 
     def validate_layout(self, layout: Layout) -> None:
@@ -174,6 +202,22 @@ class TowerEnv(SceneFacts):
             if bad.size:
                 raise ValueError(f"case {int(bad[0])}: lift must be in [0, {self.config.max_lift:g}] m, "
                                  f"got {lift[bad[0]]:g}")
+        for name, (low, high), unit in self._lifted_fields():
+            if name not in layout:
+                continue
+            value = layout[name][:, 0]
+            bad = np.nonzero(~((value >= low) & (value <= high) & ((value == 0) | (layout["lift"][:, 0] > 0))))[0]
+            if bad.size:
+                raise ValueError(f"case {int(bad[0])}: {name} must be in [{low:g}, {high:g}] {unit}, and 0 for a "
+                                 f"tower on the floor, got {value[bad[0]]:g}")
+
+    def _lifted_fields(self) -> tuple[tuple[str, tuple[float, float], str], ...]:
+        """The layout fields only a lifted tower has (:attr:`TowerConfig.drop_speed`, ``max_tilt``, ``max_spin``):
+        name, the range of its values and their unit."""
+        c = self.config
+        fields = (("drop", (0.0, c.drop_speed[1]), "m/s"), ("tilt", (0.0, c.max_tilt), "rad"),
+                  ("spin", (-c.max_spin, c.max_spin), "rad/s"))
+        return tuple(f for f in fields if c.max_lift > 0 and f[1][1] > 0)
 
     def initial_qpos_qvel(self, layout: Layout) -> tuple[FloatArray, FloatArray]:
         b = len(layout)
@@ -192,7 +236,36 @@ class TowerEnv(SceneFacts):
             up = 1 if self.dims == 2 else 2  # z among a body's coordinates
             for i in range(self.config.n_boxes):
                 qpos[:, nqb * (i + 1) + up] += layout["lift"][:, 0]
-        return qpos, np.zeros((b, self.model.nv))
+        qvel = np.zeros((b, self.model.nv))
+        if "drop" in layout:
+            up = 1 if self.dims == 2 else 2  # z among a body's velocities
+            for i in range(self.config.n_boxes):
+                qvel[:, self._nv_body * (i + 1) + up] = -layout["drop"][:, 0]
+        if "tilt" in layout or "spin" in layout:
+            self._tilt_and_spin(layout, qpos, qvel)
+        return qpos, qvel
+
+    def _tilt_and_spin(self, layout: Layout, qpos: FloatArray, qvel: FloatArray) -> None:
+        """Turn each lifted stack, rigidly, by ``tilt`` about its bottom edge on the side away from the ball (so it
+        meets neither the ball nor the floor), and set it turning at ``spin`` about that edge, on top of its
+        ``drop``: the stack moves as the upper boxes of a taller, toppling tower do. In place; planar scenes only."""
+        b, h, n = len(layout), self.config.box_edge / 2, self.config.n_boxes
+        side = np.sign(layout["ball"][:, 0] - layout["tower"][:, 0])
+        # A positive hinge angle turns +z towards +x; the stack leans away from the ball.
+        angle = -side * (layout["tilt"][:, 0] if "tilt" in layout else np.zeros(b))
+        spin = layout["spin"][:, 0] if "spin" in layout else np.zeros(b)
+        pivot_x = layout["tower"][:, 0] - side * h
+        pivot_z = qpos[:, self._nq_body + 1] - h  # the bottom box's underside, lift included
+        cos, sin = np.cos(angle), np.sin(angle)
+        for i in range(n):
+            q, v = self._nq_body * (i + 1), self._nv_body * (i + 1)
+            rx, rz = qpos[:, q] - pivot_x, qpos[:, q + 1] - pivot_z
+            x, z = rx * cos + rz * sin, -rx * sin + rz * cos
+            qpos[:, q], qpos[:, q + 1], qpos[:, q + 2] = pivot_x + x, pivot_z + z, qpos[:, q + 2] + angle
+            # Rigid turning about the edge (angular velocity along y): v = w x r = (w z, -w x).
+            qvel[:, v] += spin * z
+            qvel[:, v + 1] += -spin * x
+            qvel[:, v + 2] = spin
 
     # -- state ---------------------------------------------------------------------------
     def object_states(self, qpos: FloatArray, qvel: FloatArray) -> FloatArray:
@@ -264,7 +337,7 @@ class TowerEnv(SceneFacts):
     # -- internals -----------------------------------------------------------------------
     def _build_mjcf(self) -> str:
         """The scene's MJCF (a variant with more bodies extends it)."""
-        return _build_mjcf(self.name, self.config)
+        return tower_mjcf(self.name, self.config)
 
     def _settle(self) -> FloatArray:
         """Let the canonical layout (tower at 0, ball far away) come to rest; layouts translate it."""
@@ -319,55 +392,6 @@ def _distance_for_gap(direction: FloatArray, half: float, clearance: FloatArray)
         lo = np.where(inside, mid, lo)
         hi = np.where(inside, hi, mid)
     return np.asarray(hi, dtype=float)
-
-
-def _build_mjcf(name: str, c: TowerConfig, *, extra_bodies: str = "", extra_actuators: str = "",
-                extra_sections: str = "") -> str:
-    """The tower's MJCF; ``extra_bodies`` and ``extra_actuators`` (MJCF lines) follow the tower's own,
-    ``extra_sections`` (a ``<tendon>``...) the world body."""
-    h = c.box_edge / 2
-    box_density = c.box_mass / c.box_edge**3
-
-    def joints(body: str) -> str:
-        if c.dims == 3:
-            return f'<freejoint name="{body}_free"/>'
-        return (
-            f'<joint name="{body}_x" type="slide" axis="1 0 0"/>'
-            f'<joint name="{body}_z" type="slide" axis="0 0 1"/>'
-            f'<joint name="{body}_pitch" type="hinge" axis="0 1 0"/>'
-        )
-
-    boxes = "\n".join(
-        f'    <body name="box{i}">{joints(f"box{i}")}'
-        f'<geom name="box{i}" type="box" size="{h} {h} {h}" density="{box_density:.6g}" rgba="0.85 0.45 0.2 1"/></body>'
-        for i in range(c.n_boxes)
-    )
-    if c.dims == 2:
-        actuators = (
-            '<motor name="force_x" joint="ball_x" gear="1"/>\n    <motor name="force_z" joint="ball_z" gear="1"/>'
-        )
-    else:
-        actuators = "\n    ".join(
-            f'<motor name="force_{axis}" joint="ball_free" gear="{gear}"/>'
-            for axis, gear in (("x", "1 0 0 0 0 0"), ("y", "0 1 0 0 0 0"), ("z", "0 0 1 0 0 0"))
-        )
-    return f"""<mujoco model="{name}">
-  <compiler angle="radian"/>
-  <option timestep="{c.timestep}" integrator="implicitfast"/>
-  <default><geom friction="{c.friction} 0.005 0.0001" condim="3"/></default>
-  <visual><global offwidth="640" offheight="480"/></visual>
-  <worldbody>
-    <light pos="0 -2 3" dir="0 1 -1.2"/>
-    <geom name="floor" type="plane" size="0 0 0.05" rgba="0.8 0.8 0.8 1"/>
-    <body name="ball">{joints("ball")}<geom name="ball" type="sphere" size="{c.ball_radius}" mass="{c.ball_mass}"
-      condim="6" friction="{c.friction} 0.005 {c.rolling_friction}" rgba="0.2 0.4 0.9 1"/></body>
-{boxes}{extra_bodies}
-  </worldbody>{extra_sections}
-  <actuator>
-    {actuators}{extra_actuators}
-  </actuator>
-</mujoco>
-"""
 
 
 def _one_push(name: str, horizon: int | None) -> None:
