@@ -13,6 +13,7 @@ import torch
 
 from mpcu.envs import make_env
 from mpcu.envs.base import Env
+from mpcu.envs.tower import TowerConfig, TowerEnv
 from mpcu.learn.errors import model_errors
 from mpcu.learn.models import DynamicsModel, TrainedModels, adapt_to_scene, make_dynamics, to_model_state
 from mpcu.learn.testsets import fixed_cases
@@ -111,6 +112,19 @@ def test_the_mlp_refuses_another_number_of_objects(tiny: TinyRuns) -> None:
         model_errors(models, env, fixed_cases(env, "aimed", n=2))
     with pytest.raises(ValueError, match=f"^{message}$"):
         models.dynamics.step(_tower_state(env), torch.zeros(4, 2))
+
+
+def test_the_mlp_takes_a_scene_with_its_very_rows_and_refuses_other_rows(tiny: TinyRuns) -> None:
+    models = tiny.run("tower2d").result.models
+    lift = make_env("tower2d-lift")  # the same ball and boxes, lifted in half the layouts
+    assert adapt_to_scene(models, lift) is models
+    cases = fixed_cases(lift, "aimed", n=4)
+    scored = model_errors(models, lift, cases).summary()
+    assert all(np.isfinite(scored[k]) for k in ("rollout_position", "one_step_pose"))
+    bigger = TowerEnv("tower2d-big", TowerConfig(dims=2, box_edge=0.12))  # four rows, one action space, other sizes
+    with pytest.raises(ValueError, match=r"^model was trained on tower2d, not tower2d-big: their rows differ \(the MLP "
+                                         r"takes only its own scene's rows: use --model transformer\)$"):
+        adapt_to_scene(models, bigger)
 
 
 def test_other_scenes_are_refused_with_one_line(quick: TrainResult) -> None:

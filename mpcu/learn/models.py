@@ -349,11 +349,14 @@ def make_dynamics(config: ModelConfig) -> Dynamics:
 
 
 def adapt_to_scene(models: TrainedModels, env: Env) -> TrainedModels:
-    """``models`` ready to predict scene ``env``: themselves on the scene they were trained on, or a transformer
-    bound to another scene's rows (a tower of another height) that shares its weights.
+    """``models`` ready to predict scene ``env``: themselves on the scene they were trained on or on another with
+    the very same rows (``tower2d-lift`` and ``tower2d``), or a transformer bound to another scene's rows (a tower of
+    another height) that shares its weights.
 
-    Another scene is accepted for a transformer whose action space, translation invariance and categories fit it
-    (every row of ``env`` has an encoder); its curiosity model (an MLP) still takes only the trained ``N``.
+    Another scene is accepted when its action space and translation invariance are the trained scene's, and, for an
+    MLP, its rows are the trained scene's (names, kinds, categories, sizes, in order: the MLP tells rows apart by
+    their place), for a transformer, every row of ``env`` has an encoder; a transformer's curiosity model (an MLP)
+    still takes only the trained ``N``.
 
     Raises:
         ValueError: one line saying why the models cannot predict ``env``.
@@ -363,17 +366,23 @@ def adapt_to_scene(models: TrainedModels, env: Env) -> TrainedModels:
         return models
     if config.kind == "mlp":
         check_fixed_rows(config.n_objects, env.n_objects, "the MLP", advice=": use --model transformer")
-        raise ValueError(f"model was trained on {models.env}, not {env.name}")
+    why = f"model was trained on {models.env}, not {env.name}"
     space = env.action_space
     recorded = models.meta.get("dataset", {}).get("action_space")
     if (recorded is not None and recorded != space.describe()) or config.action_dim != space.dim or \
             tuple(config.action_scale) != tuple(float(v) for v in space.scale):
-        raise ValueError(f"model was trained on {models.env}, not {env.name}: their action spaces differ")
+        raise ValueError(f"{why}: their action spaces differ")
     if config.translation_dims != env.translation_dims:
-        raise ValueError(f"model was trained on {models.env}, not {env.name}: their translation invariance differs")
+        raise ValueError(f"{why}: their translation invariance differs")
+    if config.kind == "mlp":
+        from mpcu.envs import SCENE_NAMES, make_env  # the trained scene's own rows (the scenes do not import models)
+
+        if models.env not in SCENE_NAMES or make_env(models.env).rows != env.rows:
+            raise ValueError(f"{why}: their rows differ (the MLP takes only its own scene's rows: use --model "
+                             "transformer)")
+        return models
     unknown = sorted(set(env.categories) - set(config.categories))
     if unknown:
-        raise ValueError(f"model was trained on {models.env}, not {env.name}: it has no encoder for categories "
-                         f"{unknown}")
+        raise ValueError(f"{why}: it has no encoder for categories {unknown}")
     dynamics = models.dynamics.bind_rows(env.categories, tuple(r.size for r in env.rows))
     return dataclasses.replace(models, dynamics=dynamics)
