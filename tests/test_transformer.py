@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +22,7 @@ from mpcu.learn.testsets import fixed_cases
 from mpcu.learn.train import TrainConfig, TrainResult, model_config_for, rollout_loss, train
 from mpcu.learn.transformer import TransformerDynamics
 from mpcu.storage import Dataset, default_run_dir, load_dataset, load_run, save_run
-from tests.support import TinyRuns, run_cli, state_dicts_equal
+from tests.support import REPO_ROOT, TinyRuns, cli_env, run_cli, state_dicts_equal
 
 QUICK = TrainConfig(model="transformer", steps=30, curiosity_steps=20, eval_every=10, hidden=32, layers=1,
                     batch_size=128, seed=0)
@@ -125,6 +127,29 @@ def test_the_mlp_takes_a_scene_with_its_very_rows_and_refuses_other_rows(tiny: T
     with pytest.raises(ValueError, match=r"^model was trained on tower2d, not tower2d-big: their rows differ \(the MLP "
                                          r"takes only its own scene's rows: use --model transformer\)$"):
         adapt_to_scene(models, bigger)
+
+
+def test_the_ensemble_script_scores_the_mean_of_runs(tiny: TinyRuns, tmp_path: Path) -> None:
+    """``scripts/ensemble_rollout.py``: one run twice is that run (the mean of equal predictions); a run of another
+    scene is refused with one line."""
+    run = tiny.run("tower2d").run_dir
+    script = REPO_ROOT / "scripts" / "ensemble_rollout.py"
+
+    def call(*args: str | Path) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, str(script), *map(str, args)], capture_output=True, text=True,
+                              env=cli_env(), timeout=300, check=False)
+
+    done = call(run, run, "--scenes", "tower2d", "--n", "4", "--json", tmp_path / "e.json")
+    assert done.returncode == 0, done.stderr
+    figures = json.loads((tmp_path / "e.json").read_text())
+    alone, mean = figures["runs"][str(run)]["tower2d"], figures["ensemble"]["tower2d"]
+    assert alone["rollout_position"] > 0
+    assert mean == pytest.approx(alone, rel=1e-5)
+    other = tmp_path / "other"
+    save_run(other, dataclasses.replace(load_run(run), env="tower2d-lift"), history=[], summary={})
+    refused = call(run, other, "--scenes", "tower2d", "--n", "4")
+    assert refused.returncode == 1
+    assert refused.stderr.strip() == "error: the runs were trained on different scenes: tower2d, tower2d-lift"
 
 
 def test_other_scenes_are_refused_with_one_line(quick: TrainResult) -> None:
