@@ -22,7 +22,7 @@ from mpcu.plan.peers import ICEMPlanner
 
 def _members(e: int, kind: str = "mlp") -> tuple[list[DynamicsModel], Transitions]:
     env = make_env("tower2d")
-    config = model_config_for(env, hidden=16, layers=2, kind=kind)
+    config = model_config_for(env, TrainConfig(hidden=16, layers=2, model=kind))
     g = torch.Generator().manual_seed(0)
     n = config.n_objects
     data = Transitions(state=torch.randn(64, n, 15, generator=g), action=10 * torch.randn(64, 2, generator=g),

@@ -13,7 +13,7 @@ import torch
 
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.learn.models import MODEL_FEATURES, TrainedModels, pose_error, relative_inputs, to_model_state
-from mpcu.learn.train import model_config_for
+from mpcu.learn.train import TrainConfig, model_config_for
 from mpcu.plan.objectives import curiosity_objective
 from mpcu.state import N_FEATURES
 from mpcu.storage import default_run_dir, load_run
@@ -170,7 +170,7 @@ def test_shipped_default_model_loads_and_matches_code(env_name: str) -> None:
     assert {**config["model_config"], **added} == current
     assert config["env"] == models.env == env_name
     cfg = models.config
-    expected = model_config_for(env, hidden=cfg.hidden, layers=cfg.layers)
+    expected = model_config_for(env, TrainConfig(hidden=cfg.hidden, layers=cfg.layers))
     assert cfg == expected  # the scene's rows, action scale and translation invariance, as the code derives them
     size = sum(p.stat().st_size for p in run_dir.iterdir() if p.is_file())
     assert size < 8 * 2**20  # "a few MB at most"

@@ -188,7 +188,7 @@ def test_normalisers_are_per_category(quick: TrainResult) -> None:
 
 def test_a_one_step_rollout_loss_is_the_one_step_loss(data: Dataset) -> None:
     torch.manual_seed(0)
-    dyn = make_dynamics(model_config_for(make_env("tower2d"), hidden=32, layers=1, kind="transformer"))
+    dyn = make_dynamics(model_config_for(make_env("tower2d"), TrainConfig(hidden=32, layers=1, model="transformer")))
     states, actions = _states(data)
     dyn.fit_normalisers(states[:, :-1].flatten(0, 1), states[:, 1:].flatten(0, 1))
     s, a, nxt = states[:, 2], actions[:, 2], states[:, 3]

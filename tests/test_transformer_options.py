@@ -71,10 +71,12 @@ def test_attention_is_validated_by_name() -> None:
     with pytest.raises(ValueError, match=r"^attention must be one of softmax, sigmoid, got 'linear'$"):
         TrainConfig(attention="linear")
     with pytest.raises(ValueError, match=r"^attention must be one of softmax, sigmoid, got 'relu'$"):
-        dataclasses.replace(model_config_for(make_env("tower2d"), hidden=32, layers=1, kind="transformer"),
+        dataclasses.replace(model_config_for(make_env("tower2d"), TrainConfig(hidden=32, layers=1,
+                                                                         model="transformer")),
                             attention="relu")
     # The MLP has no attention: its config keeps the default whatever the train config says.
-    assert model_config_for(make_env("tower2d"), hidden=32, layers=1, attention="sigmoid").attention == "softmax"
+    mlp = TrainConfig(hidden=32, layers=1, attention="sigmoid")
+    assert model_config_for(make_env("tower2d"), mlp).attention == "softmax"
     assert ModelConfig().attention == "softmax"  # checkpoints older than the field
 
 
@@ -132,8 +134,8 @@ def test_neighbour_envelope_is_one_near_zero_far_and_looks_ahead() -> None:
 @pytest.mark.parametrize("attention", ["softmax", "sigmoid"])
 def test_an_object_beyond_the_radius_changes_no_other_prediction(attention: str) -> None:
     env = make_env("tower2d-boxes5")
-    config = model_config_for(env, hidden=32, layers=1, kind="transformer", attention=attention,
-                              neighbour_radius=1.9)
+    config = model_config_for(env, TrainConfig(hidden=32, layers=1, model="transformer", attention=attention,
+                                               neighbour_radius=1.9))
     assert config.neighbour_radius == pytest.approx(0.19) and config.lookahead == env.control_dt
     torch.manual_seed(0)
     dynamics = make_dynamics(config)
@@ -171,7 +173,7 @@ def test_integrated_positions_follow_the_velocities(data: Dataset) -> None:
     that trapezoid already explains most of it (the residual is what contact does): the prior is in the state's
     units and the scene's control step, else the residual would be as large as the change."""
     env = make_env("tower2d")
-    config = model_config_for(env, hidden=32, layers=1, kind="transformer", positions="integrated")
+    config = model_config_for(env, TrainConfig(hidden=32, layers=1, model="transformer", positions="integrated"))
     assert config.kinematic_dt == env.control_dt > 0
     dyn = make_dynamics(config)
     assert isinstance(dyn, TransformerDynamics)
@@ -202,7 +204,8 @@ def test_integrated_positions_are_recorded_and_validated(data: Dataset, tmp_path
     assert load_run(tmp_path / "run").config == result.models.config
     assert ModelConfig().kinematic_dt == 0.0  # checkpoints older than the field: positions learned
     # The MLP learns its positions: its config keeps 0 whatever the train config says.
-    assert model_config_for(make_env("tower2d"), hidden=32, layers=1, positions="integrated").kinematic_dt == 0.0
+    mlp = TrainConfig(hidden=32, layers=1, positions="integrated")
+    assert model_config_for(make_env("tower2d"), mlp).kinematic_dt == 0.0
     with pytest.raises(ValueError, match=r"^positions must be one of learned, integrated, got 'euler'$"):
         TrainConfig(positions="euler")
     with pytest.raises(ValueError, match=r"^kinematic_dt must be >= 0 seconds, got -0.1$"):
@@ -213,7 +216,8 @@ def test_the_height_cap_looks_ahead_along_a_falling_body(data: Dataset, tmp_path
     """Above the cap every height looks alike, unless the body falls far enough to pass under it within the
     lookahead: then its token sees the lowest height it reaches, so a low cap still shows the floor coming."""
     env = make_env("tower2d")
-    config = model_config_for(env, hidden=32, layers=1, kind="transformer", height_cap=1.0, height_lookahead=1.0)
+    config = model_config_for(env, TrainConfig(hidden=32, layers=1, model="transformer", height_cap=1.0,
+                                               height_lookahead=1.0))
     assert config.height_cap == pytest.approx(0.1) and config.height_lookahead == env.control_dt
     now = make_dynamics(dataclasses.replace(config, height_lookahead=0.0))
     ahead = make_dynamics(config)
@@ -231,7 +235,8 @@ def test_the_height_cap_looks_ahead_along_a_falling_body(data: Dataset, tmp_path
     # Rising bodies look no lower; the MLP has no cap; both are recorded and validated.
     state[1, 3, 5] = 9.0
     assert abs(float(ahead._relative(state)[1, 3, 2]) - 0.1) < 1e-3
-    assert model_config_for(env, hidden=32, layers=1, height_cap=1.0, height_lookahead=1.0).height_lookahead == 0.0
+    mlp = TrainConfig(hidden=32, layers=1, height_cap=1.0, height_lookahead=1.0)
+    assert model_config_for(env, mlp).height_lookahead == 0.0
     result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, height_cap=1.0,
                                              height_lookahead=1.0))
     assert result.models.config.height_cap == pytest.approx(0.1)
@@ -251,9 +256,9 @@ def test_asinh_inputs_are_recorded_and_validated(data: Dataset, tmp_path: Path) 
     """``--inputs asinh``: the encoders see ``asinh`` of the normalised token and relation features (nearly linear
     within a spread, logarithmic beyond); the MLP keeps linear inputs whatever the train config says."""
     env = make_env("tower2d")
-    config = model_config_for(env, hidden=32, layers=1, kind="transformer", inputs="asinh")
+    config = model_config_for(env, TrainConfig(hidden=32, layers=1, model="transformer", inputs="asinh"))
     assert config.input_scale == "asinh"
-    assert model_config_for(env, hidden=32, layers=1, inputs="asinh").input_scale == "linear"
+    assert model_config_for(env, TrainConfig(hidden=32, layers=1, inputs="asinh")).input_scale == "linear"
     x = torch.tensor([0.0, 0.1, 30.0])
     squash = make_dynamics(config)
     assert isinstance(squash, TransformerDynamics)

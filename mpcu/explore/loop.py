@@ -101,7 +101,7 @@ def _train_members(config: ExploreConfig, env: Env, state: RunState, r: int,
     batch size, schedule) and the draws :func:`mpcu.learn.train.train` would make with each member's seed.
     Dynamics only: their curiosity models are untrained placeholders the strategies never read."""
     space = env.action_space
-    model_cfg = model_config_for(env, hidden=config.hidden, layers=TrainConfig().layers, kind=config.model)
+    model_cfg = model_config_for(env, TrainConfig(hidden=config.hidden, model=config.model))
     states = to_model_state(torch.from_numpy(np.asarray(state.states, dtype=np.float32)))
     per_step = space.per_step(torch.from_numpy(np.asarray(state.action, dtype=np.float32)))
     train_idx = torch.from_numpy(np.flatnonzero(state.split == 0))

@@ -181,27 +181,25 @@ class TrainState:
 CheckpointFn = Callable[[TrainState], None]
 
 
-def model_config_for(env: Env, *, hidden: int, layers: int, kind: str = "mlp",
-                     attention: str = "softmax", neighbour_radius: float = 0.0,
-                     positions: str = "learned", height_cap: float = HEIGHT_CAP_SIZES,
-                     height_lookahead: float = 0.0, inputs: str = "linear") -> ModelConfig:
-    """The models' sizes and units for a scene (its rows, action scale, translation invariance); the
-    transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`) and its
+def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
+    """The models' sizes and units for a scene (its rows, action scale, translation invariance) and a train config:
+    the transformer's ``neighbour_radius`` in sizes of its largest body (:attr:`TrainConfig.neighbour_radius`), its
     ``positions`` (:attr:`TrainConfig.positions`: ``integrated`` integrates over the scene's control step), its
     ``height_cap`` in body sizes and ``height_lookahead`` in control steps (:attr:`TrainConfig.height_cap`), and how
-    it scales its ``inputs`` (:attr:`TrainConfig.inputs`)."""
+    it scales its ``inputs`` (:attr:`TrainConfig.inputs`); the MLP keeps every transformer option at its default."""
+    kind, height_cap = config.model, config.height_cap
     transformer = kind == "transformer"
     bodies = [r.size for r in env.rows if r.kind == "body"]
-    radius = neighbour_radius * max(bodies) if transformer and bodies else 0.0
+    radius = config.neighbour_radius * max(bodies) if transformer and bodies else 0.0
     return ModelConfig(
         kind=kind, n_objects=env.n_objects, action_dim=env.action_space.dim, translation_dims=env.translation_dims,
         action_scale=tuple(float(v) for v in env.action_space.scale), length_scales=tuple(r.size for r in env.rows),
-        hidden=hidden, layers=layers, categories=env.categories if transformer else (),
+        hidden=config.hidden, layers=config.layers, categories=env.categories if transformer else (),
         height_cap=height_cap * max(bodies) if transformer and bodies else 0.0,
-        height_lookahead=height_lookahead * env.control_dt if transformer and bodies and height_cap else 0.0,
-        attention=attention if transformer else "softmax",
+        height_lookahead=config.height_lookahead * env.control_dt if transformer and bodies and height_cap else 0.0,
+        attention=config.attention if transformer else "softmax",
         neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
-        kinematic_dt=env.control_dt if transformer and positions == "integrated" else 0.0,
-        input_scale=inputs if transformer else "linear",
+        kinematic_dt=env.control_dt if transformer and config.positions == "integrated" else 0.0,
+        input_scale=config.inputs if transformer else "linear",
     )
 

@@ -89,10 +89,7 @@ def train(
                          f"{space.describe()}: regenerate it")
     gen = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)  # layer initialisation; the one global seed, at the edge
-    model_cfg = model_config_for(env, hidden=config.hidden, layers=config.layers, kind=config.model,
-                                 attention=config.attention, neighbour_radius=config.neighbour_radius,
-                                 positions=config.positions, height_cap=config.height_cap,
-                                 height_lookahead=config.height_lookahead, inputs=config.inputs)
+    model_cfg = model_config_for(env, config)
     if init is not None:
         _check_init(init, env, model_cfg)
     if config.rollout_steps > space.steps:
