@@ -2,7 +2,8 @@
 
 For runs of one scene (the seeds of a train sweep: ``DIR/*/transformer-s*``), on the fixed interaction-rich test set
 (:func:`mpcu.learn.testsets.fixed_cases`, ``aimed``) of each scene named, the 20-step rollout errors (box edges and
-radians, as ``mpcu error``) of every run alone, their mean, and of the ensemble: a rollout whose next state is the
+radians, as ``mpcu error``) of every run alone, their mean, and of the ensemble
+(:func:`mpcu.learn.ensemble.mean_of`, what ``mpcu error --run A --run B`` scores): a rollout whose next state is the
 mean of the runs' predictions from the ensemble's own last state. A transformer trained on three boxes is bound to a
 taller tower's rows as ``mpcu error`` binds it; an MLP scores only on a scene with its rows. The growth is each
 scene's error over the first scene's. The ensemble costs its size times one run's training, so compare it with an
@@ -15,7 +16,6 @@ ensemble of the other model, not with one run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import sys
@@ -26,27 +26,11 @@ from typing import Any
 import torch
 
 from mpcu.envs import make_env
+from mpcu.learn.ensemble import mean_of
 from mpcu.learn.errors import score_errors, simulate_cases
-from mpcu.learn.models import Dynamics, TrainedModels, adapt_to_scene
+from mpcu.learn.models import TrainedModels, adapt_to_scene
 from mpcu.learn.testsets import fixed_cases
 from mpcu.storage import load_run
-
-
-class MeanDynamics(Dynamics):
-    """The runs' dynamics models as one: the next state is the mean of theirs (rotation features too: the scores
-    measure the 6-D features' distance, so a mean of nearby rotations is scored as the rotation between them)."""
-
-    def __init__(self, members: Sequence[Dynamics]) -> None:
-        super().__init__()
-        self.members = tuple(members)  # scored only: no parameters of its own to register
-        self.kind = members[0].kind  # type: ignore[misc]
-        self.config = members[0].config
-
-    def step(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return torch.stack([m.step(model_state, action) for m in self.members]).mean(0)
-
-    def bind_rows(self, categories: tuple[int, ...], length_scales: tuple[float, ...]) -> MeanDynamics:
-        return MeanDynamics([m.bind_rows(categories, length_scales) for m in self.members])
 
 
 def _scores(models: TrainedModels, scenes: Sequence[str], n: int) -> dict[str, dict[str, float]]:
@@ -70,11 +54,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     scenes = args.scenes.split(",")
     try:
         runs = [load_run(r) for r in args.runs]
-        envs = {m.env for m in runs}
-        if len(envs) > 1:
-            raise ValueError(f"the runs were trained on different scenes: {', '.join(sorted(envs))}")
+        mean = mean_of(runs)  # refuses runs of different scenes or kinds
         members = {str(r): _scores(m, scenes, args.n) for r, m in zip(args.runs, runs, strict=True)}
-        mean = dataclasses.replace(runs[0], dynamics=MeanDynamics([m.dynamics for m in runs]))
         ensemble = _scores(mean, scenes, args.n)
     except (OSError, ValueError) as exc:
         sys.exit(f"error: {exc}")

@@ -13,13 +13,14 @@ import torch
 from mpcu.envs import make_env
 from mpcu.envs.base import Env
 from mpcu.evaluate import held_out_cases
+from mpcu.learn.ensemble import mean_of
 from mpcu.learn.errors import model_errors
 from mpcu.learn.models import M_POS, to_model_state
 from mpcu.learn.testsets import TESTSET_KINDS, fixed_cases
 from mpcu.sim import simulate
 from mpcu.state import FloatArray
 from mpcu.storage import default_run_dir, load_run
-from tests.support import run_cli
+from tests.support import TinyRuns, run_cli
 
 
 @pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])
@@ -147,3 +148,31 @@ def test_cli_scores_the_fixed_test_set() -> None:
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["cases"] == 20 and summary["hits"] >= 15
+
+
+def test_several_runs_score_as_their_mean(tiny: TinyRuns) -> None:
+    """``mpcu error --run A --run B``: each step the mean of the runs' predictions (mpcu.learn.ensemble.mean_of);
+    runs of different scenes are refused with one line."""
+    shipped, small = default_run_dir("tower2d"), tiny.run("tower2d").run_dir
+    a, b = load_run(shipped), load_run(small)
+    mean = mean_of([a, b])
+    env = make_env("tower2d")
+    cases = fixed_cases(env, "aimed", 6)
+    state = to_model_state(torch.from_numpy(np.asarray(env.object_states(*env.initial_qpos_qvel(cases.layout)),
+                                                        dtype=np.float32)))
+    action = env.action_space.per_step(torch.from_numpy(np.asarray(cases.action, dtype=np.float32)))[:, 0]
+    with torch.no_grad():
+        expected = (a.dynamics.step(state, action) + b.dynamics.step(state, action)) / 2
+        torch.testing.assert_close(mean.dynamics.step(state, action), expected)
+    assert mean_of([a]) is a
+    proc = run_cli("error", "--env", "tower2d", "--run", shipped, "--run", small, "--testset", "aimed", "--n", "6",
+                   "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["runs"] == 2
+    assert summary["rollout_position"] == pytest.approx(model_errors(mean, env, cases).summary()["rollout_position"])
+    alone = [model_errors(m, env, cases).summary()["rollout_position"] for m in (a, b)]
+    assert summary["rollout_position"] not in alone
+    refused = run_cli("error", "--env", "tower2d", "--run", shipped, "--run", default_run_dir("tower3d"), "--n", "2")
+    assert refused.returncode == 2
+    assert refused.stderr.strip() == "mpcu: error: the runs were trained on different scenes: tower2d, tower3d"

@@ -120,8 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("error", help="a model's one-step and rollout errors vs MuJoCo",
                        description="A dynamics model's one-step and open-loop rollout errors against MuJoCo on "
-                       "given cases, held-out episodes or a fixed test set.")
-    model_options(r, SCENE_NAMES, planner=False)
+                       "given cases, held-out episodes or a fixed test set; of several runs' mean with --run "
+                       "repeated.")
+    model_options(r, SCENE_NAMES, planner=False, ensemble=True)
     r.add_argument("--cases", help="cases file, as for evaluate (each case's action is simulated and predicted)")
     r.add_argument("--episodes", type=positive, help="random held-out cases (default 200)")
     r.add_argument("--seed", type=int, default=0, help="seed of the random held-out cases")

@@ -133,6 +133,7 @@ def evaluate_cmd(args: argparse.Namespace) -> None:
 
 def error_cmd(args: argparse.Namespace) -> None:
     from mpcu.evaluate import held_out_cases, load_cases
+    from mpcu.learn.ensemble import mean_of
     from mpcu.learn.errors import model_errors
     from mpcu.learn.testsets import fixed_cases
     from mpcu.storage import default_run_dir, load_run
@@ -146,13 +147,15 @@ def error_cmd(args: argparse.Namespace) -> None:
         cases = fixed_cases(env, args.testset, args.n)
     else:
         cases = held_out_cases(env, args.episodes or 200, seed=args.seed)
-    models = load_run(args.run or default_run_dir(args.env))
+    runs = args.run or [default_run_dir(args.env)]
+    models = mean_of([load_run(run) for run in runs])  # a ValueError is the CLI's one-line error
     errors = model_errors(models, env, cases)
-    s = {"env": env.name, **errors.summary(), "per_object": errors.per_object()}
+    s = {"env": env.name, "runs": len(runs), **errors.summary(), "per_object": errors.per_object()}
     if args.json:
         print(json.dumps(s, indent=2))
     else:
-        print(f"{s['cases']} {s['env']} cases ({s['hits']} hits): one-step pose error {s['one_step_pose']:.4f}; "
+        model = f"the mean of {len(runs)} runs on " if len(runs) > 1 else ""
+        print(f"{model}{s['cases']} {s['env']} cases ({s['hits']} hits): one-step pose error {s['one_step_pose']:.4f}; "
               f"targets one-step {s['one_step_position']:.4f} sizes / {s['one_step_rotation']:.4f} rad, "
               f"rollout at the end {s['rollout_position']:.4f} sizes / {s['rollout_rotation']:.4f} rad")
         print("per target, one-step and rollout at the end: " + ", ".join(

@@ -137,13 +137,18 @@ class Option:
         return self.flag.removeprefix("--").replace("-", "_")
 
 
-def model_options(parser: argparse.ArgumentParser, scenes: Sequence[str], *, planner: bool) -> None:
+def model_options(parser: argparse.ArgumentParser, scenes: Sequence[str], *, planner: bool,
+                  ensemble: bool = False) -> None:
     """What every command that uses a trained model takes: its scene, (``planner``) how actions are searched, and
-    the run directory (the scene's shipped model by default)."""
+    the run directory (the scene's shipped model by default; with ``ensemble``, ``--run`` repeated: a list)."""
     parser.add_argument("--env", required=True, choices=scenes, help="the scene")
     if planner:
         parser.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
-    parser.add_argument("--run", help="run directory (default: the shipped model)")
+    if ensemble:
+        parser.add_argument("--run", action="append", help="run directory (default: the shipped model); repeated, "
+                            "the runs as one model, each step the mean of their predicted next states")
+    else:
+        parser.add_argument("--run", help="run directory (default: the shipped model)")
 
 
 def add_options(parser: argparse.ArgumentParser, options: Sequence[Option]) -> None:

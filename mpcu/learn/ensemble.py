@@ -8,7 +8,8 @@ explore loop's sizes the arithmetic dominates (one core, tower2d, width 128, bat
 stacked members took 7.5-9 ms, against 2.5 ms for one model and ~10 ms for the four one after the other). It
 computes what its :class:`mpcu.learn.models.DynamicsModel` members compute (to float rounding). Another
 architecture (the transformer) runs member by member (:class:`MemberLoop`) behind the same face, so every kind
-trains and plans the same way, only slower.
+trains and plans the same way, only slower. :class:`MeanDynamics` (:func:`mean_of`) is the other use of several
+models: trained runs scored as one, each step the mean of their predictions (``mpcu error --run A --run B``).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import torch
 from torch import nn
 
 from mpcu.checks import NonFiniteError
-from mpcu.learn.models import Dynamics, DynamicsModel, ModelConfig, relative_inputs
+from mpcu.learn.models import Dynamics, DynamicsModel, ModelConfig, TrainedModels, relative_inputs
 from mpcu.learn.targets import Transitions
 from mpcu.learn.train import lr_at
 
@@ -176,6 +177,51 @@ class StackedMLP(Ensemble):
                     layer.bias.copy_(b[e, 0])
             out.append(member.eval())
         return tuple(out)
+
+
+class MeanDynamics(Dynamics):
+    """Several trained dynamics models as one: its next state is the mean of theirs (rotation features too, so a
+    mean of nearby rotations sits between them), each step from its own last state in a rollout. Scored only
+    (``mpcu error --run A --run B``): it has no weights of its own and trains nothing. The members are of one
+    kind; :attr:`config` is the first one's."""
+
+    def __init__(self, members: Sequence[Dynamics]) -> None:
+        super().__init__()
+        if not members:
+            raise ValueError("an ensemble needs at least one member")
+        self.members = nn.ModuleList(members)
+        self.kind = members[0].kind  # type: ignore[misc]
+        self.config = members[0].config
+
+    def step(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return torch.stack([m.step(model_state, action) for m in self._each()]).mean(0)
+
+    def bind_rows(self, categories: tuple[int, ...], length_scales: tuple[float, ...]) -> MeanDynamics:
+        return MeanDynamics([m.bind_rows(categories, length_scales) for m in self._each()])
+
+    def _each(self) -> tuple[Dynamics, ...]:
+        return tuple(m for m in self.members if isinstance(m, Dynamics))
+
+
+def mean_of(runs: Sequence[TrainedModels]) -> TrainedModels:
+    """Trained runs of one scene and model kind as one (:class:`MeanDynamics`; the first run's curiosity model and
+    provenance, with the members counted in ``meta["ensemble"]``); one run is itself.
+
+    Raises:
+        ValueError: no runs, or runs of different scenes or model kinds.
+    """
+    if not runs:
+        raise ValueError("give at least one run")
+    if len(runs) == 1:
+        return runs[0]
+    scenes, kinds = sorted({r.env for r in runs}), sorted({r.dynamics.kind for r in runs})
+    if len(scenes) > 1:
+        raise ValueError(f"the runs were trained on different scenes: {', '.join(scenes)}")
+    if len(kinds) > 1:
+        raise ValueError(f"the runs are of different model kinds: {', '.join(kinds)}")
+    first = runs[0]
+    return TrainedModels(dynamics=MeanDynamics([r.dynamics for r in runs]), curiosity=first.curiosity, env=first.env,
+                         meta={**first.meta, "ensemble": len(runs)})
 
 
 def stack(members: Sequence[Dynamics], *, trainable: bool = False) -> Ensemble:
