@@ -10,7 +10,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import httpx
 
@@ -19,6 +19,13 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+BIND_RACE = "address already in use"
+"""What a server logs when a port :func:`free_port` found free was taken before the server bound it (another
+process's loopback connection may use it as its own ephemeral port meanwhile)."""
+START_ATTEMPTS = 3
+"""Starts with fresh ports after such a race, before a test fails."""
 
 
 @contextmanager
@@ -30,7 +37,27 @@ def server(data_dir: Path, *, log_dir: Path | None = None, rerun: bool = False, 
 
     Inherited ``MPCU_*`` settings (a token, other ports) would make the run depend on the caller's shell: none reach
     it. The rerun viewer (``rerun``) and the 3-D scene (``scene``) are off unless asked for, then on free ports;
-    ``env_overrides`` (``MPCU_TOKEN="..."``) come last."""
+    ``env_overrides`` (``MPCU_TOKEN="..."``) come last. A start that lost one of its ports to another process
+    (:data:`BIND_RACE`) is retried on fresh ports, up to :data:`START_ATTEMPTS` starts; any other exit fails."""
+    for attempt in range(1, START_ATTEMPTS + 1):
+        started = _start(data_dir, log_dir=log_dir, rerun=rerun, scene=scene, start_timeout_s=start_timeout_s,
+                         env_overrides=env_overrides, last=attempt == START_ATTEMPTS)
+        if started is not None:
+            break
+    assert started is not None  # the last attempt fails rather than returning None
+    proc, client, log = started
+    try:
+        yield proc, client
+    finally:
+        client.close()
+        stop(proc, timeout_s=stop_timeout_s)
+        log.close()
+
+
+def _start(data_dir: Path, *, log_dir: Path | None, rerun: bool, scene: bool, start_timeout_s: float,
+           env_overrides: dict[str, str], last: bool) -> tuple[subprocess.Popen[bytes], httpx.Client, IO[bytes]] | None:
+    """One start of :func:`server`'s: the healthy server, its client and open log, or ``None`` after a port race
+    (unless ``last``); fails the test on any other exit or on the deadline."""
     port = free_port()
     env = {key: value for key, value in os.environ.items() if not key.startswith("MPCU_")}
     env.update({"MPCU_DATA_DIR": str(data_dir), "MPCU_PORT": str(port), "MPCU_RERUN_ENABLED": str(rerun).lower(),
@@ -51,17 +78,22 @@ def server(data_dir: Path, *, log_dir: Path | None = None, rerun: bool = False, 
         while True:
             try:
                 if client.get("/healthz").status_code == 200:
-                    break
+                    return proc, client, log
             except httpx.TransportError:
                 pass
-            assert proc.poll() is None, log_path.read_text()
+            if proc.poll() is not None:
+                text = log_path.read_text()
+                assert BIND_RACE in text and not last, text
+                client.close()
+                log.close()
+                return None
             assert time.monotonic() < deadline, f"server did not come up:\n{log_path.read_text()}"
             time.sleep(0.1)
-        yield proc, client
-    finally:
+    except BaseException:
         client.close()
-        stop(proc, timeout_s=stop_timeout_s)
+        stop(proc)
         log.close()
+        raise
 
 
 def stop(proc: subprocess.Popen[Any], *, timeout_s: float = 5) -> None:
