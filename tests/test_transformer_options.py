@@ -1,5 +1,6 @@
 """The transformer's sigmoid attention (``ModelConfig.attention``), neighbour radius (``ModelConfig.neighbour_radius``),
-integrated positions (``ModelConfig.kinematic_dt``) and noise injection (``TrainConfig.input_noise``)."""
+integrated positions (``ModelConfig.kinematic_dt``), weight-tied passes (``ModelConfig.passes``) and noise injection
+(``TrainConfig.input_noise``)."""
 
 from __future__ import annotations
 
@@ -280,3 +281,41 @@ def test_asinh_inputs_are_recorded_and_validated(data: Dataset, tmp_path: Path) 
         TrainConfig(inputs="log")
     with pytest.raises(ValueError, match=r"^input_scale must be one of linear, asinh, got 'log'$"):
         ModelConfig(input_scale="log")
+
+
+def test_passes_apply_the_same_blocks_again(data: Dataset, tmp_path: Path) -> None:
+    """``passes``: the blocks run that many times in turn with the same weights, so a model of two passes has a
+    one-pass model's parameters and differs from it only in how often they are applied."""
+    env = make_env("tower2d")
+    config = model_config_for(env, TrainConfig(hidden=32, layers=1, model="transformer", passes=3))
+    assert config.passes == 3
+    assert model_config_for(env, TrainConfig(hidden=32, layers=1, passes=3)).passes == 1  # the MLP has no blocks
+    torch.manual_seed(0)
+    three = make_dynamics(config)
+    once = make_dynamics(dataclasses.replace(config, passes=1))
+    once.load_state_dict(three.state_dict())  # the very same keys: no weight is added per pass
+    assert isinstance(three, TransformerDynamics) and isinstance(once, TransformerDynamics)
+    state, action = _tower_state(3)
+    with torch.no_grad():
+        x = once.inputs(once._relative(state), once.row_slots)
+        scaled = (action / once.action_scale).unsqueeze(1).expand(len(state), 4, 2)
+        tokens = once._per_category(once.encoders, torch.cat([x, scaled], dim=-1))
+        features = once._relation_features(state)
+        relations = once.relation_encoder(once.relations(features))
+        envelope = neighbour_envelope(state, 0.0, 0.0)
+        for _ in range(3):  # by hand: the one block, three times
+            tokens = once.blocks[0](tokens, relations, features[..., 6], envelope)
+        by_hand = once._per_category(once.decoders, once.norm_out(tokens)).flatten(start_dim=-2)
+        torch.testing.assert_close(three(state, action), by_hand)
+        assert not torch.allclose(once(state, action), by_hand)
+    result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, passes=2))
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    loaded = load_run(tmp_path / "run")
+    assert loaded.config.passes == 2 and loaded.meta["train"]["passes"] == 2
+    assert ModelConfig().passes == 1  # checkpoints older than the field: each block once
+    with pytest.raises(ValueError, match=r"^passes must be in \[1, 8\], got 0$"):
+        TrainConfig(passes=0)
+    with pytest.raises(ValueError, match=r"^passes must be in \[1, 8\], got 9$"):
+        ModelConfig(passes=9)
+    bad = run_cli("train", "--data", "x.npz", "--out", tmp_path / "bad", "--passes", "0")
+    assert bad.returncode == 2 and "--passes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

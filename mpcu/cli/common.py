@@ -198,6 +198,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
                positive),
         Option("--layers", f"the MLP's hidden layers, the transformer's attention blocks (default {t.layers})",
                positive),
+        Option("--passes", "times the transformer applies its attention blocks, the same weights each time "
+               f"(default {t.passes})", positive),
         *([Option("--seed", f"seed of the split, initialisation and batches (default {t.seed})", int),
            Option("--model", f"dynamics model: mlp (a fixed N) or transformer (any N; default {t.model})",
                   choices=MODEL_KINDS)] if axis else []),

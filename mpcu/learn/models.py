@@ -28,6 +28,8 @@ if TYPE_CHECKING:
     from mpcu.envs.base import Env
 
 MODEL_FEATURES = 15
+MAX_PASSES = 8
+"""The most times the transformer may apply its blocks (:attr:`ModelConfig.passes`)."""
 MODEL_KINDS = ("mlp", "transformer")
 """The dynamics architectures :func:`make_dynamics` builds."""
 ATTENTIONS = ("softmax", "sigmoid")
@@ -123,6 +125,11 @@ class ModelConfig:
     beyond, so a box falling faster than any in training is an input the encoders have nearly seen (a box falling at
     2 m/s, as a taller tower's top box does, is 27 spreads of a box's vertical velocity, 0.073 m/s, out; 99% of
     three-box box transitions stay within about 12)."""
+    passes: int = 1
+    """How many times the transformer applies its :attr:`layers` attention blocks in turn, the same weights each
+    time (weight-tied message passing, as a contact solver sweeps its constraints until they agree), so how far
+    a push travels up a stack is set by the passes, not by a block per box; 1 (checkpoints older than the field):
+    each block once."""
     kinematic_dt: float = 0.0
     """Seconds (one control step): when above 0, the transformer's positions follow its velocities. A row's position
     change is the trapezoid ``dt * (v + v') / 2`` of its velocity and its predicted next velocity, plus a learned
@@ -145,6 +152,8 @@ class ModelConfig:
             raise ValueError(f"lookahead must be >= 0 seconds, got {self.lookahead}")
         if not (math.isfinite(self.kinematic_dt) and self.kinematic_dt >= 0):
             raise ValueError(f"kinematic_dt must be >= 0 seconds, got {self.kinematic_dt}")
+        if not 1 <= self.passes <= MAX_PASSES:
+            raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
         if self.kind == "transformer" and len(self.categories) != self.n_objects:
             raise ValueError(f"categories must name each of the {self.n_objects} rows' category, got {self.categories}")
 

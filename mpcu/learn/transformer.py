@@ -9,7 +9,8 @@ boxes it predicts a tower of five. One control step, for model states ``[B, N, 1
    scaled action and embedded by its category's MLP (one per category: ball, box, joint...). The action
    enters every token, and each category's encoder learns what it does to that kind of object (a push
    moves the ball; a box feels it only through the ball).
-2. **interact**: ``config.layers`` pre-norm transformer blocks of multi-head self-attention over the
+2. **interact**: ``config.layers`` pre-norm transformer blocks (applied ``config.passes`` times in turn, the same
+   weights each time) of multi-head self-attention over the
    ``N`` tokens, where object ``i`` attends to every ``j`` with keys and values shifted by an embedding
    of their relation (:data:`RELATION_FEATURES`; relative-position attention, Shaw et al. 2018) and
    logits decaying with their distance at a learned rate per head (ALiBi, Press et al. 2022): contact
@@ -266,8 +267,9 @@ class TransformerDynamics(Dynamics):
         features = self._relation_features(model_state)
         relations = self.relation_encoder(self._scale(self.relations(features)))
         envelope = neighbour_envelope(model_state, self.config.neighbour_radius, self.config.lookahead)
-        for block in self.blocks:
-            tokens = block(tokens, relations, features[..., 6], envelope)
+        for _ in range(self.config.passes):
+            for block in self.blocks:
+                tokens = block(tokens, relations, features[..., 6], envelope)
         out = self._per_category(self.decoders, self.norm_out(tokens))
         return out.flatten(start_dim=-2)
 

@@ -14,7 +14,7 @@ import torch
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
 from mpcu.envs.base import Env
-from mpcu.learn.models import ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS, ModelConfig, TrainedModels
+from mpcu.learn.models import ATTENTIONS, INPUT_SCALES, MAX_PASSES, MODEL_KINDS, POSITIONS, ModelConfig, TrainedModels
 from mpcu.learn.targets import HeldoutPairs
 
 HEIGHT_CAP_SIZES = 1.5
@@ -44,6 +44,9 @@ class TrainConfig:
     """Hidden width of the dynamics model (the transformer's token width: 64-128 is plenty)."""
     layers: int = 3
     """Hidden layers of the dynamics model (the transformer's attention blocks: 2-3)."""
+    passes: int = 1
+    """How many times the transformer applies its attention blocks, sharing their weights
+    (:attr:`mpcu.learn.models.ModelConfig.passes`); the MLP has none."""
     eval_every: int = 500
     """Steps between held-out evaluations."""
     model: str = "mlp"
@@ -85,6 +88,8 @@ class TrainConfig:
         for name in ("steps", "curiosity_steps", "batch_size", "hidden", "layers", "eval_every", "rollout_steps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 1 <= self.passes <= MAX_PASSES:
+            raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
         if self.model not in MODEL_KINDS:
             raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
         if self.attention not in ATTENTIONS:
@@ -200,6 +205,6 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         attention=config.attention if transformer else "softmax",
         neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
         kinematic_dt=env.control_dt if transformer and config.positions == "integrated" else 0.0,
-        input_scale=config.inputs if transformer else "linear",
+        input_scale=config.inputs if transformer else "linear", passes=config.passes if transformer else 1,
     )
 
