@@ -26,6 +26,10 @@ CHROMIUM_ARGS = [
     "--disable-component-update", "--no-first-run",
 ]
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost"})
+SCENE_VIEWPORT = (960, 640)
+"""The page size of a test of a 3-D view (viser's scene, rerun's viewer): software WebGL draws every pixel on the CPU,
+and such a test needs the drawing, not its size. Measured: the arm scene's test took 65 s at 1440 x 900 and 38 s
+at this; the tower's, 41 s and 21 s."""
 ARTIFACTS = REPO_ROOT / "test-artifacts"
 """Screenshots the browser tests keep (git-ignored; CI can collect the folder)."""
 

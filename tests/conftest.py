@@ -10,7 +10,7 @@ from typing import Any
 import pytest
 import torch
 
-from tests.browsers import Browser, hermetic_browser
+from tests.browsers import SCENE_VIEWPORT, Browser, hermetic_browser
 from tests.support import TinyRuns
 
 # Starlette's TestClient sends ``Host: testserver``; the lab answers only to its own host names
@@ -33,6 +33,13 @@ def browser(tmp_path: Path) -> Iterator[Browser]:
     """Debian's Chromium at 1440 × 900 with a fresh profile; every request off loopback is aborted and kept in
     ``browser.blocked`` (tests/browsers.py)."""
     with hermetic_browser(tmp_path / "profile", viewport=(1440, 900)) as browser:
+        yield browser
+
+
+@pytest.fixture
+def scene_browser(tmp_path: Path) -> Iterator[Browser]:
+    """As :func:`browser`, at the smaller page of a 3-D view's test (``SCENE_VIEWPORT``, tests/browsers.py)."""
+    with hermetic_browser(tmp_path / "profile", viewport=SCENE_VIEWPORT) as browser:
         yield browser
 
 

@@ -23,10 +23,11 @@ from tests.browsers import (
     console_errors,
     requires_chromium,
 )
-from tests.conftest import browser
+from tests.conftest import browser, scene_browser
 from tests.servers import server
 
-__all__ = ["ARTIFACTS", "CHROMIUM", "CHROMIUM_ARGS", "LOOPBACK_HOSTS", "Browser", "browser", "console_errors"]
+__all__ = ["ARTIFACTS", "CHROMIUM", "CHROMIUM_ARGS", "LOOPBACK_HOSTS", "Browser", "browser", "console_errors",
+           "scene_browser"]
 """Re-exported from tests/browsers.py and tests/conftest.py: tests/test_browser_scene.py and
 tests/test_browser_errormap.py import them from here."""
 
@@ -172,9 +173,9 @@ def _drawn(png: bytes) -> tuple[float, int, int]:
     return float(rgb.std()), len(np.unique(rgb.reshape(-1, 3), axis=0)), blue
 
 
-def test_scene_draws_and_takes_a_mouse_drag(scene_server: Any, browser: Browser) -> None:
+def test_scene_draws_and_takes_a_mouse_drag(scene_server: Any, scene_browser: Browser) -> None:
     ARTIFACTS.mkdir(exist_ok=True)
-    page = browser.context.new_page()
+    page = scene_browser.context.new_page()
     errors = console_errors(page)
     with page.expect_websocket(timeout=30_000) as socket_info:
         response = page.goto(f"http://127.0.0.1:{scene_server.port}/")
@@ -215,4 +216,4 @@ def test_scene_draws_and_takes_a_mouse_drag(scene_server: Any, browser: Browser)
     assert after_png != before_png
     assert _drawn(after_png)[0] > 10
     assert [e for e in errors if "WebGL" not in e] == [], errors
-    assert browser.blocked == [], f"the scene reached off-host: {browser.blocked}"
+    assert scene_browser.blocked == [], f"the scene reached off-host: {scene_browser.blocked}"

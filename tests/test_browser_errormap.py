@@ -17,7 +17,7 @@ from playwright.sync_api import Page, expect
 from app.scene import SceneServer
 from app.scene.errormap import marks_of, render
 from app.scene.session import Session
-from tests.browsers import ARTIFACTS, CHROMIUM, console_errors, hermetic_browser
+from tests.browsers import ARTIFACTS, CHROMIUM, SCENE_VIEWPORT, console_errors, hermetic_browser
 
 MAP_TIMEOUT_S = 240.0
 """576 MuJoCo scenarios: about 2 s on two idle cores, 30 s when other test runs share them."""
@@ -30,7 +30,7 @@ pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missi
 @pytest.fixture
 def page(tmp_path: Path) -> Iterator[tuple[Page, list[str]]]:
     """A page of Debian's Chromium with a fresh profile; requests off loopback are aborted and listed."""
-    with hermetic_browser(tmp_path / "profile") as browser:
+    with hermetic_browser(tmp_path / "profile", viewport=SCENE_VIEWPORT) as browser:
         browser.context.set_default_timeout(120_000)  # software WebGL on two shared cores
         yield browser.context.new_page(), browser.blocked
 

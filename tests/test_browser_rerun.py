@@ -17,7 +17,7 @@ import pytest
 
 from app import palette
 from app.security import COOKIE_NAME
-from tests.browsers import ARTIFACTS, hermetic_browser, requires_chromium
+from tests.browsers import ARTIFACTS, SCENE_VIEWPORT, hermetic_browser, requires_chromium
 from tests.servers import free_port, server, wait
 
 TOKEN = "rerun-link-test-token"
@@ -125,7 +125,7 @@ def test_chromium_opens_the_viewer_on_that_jobs_recording(
 
     server, _, jobs = lab
     # The viewer asks for fonts off-host: hermetic, never reached.
-    with hermetic_browser(tmp_path / "profile", viewport=(1440, 900), hosts={"127.0.0.1"}) as browser:
+    with hermetic_browser(tmp_path / "profile", viewport=SCENE_VIEWPORT, hosts={"127.0.0.1"}) as browser:
         context = browser.context
         page = context.new_page()
         opened = page.goto(f"{server.url}/?token={TOKEN}")  # the dashboard, once with the token

@@ -12,14 +12,14 @@ import pytest
 from playwright.sync_api import Page, WebSocket, expect
 
 from app.scene.client import decode_frame
-from tests.test_browser import (  # the browser fixture and the helpers of the dashboard's browser tests
+from tests.test_browser import (  # the scene_browser fixture and the helpers of the dashboard's browser tests
     ARTIFACTS,
     CHROMIUM,
     Browser,
     _drawn,
     _project,
-    browser,  # noqa: F401 - a fixture
     console_errors,
+    scene_browser,  # noqa: F401 - a fixture
 )
 
 pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
@@ -35,9 +35,10 @@ def _wait(page: Page, condition: Any, timeout_s: float, what: str) -> None:
         page.wait_for_timeout(50)
 
 
-def test_an_arm_scene_takes_a_mouse_drag_and_animates_its_iterates(scene_server: Any, browser: Browser) -> None:  # noqa: F811
+def test_an_arm_scene_takes_a_mouse_drag_and_animates_its_iterates(scene_server: Any,
+                                                                   scene_browser: Browser) -> None:  # noqa: F811
     ARTIFACTS.mkdir(exist_ok=True)
-    page = browser.context.new_page()
+    page = scene_browser.context.new_page()
     errors = console_errors(page)
     received: list[dict[str, Any]] = []  # every message the page's websocket received, in order
 
@@ -120,4 +121,4 @@ def test_an_arm_scene_takes_a_mouse_drag_and_animates_its_iterates(scene_server:
     assert after_png != before_png
     assert _drawn(after_png)[0] > 10
     assert [e for e in errors if "WebGL" not in e] == [], errors
-    assert browser.blocked == [], f"the scene reached off-host: {browser.blocked}"
+    assert scene_browser.blocked == [], f"the scene reached off-host: {scene_browser.blocked}"

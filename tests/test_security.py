@@ -37,13 +37,11 @@ from app.scene.client import SceneClient
 from app.security import COOKIE_NAME, AccessPolicy, Decision, without_token
 from app.settings import Settings
 from app.viewer import PROXY_READS, GuardedViewer, rerun_cli
+from tests.browsers import CHROMIUM, CHROMIUM_ARGS, SCENE_VIEWPORT
 from tests.servers import stop
 from tests.support import REPO_ROOT
 
 TOKEN = "s3cret-Token_0"
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--no-first-run"]
 WRITE = "/rerun.sdk_comms.v1alpha1.MessageProxyService/WriteMessages"
 GRPC_WEB = {"Content-Type": "application/grpc-web+proto", "X-Grpc-Web": "1"}
 EMPTY_MESSAGE = b"\x00\x00\x00\x00\x00"
@@ -526,7 +524,7 @@ def test_chromium_uses_every_port_after_opening_the_token_link(token_lab: LabPro
     with sync_playwright() as playwright:
         context = playwright.chromium.launch_persistent_context(
             str(tmp_path / "profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS,
-            viewport={"width": 1280, "height": 800})
+            viewport={"width": SCENE_VIEWPORT[0], "height": SCENE_VIEWPORT[1]})
         try:
             context.route("**/*", only_loopback)
             page = context.new_page()
