@@ -63,6 +63,11 @@ def test_every_scene_honours_the_contract(env_name: str) -> None:
     assert env.model.nu == space.dim
     assert len(env.rows) == env.n_objects == len(env.categories)
     assert env.targets and all(env.rows[i].kind == "body" for i in env.targets)
+    # The rows the action acts on are the bodies its actuators' joints move (the ball; each joint's link).
+    assert env.actuated and not set(env.actuated) & set(env.targets)
+    driven = {int(env.model.jnt_bodyid[env.model.actuator_trnid[a, 0]]) for a in range(space.dim)}
+    assert all(env.model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT for a in range(space.dim))
+    assert driven == {mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, env.rows[i].body) for i in env.actuated}
     assert all(r.size > 0 for r in env.rows)
     assert all(mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, r.body) >= 0 for r in env.rows)
     assert mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, env.view.actuated_body) >= 0

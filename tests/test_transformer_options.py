@@ -1,12 +1,13 @@
 """The transformer's sigmoid attention (``ModelConfig.attention``), neighbour radius (``ModelConfig.neighbour_radius``),
-integrated positions (``ModelConfig.kinematic_dt``), weight-tied passes (``ModelConfig.passes``) and noise injection
-(``TrainConfig.input_noise``)."""
+integrated positions (``ModelConfig.kinematic_dt``), weight-tied passes (``ModelConfig.passes``), the action for the
+actuated rows only (``ModelConfig.action_categories``) and noise injection (``TrainConfig.input_noise``)."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -319,3 +320,47 @@ def test_passes_apply_the_same_blocks_again(data: Dataset, tmp_path: Path) -> No
         ModelConfig(passes=9)
     bad = run_cli("train", "--data", "x.npz", "--out", tmp_path / "bad", "--passes", "0")
     assert bad.returncode == 2 and "--passes" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_only_the_actuated_rows_tokens_see_the_action(data: Dataset, tmp_path: Path) -> None:
+    """``action_to="actuated"``: the action enters only the tokens of the rows it acts on (the towers' ball, an arm's
+    joints: ``Env.actuated``); the boxes' encoders see zeros in its place, on three boxes and, re-bound, on five."""
+    from mpcu.state import Category
+
+    tower = make_env("tower2d")
+    config = model_config_for(tower, TrainConfig(hidden=32, layers=1, model="transformer", action_to="actuated"))
+    assert tower.actuated == (0,) and config.action_categories == (int(Category.BALL),)
+    arm = make_env("arm2d")
+    assert model_config_for(arm, TrainConfig(hidden=32, layers=1, model="transformer", action_to="actuated")
+                            ).action_categories == (int(Category.JOINT),)
+    assert model_config_for(tower, TrainConfig(hidden=32, layers=1, action_to="actuated")).action_categories == ()
+    assert model_config_for(tower, TrainConfig(hidden=32, layers=1, model="transformer")).action_categories == ()
+    result = train(data, dataclasses.replace(SIGMOID, steps=10, curiosity_steps=5, action_to="actuated"))
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    loaded = load_run(tmp_path / "run")
+    assert loaded.config.action_categories == (int(Category.BALL),) and loaded.meta["train"]["action_to"] == "actuated"
+    seen: dict[str, torch.Tensor] = {}  # what each category's encoder was given
+
+    def keep(name: str) -> Any:
+        return lambda _module, args, _out: seen.__setitem__(name, args[0])
+
+    for boxes in (3, 5):
+        models = adapt_to_scene(loaded, make_env("tower2d" if boxes == 3 else f"tower2d-boxes{boxes}"))
+        dyn = models.dynamics
+        assert isinstance(dyn, TransformerDynamics)
+        hooks = [net.register_forward_hook(keep(k)) for k, net in zip(("ball", "box"), dyn.encoders, strict=True)]
+        state, action = _tower_state(boxes)
+        with torch.no_grad():
+            out = dyn(state, action)
+        for hook in hooks:
+            hook.remove()
+        assert seen["ball"].shape[1] == 1 and seen["box"].shape[1] == boxes and torch.isfinite(out).all()
+        torch.testing.assert_close(seen["ball"][:, 0, -2:], action / dyn.action_scale)
+        assert not seen["box"][..., -2:].any()  # every box's action inputs are zeros
+        with torch.no_grad():  # ...yet the push still reaches the boxes, through the ball's token
+            assert not torch.allclose(dyn(state, action * 0)[:, 15:], out[:, 15:])
+    assert ModelConfig().action_categories == ()  # checkpoints older than the field: every token sees the action
+    with pytest.raises(ValueError, match=r"^action_to must be one of all, actuated, got 'ball'$"):
+        TrainConfig(action_to="ball")
+    bad = run_cli("train", "--data", "x.npz", "--out", tmp_path / "bad", "--action-to", "ball")
+    assert bad.returncode == 2 and "--action-to" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1

@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.models import ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS
+from mpcu.learn.models import ACTION_TO, ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -198,6 +198,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
                positive),
         Option("--layers", f"the MLP's hidden layers, the transformer's attention blocks (default {t.layers})",
                positive),
+        Option("--action-to", "which of the transformer's tokens see the action: all, or actuated (the rows it acts "
+               f"on: the ball, the joints; default {t.action_to})", choices=ACTION_TO),
         Option("--passes", "times the transformer applies its attention blocks, the same weights each time "
                f"(default {t.passes})", positive),
         *([Option("--seed", f"seed of the split, initialisation and batches (default {t.seed})", int),

@@ -115,6 +115,7 @@ class ArmEnv(SceneFacts):
                        for n, b in zip(self.joint_names, self.arm_bodies, strict=True))
         self.rows: tuple[Row, ...] = joints + objects
         self.targets = tuple(range(len(joints), len(self.rows)))
+        self.actuated: tuple[int, ...] = tuple(range(len(joints)))
         self.object_bodies = tuple(r.body for r in objects)
         self.fields = fields
         self.layout_fields = {"joints": m.nu, **{f: 2 for f in fields}}

@@ -232,6 +232,9 @@ class Env(Protocol):
     """``[N]`` what each row of the object state is."""
     targets: tuple[int, ...]
     """Rows whose motion counts as interaction."""
+    actuated: tuple[int, ...]
+    """Rows the action acts on directly: the towers' ball (the force is on its centre), an arm's joints (a torque
+    each); every other row moves only through contact."""
     layout_fields: dict[str, int]
     """Name -> width of each layout array."""
     translation_dims: int

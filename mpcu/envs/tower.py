@@ -145,6 +145,7 @@ class TowerEnv(SceneFacts):
                      *(Row(name=b, kind="body", category=int(Category.BOX), size=config.box_edge, body=b)
                        for b in self.box_bodies))
         self.targets = tuple(range(1, 1 + config.n_boxes))
+        self.actuated: tuple[int, ...] = (0,)
         d = 1 if planar else 2
         self.layout_fields = {"ball": d, "tower": d, **({"lift": 1} if config.max_lift > 0 else {}),
                               **{name: 1 for name, _, _ in self._lifted_fields()}}

@@ -30,6 +30,8 @@ if TYPE_CHECKING:
 MODEL_FEATURES = 15
 MAX_PASSES = 8
 """The most times the transformer may apply its blocks (:attr:`ModelConfig.passes`)."""
+ACTION_TO = ("all", "actuated")
+"""Which of the transformer's tokens see the action (:attr:`mpcu.learn.train.TrainConfig.action_to`)."""
 MODEL_KINDS = ("mlp", "transformer")
 """The dynamics architectures :func:`make_dynamics` builds."""
 ATTENTIONS = ("softmax", "sigmoid")
@@ -125,6 +127,10 @@ class ModelConfig:
     beyond, so a box falling faster than any in training is an input the encoders have nearly seen (a box falling at
     2 m/s, as a taller tower's top box does, is 27 spreads of a box's vertical velocity, 0.073 m/s, out; 99% of
     three-box box transitions stay within about 12)."""
+    action_categories: tuple[int, ...] = ()
+    """The categories whose tokens see the action (the transformer's): those of the scene's actuated rows (the
+    towers' ball, an arm's joints), so every other object learns what a push does only through its contacts, as in
+    the physics; ``()`` (checkpoints older than the field): every token sees it."""
     passes: int = 1
     """How many times the transformer applies its :attr:`layers` attention blocks in turn, the same weights each
     time (weight-tied message passing, as a contact solver sweeps its constraints until they agree), so how far

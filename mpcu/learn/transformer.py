@@ -8,7 +8,8 @@ boxes it predicts a tower of five. One control step, for model states ``[B, N, 1
    floor acts only on what is near it), normalised per category and feature, is concatenated with the
    scaled action and embedded by its category's MLP (one per category: ball, box, joint...). The action
    enters every token, and each category's encoder learns what it does to that kind of object (a push
-   moves the ball; a box feels it only through the ball).
+   moves the ball; a box feels it only through the ball), or only the tokens of ``config.action_categories``
+   (the actuated rows': the others see zeros).
 2. **interact**: ``config.layers`` pre-norm transformer blocks (applied ``config.passes`` times in turn, the same
    weights each time) of multi-head self-attention over the
    ``N`` tokens, where object ``i`` attends to every ``j`` with keys and values shifted by an embedding
@@ -160,6 +161,7 @@ class TransformerDynamics(Dynamics):
     kind = "transformer"
     category_ids: torch.Tensor
     row_slots: torch.Tensor
+    row_action: torch.Tensor
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -191,6 +193,9 @@ class TransformerDynamics(Dynamics):
         self.register_buffer("row_slots", torch.tensor([known.index(c) for c in config.categories]), persistent=False)
         # Rows grouped by category, and the permutation back to row order.
         self._groups = [torch.nonzero(self.row_slots == k).flatten() for k in range(len(known))]
+        # Which rows' tokens see the action (ModelConfig.action_categories): a per-row 0/1, not a weight.
+        sees = [not config.action_categories or c in config.action_categories for c in config.categories]
+        self.register_buffer("row_action", torch.tensor(sees, dtype=torch.float32)[:, None], persistent=False)
         self._order = torch.argsort(torch.cat(self._groups))
 
     def bind_rows(self, categories: tuple[int, ...], length_scales: tuple[float, ...]) -> TransformerDynamics:
@@ -260,9 +265,8 @@ class TransformerDynamics(Dynamics):
             ValueError: ``N`` is not the number of rows the model is bound to (:meth:`bind_rows`).
         """
         self._check_rows(model_state)
-        b, n = model_state.shape[:2]
         x = self._scale(self.inputs(self._relative(model_state), self.row_slots))
-        scaled = (action / self.action_scale).unsqueeze(1).expand(b, n, action.shape[-1])
+        scaled = (action / self.action_scale).unsqueeze(1) * self.row_action  # [B, N, A]: 0 where a row sees none
         tokens = self._per_category(self.encoders, torch.cat([x, scaled], dim=-1))
         features = self._relation_features(model_state)
         relations = self.relation_encoder(self._scale(self.relations(features)))

@@ -14,7 +14,16 @@ import torch
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
 from mpcu.envs.base import Env
-from mpcu.learn.models import ATTENTIONS, INPUT_SCALES, MAX_PASSES, MODEL_KINDS, POSITIONS, ModelConfig, TrainedModels
+from mpcu.learn.models import (
+    ACTION_TO,
+    ATTENTIONS,
+    INPUT_SCALES,
+    MAX_PASSES,
+    MODEL_KINDS,
+    POSITIONS,
+    ModelConfig,
+    TrainedModels,
+)
 from mpcu.learn.targets import HeldoutPairs
 
 HEIGHT_CAP_SIZES = 1.5
@@ -44,6 +53,10 @@ class TrainConfig:
     """Hidden width of the dynamics model (the transformer's token width: 64-128 is plenty)."""
     layers: int = 3
     """Hidden layers of the dynamics model (the transformer's attention blocks: 2-3)."""
+    action_to: str = "all"
+    """Which of the transformer's tokens see the action (:data:`mpcu.learn.models.ACTION_TO`): ``all``, or
+    ``actuated``, only those of the rows the action acts on (``Env.actuated``: the ball, the joints;
+    :attr:`mpcu.learn.models.ModelConfig.action_categories`). The MLP sees it whole."""
     passes: int = 1
     """How many times the transformer applies its attention blocks, sharing their weights
     (:attr:`mpcu.learn.models.ModelConfig.passes`); the MLP has none."""
@@ -90,6 +103,8 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 1 <= self.passes <= MAX_PASSES:
             raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
+        if self.action_to not in ACTION_TO:
+            raise ValueError(f"action_to must be one of {', '.join(ACTION_TO)}, got {self.action_to!r}")
         if self.model not in MODEL_KINDS:
             raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
         if self.attention not in ATTENTIONS:
@@ -206,5 +221,7 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         neighbour_radius=radius, lookahead=env.control_dt if radius else 0.0,
         kinematic_dt=env.control_dt if transformer and config.positions == "integrated" else 0.0,
         input_scale=config.inputs if transformer else "linear", passes=config.passes if transformer else 1,
+        action_categories=tuple(sorted({env.categories[i] for i in env.actuated}))
+        if transformer and config.action_to == "actuated" else (),
     )
 
