@@ -379,3 +379,42 @@ def test_runs_written_before_a_config_field_existed_are_still_theirs(local: Swee
     assert train.task._is_mine(task)
     assert not train.task._is_mine({**task, "config": {**task["config"], "inputs": "asinh"}})
     assert not train.task._is_mine({**task, "kind": "evaluate"})
+
+
+def test_for_gives_one_names_runs_their_own_options(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``--for NAME:OPTION=VALUE,...``: the MLP and the transformer of one train sweep, each at its own width."""
+    from mpcu.storage import load_run
+
+    root = tmp_path / "root"
+    code = main(["sweep", "train", "--env", "tower2d", "--models", "mlp,transformer", "--seeds", "1", "--workers", "1",
+                 *TRAIN_FLAGS, "--for", "mlp:hidden=48,layers=2", "--for", "transformer:layers=1,attention=sigmoid",
+                 "--out", str(root)])
+    assert code == 0, capsys.readouterr().err
+    configs = {e["model"]: e["config"] for e in _manifest(root)["runs"]}
+    assert (configs["mlp"]["hidden"], configs["mlp"]["layers"]) == (48, 2)
+    assert (configs["transformer"]["hidden"], configs["transformer"]["layers"]) == (32, 1)  # --hidden 32 for both
+    assert (configs["mlp"]["attention"], configs["transformer"]["attention"]) == ("softmax", "sigmoid")
+    mlp, transformer = (load_run(root / "tower2d" / f"{m}-s0").config for m in ("mlp", "transformer"))
+    assert (mlp.hidden, mlp.layers, transformer.hidden, transformer.layers) == (48, 2, 32, 1)
+    assert "## train on tower2d: mlp (1 seeds), transformer (1 seeds)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("given", "message"), [
+    ("mlp", "--for mlp: expected NAME:OPTION=VALUE[,OPTION=VALUE...]"),
+    ("mlp:hidden", "--for mlp:hidden: 'hidden' is not OPTION=VALUE with an option of train sweeps"),
+    ("mlp:rounds=2", "--for mlp:rounds=2: 'rounds=2' is not OPTION=VALUE with an option of train sweeps"),
+    ("mlp:hidden=0", "--for mlp:hidden=0: --hidden: expected a positive integer, got 0"),
+    ("transformer:attention=max", "--for transformer:attention=max: --attention must be one of softmax, sigmoid"),
+    ("mlp:data=/no/such.npz", "--data /no/such.npz is not a file"),
+    ("transformer:hidden=8", "options for transformer, which the sweep does not run (its models: mlp)"),
+])
+def test_a_bad_for_is_one_line_and_writes_nothing(given: str, message: str, tmp_path: Path,
+                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(["sweep", "train", "--env", "tower2d", "--models", "mlp", "--seeds", "1", "--for", given,
+                 "--out", str(tmp_path / "root")])
+    assert code == 2
+    assert capsys.readouterr().err == f"mpcu: error: {message}\n"
+    assert not (tmp_path / "root").exists()
+    twice = main(["sweep", "train", "--env", "tower2d", "--seeds", "1", "--for", "mlp:hidden=8", "--for",
+                  "mlp:layers=1", "--out", str(tmp_path / "root")])
+    assert twice == 2 and "mlp has its --for already" in capsys.readouterr().err

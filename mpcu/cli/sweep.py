@@ -74,6 +74,10 @@ def add_parser(sub: Any) -> None:
         default = "mlp" if kind == "train" else "all"
         w.add_argument(flag, type=name_list(names), metavar="A,B,...",
                        help=f"{kind}: comma-separated {flag[2:]} (default {default}: {','.join(names)})")
+    w.add_argument("--for", dest="per_name", action="append", metavar="NAME:OPTION=VALUE[,OPTION=VALUE...]",
+                   help="options for one name's runs only, on top of the others (repeatable): e.g. `--for "
+                   "mlp:hidden=256,layers=3 --for transformer:hidden=64,layers=2,rollout-steps=4`, each model at "
+                   "its own width in one train sweep")
     w.add_argument("--seeds", type=positive, default=5, metavar="N", help="seeds 0..N-1 per name")
     w.add_argument("--out", required=True, metavar="ROOT", help="root of the run directories (resumed)")
     by_dest: dict[str, list[tuple[str, Option]]] = {}
@@ -106,12 +110,45 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             if o.dest not in mine and getattr(args, o.dest, None) is not None:
                 raise CliError(f"{o.flag} is for {kind} sweeps, not {args.kind} (`mpcu sweep {kind} ...`)")
     overrides = given(args, options[args.kind])
-    # Paths every node must see: the driver is one of them, so a wrong one fails here, before anything runs.
-    if "run" in overrides and not (Path(overrides["run"]) / "config.json").is_file():
-        raise CliError(f"--run {overrides['run']} is not a run directory (no config.json)")
-    if "data" in overrides and not Path(overrides["data"]).is_file():
-        raise CliError(f"--data {overrides['data']} is not a file")
+    _check_paths(overrides)
     return overrides
+
+
+def _check_paths(values: dict[str, Any]) -> None:
+    """Paths every node must see: the driver is one of them, so a wrong one fails here, before anything runs."""
+    if "run" in values and not (Path(values["run"]) / "config.json").is_file():
+        raise CliError(f"--run {values['run']} is not a run directory (no config.json)")
+    if "data" in values and not Path(values["data"]).is_file():
+        raise CliError(f"--data {values['data']} is not a file")
+
+
+def _per_name(args: argparse.Namespace) -> dict[str, dict[str, Any]]:
+    """The ``--for NAME:OPTION=VALUE,...`` given, as overrides per name, each value read as its flag reads it;
+    :class:`CliError` naming the ``--for`` of a malformed one, an option not of the kind, or a name given twice."""
+    by_dest = {o.dest: o for o in kind_options()[args.kind]}
+    out: dict[str, dict[str, Any]] = {}
+    for given_for in args.per_name or []:
+        name, sep, rest = given_for.partition(":")
+        if not sep or not name or not rest:
+            raise CliError(f"--for {given_for}: expected NAME:OPTION=VALUE[,OPTION=VALUE...]")
+        if name in out:
+            raise CliError(f"--for {given_for}: {name} has its --for already (give it once, its options together)")
+        values: dict[str, Any] = {}
+        for pair in rest.split(","):
+            key, eq, raw = pair.partition("=")
+            option = by_dest.get(key.removeprefix("--").replace("-", "_"))
+            if not eq or option is None:
+                raise CliError(f"--for {given_for}: {pair!r} is not OPTION=VALUE with an option of {args.kind} sweeps")
+            try:
+                value = option.type(raw) if option.type is not None else raw
+            except (argparse.ArgumentTypeError, ValueError) as exc:
+                raise CliError(f"--for {given_for}: {option.flag}: {exc}") from exc
+            if option.choices is not None and value not in option.choices:
+                raise CliError(f"--for {given_for}: {option.flag} must be one of {', '.join(option.choices)}")
+            values[option.dest] = value
+        _check_paths(values)
+        out[name] = values
+    return out
 
 
 def sweep_cmd(args: argparse.Namespace) -> int:
@@ -123,7 +160,8 @@ def sweep_cmd(args: argparse.Namespace) -> int:
     if args.ray is None and args.ray_resources is not None:
         raise CliError("--ray-resources needs --ray")
     names = getattr(args, AXES[args.kind][2:]) or (["mlp"] if args.kind == "train" else AXIS_NAMES[args.kind])
-    specs = grid(args.out, args.env, names, args.seeds, kind=args.kind, **overrides)  # checked, none run
+    specs = grid(args.out, args.env, names, args.seeds, kind=args.kind, per_name=_per_name(args),
+                 **overrides)  # checked, none run
     executor: Executor
     if args.ray is None:
         executor = LocalExecutor(args.workers)

@@ -29,7 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -66,10 +66,12 @@ class RunSpec:
 
 
 def grid(root: str | Path, envs: Sequence[str], names: Sequence[str], seeds: int | Sequence[int], *,
-         kind: str = "explore", **overrides: Any) -> list[RunSpec]:
+         kind: str = "explore", per_name: Mapping[str, Mapping[str, Any]] | None = None,
+         **overrides: Any) -> list[RunSpec]:
     """Every env x seed x name of ``kind`` (``names``: strategies, model kinds or planners; ``seeds``: a count,
     ``0..N-1``, or the seeds), with ``overrides`` of its config (explore: ``rounds``, ``per_round``, ``steps``, ...;
-    train: ``n``, ``steps``, ``hidden``, ... and the task's ``test_n``; evaluate: ``episodes``, ``budget``, ``run``).
+    train: ``n``, ``steps``, ``hidden``, ... and the task's ``test_n``; evaluate: ``episodes``, ``budget``, ``run``)
+    and, for one name's runs, ``per_name[name]``'s on top (:func:`mpcu.cluster.tasks.make_tasks`).
 
     Raises:
         ValueError: no env, name or seed, a repeat, or a config its dataclass refuses (unknown scene, strategy, ...).
@@ -79,7 +81,8 @@ def grid(root: str | Path, envs: Sequence[str], names: Sequence[str], seeds: int
         raise ValueError("a sweep needs at least one env, name and seed")
     if len(set(names)) != len(names) or len(set(envs)) != len(envs) or len(set(seed_list)) != len(seed_list):
         raise ValueError("a sweep's envs, names and seeds must not repeat")
-    return [RunSpec(task=t, out=Path(root) / t.key) for t in make_tasks(kind, envs, names, seed_list, **overrides)]
+    tasks = make_tasks(kind, envs, names, seed_list, per_name=per_name, **overrides)
+    return [RunSpec(task=t, out=Path(root) / t.key) for t in tasks]
 
 
 def finished(spec: RunSpec) -> bool:

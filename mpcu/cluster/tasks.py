@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -327,10 +327,11 @@ def report_kind(kind: str, root: Path, env: str, out: Printer) -> dict[str, Any]
     return (report_train if kind == "train" else report_evaluate)(root, env, out)
 
 
-def make_tasks(kind: str, envs: Sequence[str], names: Sequence[str], seeds: Sequence[int],
-               **overrides: Any) -> list[Task]:
+def make_tasks(kind: str, envs: Sequence[str], names: Sequence[str], seeds: Sequence[int], *,
+               per_name: Mapping[str, Mapping[str, Any]] | None = None, **overrides: Any) -> list[Task]:
     """Every env x seed x name of ``kind`` with ``overrides`` of its config (train's ``test_n`` and ``score_envs``
-    are the task's).
+    are the task's), and ``per_name[name]``'s on top of them for that name's runs (the MLP's width and the
+    transformer's in one train sweep).
 
     Raises:
         ValueError: an unknown kind, or a config its dataclass refuses (unknown scene, strategy, planner, ...).
@@ -342,5 +343,10 @@ def make_tasks(kind: str, envs: Sequence[str], names: Sequence[str], seeds: Sequ
     if "score_envs" in extra:
         extra["score_envs"] = tuple(extra["score_envs"])
     config_cls = {"explore": ExploreConfig, "train": TrainJobConfig, "evaluate": EvalJobConfig}[kind]
-    return [cls(config=config_cls(env=env, seed=seed, **{cls.axis: name}, **overrides), **extra)
+    own = dict(per_name or {})
+    if unknown := sorted(set(own) - set(names)):
+        raise ValueError(f"options for {', '.join(unknown)}, which the sweep does not run (its {cls.axis}s: "
+                         f"{', '.join(names)})")
+    return [cls(config=config_cls(env=env, seed=seed, **{cls.axis: name}, **{**overrides, **own.get(name, {})}),
+                **extra)
             for env in envs for seed in seeds for name in names]
