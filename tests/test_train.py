@@ -20,7 +20,7 @@ from mpcu.learn.train import PHASES, TrainConfig, train
 from mpcu.plan.objectives import predicted_log_error
 from mpcu.progress import Progress
 from mpcu.storage import CheckpointError, load_dataset, load_run, save_run
-from tests.support import TINY_TRAIN, TinyRuns, state_dicts_equal
+from tests.support import TINY_TRAIN, TinyRuns, run_cli, state_dicts_equal
 
 TOWERS = ("tower2d", "tower3d")
 
@@ -188,6 +188,21 @@ def test_training_is_deterministic(tiny: TinyRuns) -> None:
     assert state_dicts_equal(a.models.dynamics, b.models.dynamics)
     assert state_dicts_equal(a.models.curiosity, b.models.curiosity)
     assert losses(a.history) != losses(c.history)
+
+
+def test_weight_decay_trains_another_model_deterministically_and_is_recorded(tiny: TinyRuns, tmp_path: Path) -> None:
+    data = load_dataset(tiny.dataset_path("tower2d"))
+    decayed = dataclasses.replace(QUICK, weight_decay=0.5)
+    a, b, plain = train(data, decayed), train(data, decayed), train(data, QUICK)
+    assert state_dicts_equal(a.models.dynamics, b.models.dynamics)
+    assert not state_dicts_equal(a.models.dynamics, plain.models.dynamics)
+    save_run(tmp_path / "run", a.models, history=a.history, summary=a.summary)
+    assert load_run(tmp_path / "run").meta["train"]["weight_decay"] == 0.5
+    with pytest.raises(ValueError, match=r"^weight_decay must be in \[0, 1\], got 2"):
+        TrainConfig(weight_decay=2.0)
+    bad = run_cli("train", "--data", tiny.dataset_path("tower2d"), "--out", tmp_path / "bad", "--weight-decay", "-1")
+    assert bad.returncode == 2 and "weight_decay must be in [0, 1]" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
 
 
 def test_progress_callback_and_stop(tiny: TinyRuns) -> None:

@@ -43,6 +43,9 @@ class TrainConfig:
     """Transitions (dynamics) or scenarios (curiosity) per step."""
     lr: float = 2e-3
     """Peak learning rate of Adam; cosine decay to 5% of it."""
+    weight_decay: float = 0.0
+    """Decoupled weight decay of the dynamics model's optimiser (AdamW, Loshchilov and Hutter 2019: each step shrinks
+    every weight by ``lr * weight_decay`` of itself); 0: plain Adam."""
     holdout: float = 0.1
     """Fraction of scenarios held out from both models, for evaluation and calibration."""
     curiosity_fraction: float = 0.2
@@ -127,6 +130,8 @@ class TrainConfig:
             raise ValueError(f"curiosity_fraction must be in (0, 1 - holdout), got {self.curiosity_fraction}")
         if not (math.isfinite(self.lr) and 0 < self.lr <= LR_LIMIT):
             raise ValueError(f"lr must be in (0, {LR_LIMIT:g}], got {self.lr}")
+        if not (math.isfinite(self.weight_decay) and 0.0 <= self.weight_decay <= 1.0):
+            raise ValueError(f"weight_decay must be in [0, 1], got {self.weight_decay}")
         if not (math.isfinite(self.input_noise) and 0.0 <= self.input_noise <= 10.0):
             raise ValueError(f"input_noise must be in [0, 10], got {self.input_noise}")
         check_seed(self.seed)

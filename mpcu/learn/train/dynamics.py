@@ -95,7 +95,8 @@ def fit_dynamics(dyn: Dynamics, data: DynamicsData, config: TrainConfig, *, gene
 
     n = min(len(data.heldout.state), HELDOUT_EVAL_MAX)
     ho = Transitions(data.heldout.state[:n], data.heldout.action[:n], data.heldout.next_state[:n])
-    opt = torch.optim.Adam(dyn.parameters(), lr=config.lr)
+    opt = (torch.optim.AdamW(dyn.parameters(), lr=config.lr, weight_decay=config.weight_decay) if config.weight_decay
+           else torch.optim.Adam(dyn.parameters(), lr=config.lr))
     first = 0
     if resume is not None:
         if not (0 <= resume.step <= config.steps):
