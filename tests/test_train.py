@@ -205,6 +205,29 @@ def test_weight_decay_trains_another_model_deterministically_and_is_recorded(tin
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
 
 
+def test_ema_keeps_the_average_of_the_weights_and_a_resume_continues_it(tiny: TinyRuns) -> None:
+    """``ema``: the model kept is the moving average of the weights (not the last step's), checkpointed with the
+    rest, so a run resumed mid-way ends with exactly the weights of one that was never stopped."""
+    from mpcu.learn.train import TrainState
+
+    data = load_dataset(tiny.dataset_path("tower2d"))
+    config = dataclasses.replace(QUICK, ema=0.9)
+    states: list[TrainState] = []
+    full = train(data, config, on_checkpoint=states.append)
+    last = states[-1]
+    assert last.step == config.steps and last.averaged is not None
+    for name, weight in full.models.dynamics.named_parameters():
+        torch.testing.assert_close(weight, last.averaged[f"module.{name}"], rtol=0, atol=0)
+        assert not torch.equal(weight, last.dynamics[name])  # the average, not the last step's weights
+    resumed = train(data, config, resume=states[0])  # from step 10 of 30
+    assert states[0].step == 10 and state_dicts_equal(resumed.models.dynamics, full.models.dynamics)
+    assert not state_dicts_equal(train(data, QUICK).models.dynamics, full.models.dynamics)
+    assert full.models.meta["train"]["ema"] == 0.9
+    assert TrainState(step=0, dynamics={}, optimizer={}, rng=torch.zeros(1), history=[]).averaged is None
+    with pytest.raises(ValueError, match=r"^ema must be in \[0, 1\), got 1.0$"):
+        TrainConfig(ema=1.0)
+
+
 def test_progress_callback_and_stop(tiny: TinyRuns) -> None:
     data = load_dataset(tiny.dataset_path("tower2d"))
     reports: list[Progress] = []

@@ -219,6 +219,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
                f"a learned residual (default {t.positions})", choices=POSITIONS),
         Option("--inputs", "how the transformer scales its normalised inputs: linear, or asinh (logarithmic beyond "
                f"about one spread; default {t.inputs})", choices=INPUT_SCALES),
+        Option("--ema", "keep the moving average of the dynamics weights, this decay per step (try 0.999; default "
+               f"{t.ema:g}: the last step's)", float),
         Option("--weight-decay", "decoupled weight decay of the dynamics optimiser (AdamW; default "
                f"{t.weight_decay:g}: plain Adam)", float),
         Option("--input-noise", f"noise injection: input noise in per-step changes (default {t.input_noise:g}: none)",

@@ -43,6 +43,10 @@ class TrainConfig:
     """Transitions (dynamics) or scenarios (curiosity) per step."""
     lr: float = 2e-3
     """Peak learning rate of Adam; cosine decay to 5% of it."""
+    ema: float = 0.0
+    """When above 0, the dynamics model kept is the exponential moving average of its weights over the steps, this
+    the decay per step (0.999: about the last thousand steps; Polyak averaging), and its held-out errors are the
+    ones reported; 0: the last step's weights."""
     weight_decay: float = 0.0
     """Decoupled weight decay of the dynamics model's optimiser (AdamW, Loshchilov and Hutter 2019: each step shrinks
     every weight by ``lr * weight_decay`` of itself); 0: plain Adam."""
@@ -130,6 +134,8 @@ class TrainConfig:
             raise ValueError(f"curiosity_fraction must be in (0, 1 - holdout), got {self.curiosity_fraction}")
         if not (math.isfinite(self.lr) and 0 < self.lr <= LR_LIMIT):
             raise ValueError(f"lr must be in (0, {LR_LIMIT:g}], got {self.lr}")
+        if not (math.isfinite(self.ema) and 0.0 <= self.ema < 1.0):
+            raise ValueError(f"ema must be in [0, 1), got {self.ema}")
         if not (math.isfinite(self.weight_decay) and 0.0 <= self.weight_decay <= 1.0):
             raise ValueError(f"weight_decay must be in [0, 1], got {self.weight_decay}")
         if not (math.isfinite(self.input_noise) and 0.0 <= self.input_noise <= 10.0):
@@ -201,6 +207,9 @@ class TrainState:
     """The batch generator's state."""
     history: list[dict[str, float]]
     """Rows reported so far."""
+    averaged: dict[str, Any] | None = None
+    """The moving average of the dynamics weights (:attr:`TrainConfig.ema`), its ``state_dict()``; ``None`` without
+    one (and in states written before the field)."""
 
 
 CheckpointFn = Callable[[TrainState], None]

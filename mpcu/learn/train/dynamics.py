@@ -3,9 +3,11 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 
 import torch
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
 from mpcu.learn.models import Dynamics, pose_error
 from mpcu.learn.targets import Transitions
@@ -84,13 +86,13 @@ def fit_dynamics(dyn: Dynamics, data: DynamicsData, config: TrainConfig, *, gene
     tr = data.train
     noise_scale = config.input_noise * change_scale(tr)
 
-    def loss_of(batch: Transitions) -> torch.Tensor:
-        target = dyn.normalised_delta(batch.state, batch.next_state)
-        mse: torch.Tensor = ((dyn(batch.state, batch.action) - target) ** 2).mean()
+    def loss_of(batch: Transitions, model: Dynamics = dyn) -> torch.Tensor:
+        target = model.normalised_delta(batch.state, batch.next_state)
+        mse: torch.Tensor = ((model(batch.state, batch.action) - target) ** 2).mean()
         return mse
 
-    def pose_of(batch: Transitions) -> float:
-        pred = dyn.step(batch.state, batch.action)
+    def pose_of(batch: Transitions, model: Dynamics = dyn) -> float:
+        pred = model.step(batch.state, batch.action)
         return float(pose_error(pred, batch.next_state, length_scale=data.scales).mean())
 
     n = min(len(data.heldout.state), HELDOUT_EVAL_MAX)
@@ -106,6 +108,12 @@ def fit_dynamics(dyn: Dynamics, data: DynamicsData, config: TrainConfig, *, gene
         generator.set_state(resume.rng)
         reports.history.extend(resume.history)
         first = resume.step
+    # The exponential moving average of the weights (TrainConfig.ema), from the weights it starts from; what is kept.
+    average = get_ema_multi_avg_fn(config.ema) if config.ema else None  # type: ignore[no-untyped-call]
+    averaged = AveragedModel(dyn, multi_avg_fn=average) if average is not None else None
+    if averaged is not None and resume is not None and resume.averaged is not None:
+        averaged.load_state_dict(resume.averaged)
+    kept: Dynamics = averaged.module if averaged is not None else dyn  # type: ignore[assignment]
     for step in range(first, config.steps):
         if should_stop():
             raise InterruptedError("training stopped")
@@ -127,16 +135,24 @@ def fit_dynamics(dyn: Dynamics, data: DynamicsData, config: TrainConfig, *, gene
         opt.zero_grad(set_to_none=True)
         loss.backward()  # type: ignore[no-untyped-call]
         opt.step()
+        if averaged is not None:
+            averaged.update_parameters(dyn)
         lr = opt.param_groups[0]["lr"]
         if (step + 1) % config.eval_every == 0 or step + 1 == config.steps:
             with torch.no_grad():
-                metrics = {
+                metrics = {  # held out: the model that is kept (with an average, the average)
                     "dynamics_loss": float(loss.detach()), "dynamics_pose_error": pose_of(batch),
-                    "heldout_dynamics_loss": float(loss_of(ho)), "heldout_dynamics_pose_error": pose_of(ho),
+                    "heldout_dynamics_loss": float(loss_of(ho, kept)), "heldout_dynamics_pose_error": pose_of(ho, kept),
                 }
             reports.evaluation(step + 1, "dynamics", {**metrics, "lr": lr})
             if on_checkpoint is not None:
-                on_checkpoint(TrainState(step=step + 1, dynamics=dyn.state_dict(), optimizer=opt.state_dict(),
-                                         rng=generator.get_state(), history=list(reports.history)))
+                # A snapshot (state_dict()s hold the live tensors, which later steps change in place).
+                on_checkpoint(copy.deepcopy(TrainState(
+                    step=step + 1, dynamics=dyn.state_dict(), optimizer=opt.state_dict(), rng=generator.get_state(),
+                    history=list(reports.history), averaged=None if averaged is None else averaged.state_dict())))
         elif (step + 1) % report_every(config.steps) == 0:
             reports.training(step + 1, "dynamics", {"dynamics_loss": float(loss.detach()), "lr": lr})
+    if averaged is not None:  # the run keeps the average
+        with torch.no_grad():
+            for weight, mean in zip(dyn.parameters(), averaged.module.parameters(), strict=True):
+                weight.copy_(mean)
