@@ -15,8 +15,11 @@ lint:
 	.venv/bin/mypy
 	.venv/bin/hadolint Dockerfile
 
+# Two pytest-xdist workers, each test file on one of them (tests/conftest.py groups them): 2 cores here.
+TEST_WORKERS ?= 2
+
 test: setup lint
-	.venv/bin/python -m pytest -q --durations=15
+	.venv/bin/python -m pytest -q -n $(TEST_WORKERS) --dist loadgroup --durations=15
 
 # The Docker demo built and run with podman (no Docker engine or registry needed; as root).
 docker-smoke:

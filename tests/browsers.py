@@ -33,7 +33,14 @@ at this; the tower's, 41 s and 21 s."""
 ARTIFACTS = REPO_ROOT / "test-artifacts"
 """Screenshots the browser tests keep (git-ignored; CI can collect the folder)."""
 
-requires_chromium = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
+requires_chromium = pytest.mark.chromium
+"""The mark of a test that drives Chromium: tests/conftest.py skips it where :data:`CHROMIUM` is missing and runs the
+tests of its file one after another with every other Chromium test (software WebGL takes a core each)."""
+
+
+def chromium_missing() -> str | None:
+    """Why a Chromium test cannot run here (:data:`CHROMIUM` missing), or ``None``."""
+    return None if CHROMIUM.exists() else f"{CHROMIUM} missing (apt-get install chromium)"
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)

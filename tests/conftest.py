@@ -1,16 +1,18 @@
-"""Shared fixtures: per-scene tiny datasets and trained runs, built once per session; a hermetic Chromium."""
+"""Shared fixtures: per-scene tiny datasets and trained runs, built once per session; a hermetic Chromium; and how
+the suite spreads over pytest-xdist's workers (``make test`` runs two)."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections import defaultdict
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 import torch
 
-from tests.browsers import SCENE_VIEWPORT, Browser, hermetic_browser
+from tests.browsers import SCENE_VIEWPORT, Browser, chromium_missing, hermetic_browser
 from tests.support import TinyRuns
 
 # Starlette's TestClient sends ``Host: testserver``; the lab answers only to its own host names
@@ -20,6 +22,30 @@ os.environ.setdefault("MPCU_ALLOWED_HOSTS", "testserver")
 # The suite's nets are tiny: one intra-op thread is as fast as two, and it does not stall
 # ~25x when another process keeps the cores busy (measured: OpenMP spin-waits oversubscribe).
 torch.set_num_threads(1)
+
+SHARED: tuple[tuple[str, Callable[[pytest.Item], bool]], ...] = (
+    ("ray", lambda item: "ray_cluster" in getattr(item, "fixturenames", ())),
+    ("chromium", lambda item: item.get_closest_marker("chromium") is not None),
+)
+"""Groups of test files that must share one xdist worker, and what puts a file in one: a test of it on the
+session's Ray cluster (one cluster, not one per worker), or one that drives Chromium (software WebGL takes a core
+per page, so two at once only slow each other past their timeouts)."""
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Each test file runs on one xdist worker (``--dist loadgroup``), so its module-scoped servers start once; the
+    files of a :data:`SHARED` group run on one worker together. Chromium tests skip where Chromium is missing."""
+    files: dict[str, list[pytest.Item]] = defaultdict(list)
+    for item in items:
+        files[item.nodeid.split("::")[0]].append(item)
+    for name, tests in files.items():
+        group = next((shared for shared, uses in SHARED if any(uses(item) for item in tests)), name)
+        for item in tests:
+            item.add_marker(pytest.mark.xdist_group(group))
+    if (missing := chromium_missing()) is not None:
+        for item in items:
+            if item.get_closest_marker("chromium") is not None:
+                item.add_marker(pytest.mark.skip(reason=missing))
 
 
 @pytest.fixture(scope="session")

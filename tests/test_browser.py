@@ -14,22 +14,8 @@ import numpy as np
 import pytest
 from playwright.sync_api import expect
 
-from tests.browsers import (
-    ARTIFACTS,
-    CHROMIUM,
-    CHROMIUM_ARGS,
-    LOOPBACK_HOSTS,
-    Browser,
-    console_errors,
-    requires_chromium,
-)
-from tests.conftest import browser, scene_browser
+from tests.browsers import ARTIFACTS, LOOPBACK_HOSTS, Browser, console_errors, requires_chromium
 from tests.servers import server
-
-__all__ = ["ARTIFACTS", "CHROMIUM", "CHROMIUM_ARGS", "LOOPBACK_HOSTS", "Browser", "browser", "console_errors",
-           "scene_browser"]
-"""Re-exported from tests/browsers.py and tests/conftest.py: tests/test_browser_scene.py and
-tests/test_browser_errormap.py import them from here."""
 
 SERVER_START_S = 120.0
 """The server imports torch, mujoco and rerun and starts the rerun viewer: generous on 2 busy cores."""

@@ -17,14 +17,14 @@ from playwright.sync_api import Page, expect
 from app.scene import SceneServer
 from app.scene.errormap import marks_of, render
 from app.scene.session import Session
-from tests.browsers import ARTIFACTS, CHROMIUM, SCENE_VIEWPORT, console_errors, hermetic_browser
+from tests.browsers import ARTIFACTS, SCENE_VIEWPORT, console_errors, hermetic_browser, requires_chromium
 
 MAP_TIMEOUT_S = 240.0
 """576 MuJoCo scenarios: about 2 s on two idle cores, 30 s when other test runs share them."""
 UI_TIMEOUT_MS = 60_000
 """A round trip through the server and a re-render of the page, on two busy cores."""
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
+pytestmark = requires_chromium
 
 
 @pytest.fixture

@@ -8,23 +8,13 @@ import urllib.parse
 from typing import Any
 
 import numpy as np
-import pytest
 from playwright.sync_api import Page, WebSocket, expect
 
 from app.scene.client import decode_frame
-from tests.test_browser import (  # the scene_browser fixture and the helpers of the dashboard's browser tests
-    ARTIFACTS,
-    CHROMIUM,
-    Browser,
-    _drawn,
-    _project,
-    console_errors,
-    scene_browser,  # noqa: F401 - a fixture
-)
+from tests.browsers import ARTIFACTS, Browser, console_errors, requires_chromium
+from tests.test_browser import _drawn, _project  # the dashboard's browser tests' helpers
 
-pytestmark = pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
-
-
+pytestmark = requires_chromium
 
 
 def _wait(page: Page, condition: Any, timeout_s: float, what: str) -> None:
@@ -36,7 +26,7 @@ def _wait(page: Page, condition: Any, timeout_s: float, what: str) -> None:
 
 
 def test_an_arm_scene_takes_a_mouse_drag_and_animates_its_iterates(scene_server: Any,
-                                                                   scene_browser: Browser) -> None:  # noqa: F811
+                                                                   scene_browser: Browser) -> None:
     ARTIFACTS.mkdir(exist_ok=True)
     page = scene_browser.context.new_page()
     errors = console_errors(page)

@@ -37,7 +37,7 @@ from app.scene.client import SceneClient
 from app.security import COOKIE_NAME, AccessPolicy, Decision, without_token
 from app.settings import Settings
 from app.viewer import PROXY_READS, GuardedViewer, rerun_cli
-from tests.browsers import CHROMIUM, CHROMIUM_ARGS, SCENE_VIEWPORT
+from tests.browsers import CHROMIUM, CHROMIUM_ARGS, SCENE_VIEWPORT, requires_chromium
 from tests.servers import stop
 from tests.support import REPO_ROOT
 
@@ -499,7 +499,7 @@ def magenta_pixels(png: bytes) -> int:
     return int(((rgb[..., 0] > 180) & (rgb[..., 2] > 180) & (rgb[..., 1] < 90)).sum())
 
 
-@pytest.mark.skipif(not CHROMIUM.exists(), reason=f"{CHROMIUM} missing (apt-get install chromium)")
+@requires_chromium
 def test_chromium_uses_every_port_after_opening_the_token_link(token_lab: LabProcess, tmp_path: Path) -> None:
     from playwright.sync_api import Response, Route, expect, sync_playwright
 
