@@ -68,7 +68,9 @@ class RayCluster:
                f"--num-cpus={self.num_cpus}", f'--resources={{"{name}": 1}}',
                f"--dashboard-agent-listen-port={ports[0]}", f"--metrics-export-port={ports[1]}", *args]
         log = open(self.temp_dir / f"{name}.log", "wb")  # noqa: SIM115 - the node's lifetime
-        env = {**self.env, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "1"}  # a node joins (driver_env's flag is a driver's)
+        # A node joins (driver_env's flag is a driver's); on SIGTERM it stops at once: Ray would first drain the node
+        # for up to 30 s (for Serve's in-flight requests, which a loopback cluster has none of), and stop() waits.
+        env = {**self.env, "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "1", "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}
         self.nodes[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
                                             start_new_session=True)
 
