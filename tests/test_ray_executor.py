@@ -1,7 +1,7 @@
 """Lab jobs on a Ray cluster (``MPCU_EXECUTOR=ray``): a real lab server whose jobs run as Ray tasks on the tests'
 two-node loopback cluster, pinned to its worker node (``MPCU_RAY_RESOURCES``): progress over SSE, cancel, a killed
-node, start-up errors. The node-killing test comes last: it takes the session cluster's worker node down, and
-brings a fresh one back for whatever runs after."""
+node, start-up errors, a lost head (on a cluster of its own). The node-killing test comes last: it takes the session
+cluster's worker node down, and brings a fresh one back for whatever runs after."""
 
 from __future__ import annotations
 
@@ -135,6 +135,35 @@ def _serve(data_dir: Path, **env: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())", "serve"],
                           env={**base, "MPCU_DATA_DIR": str(data_dir), **env}, capture_output=True, text=True,
                           timeout=60)
+
+
+def test_a_lost_head_fails_the_running_job_and_the_next_saying_so(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a cluster of its own (the session's keeps its head): the head killed under a running job. Ray ends a
+    driver about 60 s after its head is gone, so the lab must record why before that."""
+    from mpcu.cluster.local import ray_cluster as start_cluster
+
+    with start_cluster() as cluster:
+        for key, value in driver_env(cluster.token).items():  # server() passes this process's environment on
+            monkeypatch.setenv(key, value)
+        with server(tmp_path, start_timeout_s=120, stop_timeout_s=15, MPCU_EXECUTOR="ray",
+                    MPCU_RAY_ADDRESS=cluster.address, MPCU_RAY_RESOURCES=json.dumps(PIN)) as (_, client):
+            job_id = client.post("/api/jobs", json=LONG).json()["id"]
+            wait(client, job_id, lambda j: j["progress"].get("step", 0) > 0, timeout=90)
+            cluster.kill_node("head")
+            killed = time.monotonic()
+            done = wait(client, job_id, lambda j: j["status"] != "running", timeout=45)
+            took = time.monotonic() - killed
+            lost = f"the Ray cluster's head at {cluster.address} stopped answering"
+            assert done["status"] == "failed", done
+            assert lost in done["error"] and "resume runs it again" in done["error"], done
+            assert took < 30, f"failed {took:.1f} s after the head was killed"
+            print(f"failed {took:.1f} s after the head was killed: {done['error']}")
+            # The lab still answers, and a job submitted now fails at once, saying the same.
+            assert client.get("/healthz").status_code == 200
+            again = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 64}}).json()
+            after = wait(client, again["id"], lambda j: j["status"] not in ("queued", "running"), timeout=30)
+            assert after["status"] == "failed" and lost in after["error"], after
 
 
 def test_killed_worker_node_fails_its_job_clearly(ray_cluster: Any, lab: tuple[httpx.Client, Path]) -> None:

@@ -6,7 +6,9 @@ cooperative cancel goes through the store either way), and why it ended when it 
 same worker, :func:`app.jobs.worker.run_attempt`: it reads its job from the store under ``MPCU_DATA_DIR`` and writes its
 progress, end state and artifacts there, so on Ray every node must see that folder at the same path (shared storage).
 A Ray task is never retried by Ray (``max_retries=0``): when its worker or node dies, the job fails and the user's
-``resume`` decides, as with a local worker.
+``resume`` decides, as with a local worker. So when the cluster's head stops answering (:class:`HeadWatch`): a Ray
+driver cannot outlive its cluster (Ray ends this process about 60 s after its head is gone), so the lab records
+each running job failed, with why, before that.
 """
 
 from __future__ import annotations
@@ -109,6 +111,34 @@ def ray_task_options(resources: dict[str, float]) -> dict[str, Any]:
             "max_retries": 0, "max_calls": 1}
 
 
+class HeadWatch:
+    """Whether the Ray cluster's head still answers at ``address``: a TCP connect at most every :data:`EVERY_S`;
+    :meth:`lost` says why once it has not answered for :data:`LOST_AFTER_S`."""
+
+    EVERY_S = 2.0
+    LOST_AFTER_S = 10.0
+
+    def __init__(self, address: str) -> None:
+        self.address = address
+        self._checked = -float("inf")
+        self._since: float | None = None  # when the head first did not answer (since it last did)
+        self._why: str | None = None
+
+    def lost(self) -> str | None:
+        """Why the head is gone (``None`` while it answers, or for less than :data:`LOST_AFTER_S`)."""
+        from mpcu.cluster.ray import unreachable
+
+        now = time.monotonic()
+        if now - self._checked >= self.EVERY_S:
+            self._checked = now
+            self._why = unreachable(self.address, timeout_s=1.0)
+            self._since = None if self._why is None else (self._since if self._since is not None else now)
+        if self._since is None or now - self._since < self.LOST_AFTER_S:
+            return None
+        return (f"the Ray cluster's head at {self.address} stopped answering ({self._why}) "
+                f"{now - self._since:.0f} s ago")
+
+
 class RayExecutor:
     """Each attempt as a Ray task (:func:`ray_attempt`) on the cluster at ``address``
     (:func:`mpcu.cluster.ray.connect`).
@@ -119,7 +149,7 @@ class RayExecutor:
     """
 
     def __init__(self, address: str | None, *, resources: dict[str, float] | None = None) -> None:
-        from mpcu.cluster.ray import check_fits, connect, require_ray
+        from mpcu.cluster.ray import check_fits, connect, head_address, require_ray
 
         self._owned = not require_ray().is_initialized()
         self.ray = connect(address)
@@ -128,11 +158,12 @@ class RayExecutor:
                    resources=self.options["resources"])
         self._remote = self.ray.remote(**self.options)(ray_attempt)
         self.lab_ip: str = self.ray.util.get_node_ip_address()
+        self.head = HeadWatch(head_address(self.ray))
 
     def start(self, spec: WorkerSpec, *, name: str) -> WorkerHandle:
         # Absolute paths: a Ray worker's working directory is not the server's.
         spec = dataclasses.replace(spec, db_path=spec.db_path.resolve(), jobs_dir=spec.jobs_dir.resolve())
-        return RayHandle(self.ray, self._remote.options(name=name).remote(spec, self.lab_ip))
+        return RayHandle(self.ray, self._remote.options(name=name).remote(spec, self.lab_ip), self.head)
 
     def close(self) -> None:
         if self._owned and self.ray.is_initialized():
@@ -140,17 +171,20 @@ class RayExecutor:
 
 
 class RayHandle:
-    """A job's Ray task (its ``ObjectRef``): done once the ref is ready, stopped by ``ray.cancel(force=True)``."""
+    """A job's Ray task (its ``ObjectRef``): done once the ref is ready, stopped by ``ray.cancel(force=True)``;
+    ended too once the cluster's head is lost (``head``), whose task's fate Ray can no longer tell."""
 
     CANCEL_EVERY_S = 5.0
     """:meth:`terminate` asks Ray again after this long if the task still runs."""
 
-    def __init__(self, ray: ModuleType, ref: Any) -> None:
-        self.ray, self.ref = ray, ref
+    def __init__(self, ray: ModuleType, ref: Any, head: HeadWatch) -> None:
+        self.ray, self.ref, self.head = ray, ref, head
         self._why: str | None = None
         self._cancelled_at: float | None = None
 
     def is_alive(self) -> bool:
+        if self._why is None and (lost := self.head.lost()) is not None:
+            self._why = lost
         self.join(0)
         return self._why is None
 
@@ -177,6 +211,8 @@ class RayHandle:
         return exit_reason(code if isinstance(code, int) else None)
 
     def terminate(self) -> None:
+        if self.head.lost() is not None:
+            return  # no cluster to ask
         now = time.monotonic()
         if self._cancelled_at is None or now - self._cancelled_at > self.CANCEL_EVERY_S:
             self._cancelled_at = now

@@ -55,16 +55,28 @@ def connect(address: str | None) -> ModuleType:
 def _check_reachable(address: str | None, timeout_s: float = 5.0) -> None:
     """:class:`RayUnavailable` at once when nothing listens at a ``HOST:PORT`` address (``ray.init`` would retry
     such an address for ever); ``None`` and ``auto`` are left to Ray."""
+    if (why := unreachable(address, timeout_s)) is not None:
+        raise RayUnavailable(f"cannot connect to the Ray cluster at {address}: nothing answers there ({why})")
+
+
+def unreachable(address: str | None, timeout_s: float = 5.0) -> str | None:
+    """Why nothing listens at a ``HOST:PORT`` address (a TCP connect, within ``timeout_s``), or ``None`` when
+    something does or the address is not ``HOST:PORT`` (``None``, ``auto``)."""
     if not address or address == "auto" or "://" in address:
-        return
+        return None
     host, sep, port = address.rpartition(":")
     if not sep or not port.isdigit():
-        return
+        return None
     try:
         socket.create_connection((host.strip("[]") or "127.0.0.1", int(port)), timeout=timeout_s).close()
     except OSError as exc:
-        raise RayUnavailable(f"cannot connect to the Ray cluster at {address}: nothing answers there "
-                             f"({exc.strerror or type(exc).__name__})") from exc
+        return exc.strerror or type(exc).__name__
+    return None
+
+
+def head_address(ray: ModuleType) -> str:
+    """The ``HOST:PORT`` of the head (its GCS) of the cluster this process is connected to."""
+    return str(ray.get_runtime_context().gcs_address)
 
 
 class NoNodeFits(ValueError):
