@@ -6,9 +6,9 @@ cooperative cancel goes through the store either way), and why it ended when it 
 same worker, :func:`app.jobs.worker.run_attempt`: it reads its job from the store under ``MPCU_DATA_DIR`` and writes its
 progress, end state and artifacts there, so on Ray every node must see that folder at the same path (shared storage).
 A Ray task is never retried by Ray (``max_retries=0``): when its worker or node dies, the job fails and the user's
-``resume`` decides, as with a local worker. So when the cluster's head stops answering (:class:`HeadWatch`): a Ray
-driver cannot outlive its cluster (Ray ends this process about 60 s after its head is gone), so the lab records
-each running job failed, with why, before that.
+``resume`` decides, as with a local worker. The same when the cluster's head stops answering (:class:`HeadWatch`),
+and sooner than Ray would tell: a Ray driver cannot outlive its cluster (Ray ends this process about 60 s after its
+head is gone), so the lab records each running job failed, with why, before that.
 """
 
 from __future__ import annotations
