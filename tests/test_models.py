@@ -166,7 +166,8 @@ def test_shipped_default_model_loads_and_matches_code(env_name: str) -> None:
     added = {f.name: json.loads(json.dumps(f.default)) for f in dataclasses.fields(models.config)
              if f.name not in config["model_config"]}
     assert set(added) <= {"kind", "categories", "height_cap", "attention", "neighbour_radius", "lookahead",
-                          "kinematic_dt", "height_lookahead", "input_scale", "passes", "action_categories"}
+                          "kinematic_dt", "height_lookahead", "input_scale", "passes", "action_categories",
+                          "pair_forces"}
     assert {**config["model_config"], **added} == current
     assert config["env"] == models.env == env_name
     cfg = models.config

@@ -80,8 +80,8 @@ def train_cmd(args: argparse.Namespace) -> None:
     else:
         if args.data is None or args.out is None:
             raise CliError("train needs --data FILE and --out RUN_DIR (or --preset default --env ENV)")
+        config = dataclasses.replace(TrainConfig(), **given(args, train_options()))  # the options before the file
         data, out = load_dataset(args.data), Path(args.out)
-        config = dataclasses.replace(TrainConfig(), **given(args, train_options()))
     if args.env is not None and data.meta["env"] != args.env:
         raise CliError(f"dataset is for {data.meta['env']}, not --env {args.env}")
     with progress_bar("train", unit="step") as on_progress:

@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.models import ACTION_TO, ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS
+from mpcu.learn.models import ACTION_TO, ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS, VELOCITIES
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -217,6 +217,9 @@ def train_options(*, axis: bool = True) -> list[Option]:
                f"(default {t.height_lookahead:g}: the height now)", float),
         Option("--positions", "the transformer's position change: learned, or integrated from its velocities plus "
                f"a learned residual (default {t.positions})", choices=POSITIONS),
+        Option("--velocities", "the transformer's velocity change: decoded, or forces (its own, the floor's and "
+               "antisymmetric pair forces over a mass per category; needs --positions integrated; default "
+               f"{t.velocities})", choices=VELOCITIES),
         Option("--inputs", "how the transformer scales its normalised inputs: linear, or asinh (logarithmic beyond "
                f"about one spread; default {t.inputs})", choices=INPUT_SCALES),
         Option("--ema", "keep the moving average of the dynamics weights, this decay per step (try 0.999; default "

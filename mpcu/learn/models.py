@@ -37,9 +37,11 @@ MODEL_KINDS = ("mlp", "transformer")
 ATTENTIONS = ("softmax", "sigmoid")
 """How the transformer weighs the other objects (:attr:`ModelConfig.attention`)."""
 POSITIONS = ("learned", "integrated")
+"""How the transformer predicts a position change (:attr:`ModelConfig.kinematic_dt`, ``TrainConfig.positions``)."""
+VELOCITIES = ("decoded", "forces")
+"""How the transformer predicts a velocity change (:attr:`ModelConfig.pair_forces`, ``TrainConfig.velocities``)."""
 INPUT_SCALES = ("linear", "asinh")
 """How the transformer scales its normalised inputs (:attr:`ModelConfig.input_scale`)."""
-"""How the transformer predicts a position change (:attr:`ModelConfig.kinematic_dt`, ``TrainConfig.positions``)."""
 M_POS = slice(0, 3)
 M_ROT = slice(6, 12)
 
@@ -142,6 +144,16 @@ class ModelConfig:
     residual (what contact does within the step), so a rollout moves each body as far as its predicted velocity says,
     also at speeds a taller tower's upper boxes reach and training never showed; 0 (checkpoints older than the
     field): the position change is learned on its own, as every other feature's."""
+    pair_forces: bool = False
+    """The transformer's velocity changes obey Newton's third law between objects (needs :attr:`kinematic_dt`, so
+    positions follow the velocities). A row's change is ``a_own + (f_floor + sum_j f_ij) / m_c``: ``a_own`` from the
+    row's own state and the action alone (gravity, the push), before any attention; ``f_floor`` from its token after
+    attention, gated off smoothly above half a body size off the floor (the floor pushes only what touches it);
+    and ``f_ij = -f_ji``, a pair force from both tokens and their relation, antisymmetric by construction, over a
+    learned mass per category ``m_c``. So a box off the floor changes speed only by what its neighbours push on it,
+    and pushes them back as hard: the stack's momentum is the physics', however tall (Battaglia et al. 2016's
+    interaction networks sum pair effects too, without the antisymmetry). Rotations stay decoded. ``False``
+    (checkpoints older than the field): decoded from the token, as every other feature's."""
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -160,6 +172,8 @@ class ModelConfig:
             raise ValueError(f"kinematic_dt must be >= 0 seconds, got {self.kinematic_dt}")
         if not 1 <= self.passes <= MAX_PASSES:
             raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
+        if self.pair_forces and not (self.kind == "transformer" and self.kinematic_dt > 0):
+            raise ValueError("pair_forces needs the transformer with kinematic_dt > 0 (positions integrated)")
         if self.kind == "transformer" and len(self.categories) != self.n_objects:
             raise ValueError(f"categories must name each of the {self.n_objects} rows' category, got {self.categories}")
 

@@ -151,6 +151,31 @@ class _Block(nn.Module):
         return tokens + self.feed(self.norm_feed(tokens))  # type: ignore[no-any-return]
 
 
+@dataclasses.dataclass(frozen=True)
+class _Encoded:
+    own: torch.Tensor
+    """``[B, N, 15 - translation_dims + A]`` each row's own inputs (no horizontal position: it is relative to row 0)."""
+    tokens: torch.Tensor
+    """``[B, N, D]`` after the attention blocks and the output norm."""
+    relations: torch.Tensor
+    envelope: torch.Tensor
+
+
+@dataclasses.dataclass(frozen=True)
+class VelocityTerms:
+    """A pair-force transformer's velocity change per row, ``[B, N, 3]`` each in m/s (:attr:`ModelConfig.pair_forces`):
+    the sum of the three is the prediction (features constant in training, ``y`` in a planar scene, held at 0)."""
+
+    own: torch.Tensor
+    """From the row's own state and the action: gravity, the push."""
+    floor: torch.Tensor
+    """The floor's force over the row's mass (0 off the floor: :meth:`TransformerDynamics.floor_gate`)."""
+    pairs: torch.Tensor
+    """The other objects' forces over the row's mass: ``sum_i mass_i * pairs_i`` is 0."""
+    mass: torch.Tensor
+    """``[N]`` each row's learned mass (its category's), in the units that make the pair forces balance."""
+
+
 class TransformerDynamics(Dynamics):
     """The object-centric model (the module docstring): ``config.hidden`` wide, ``config.layers`` attention blocks.
 
@@ -162,6 +187,8 @@ class TransformerDynamics(Dynamics):
     category_ids: torch.Tensor
     row_slots: torch.Tensor
     row_action: torch.Tensor
+    force_unit: torch.Tensor
+    rest_height: torch.Tensor
 
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
@@ -183,6 +210,14 @@ class TransformerDynamics(Dynamics):
                                     for _ in range(config.layers))
         self.norm_out = nn.LayerNorm(width)
         self.decoders = nn.ModuleList(_mlp(width, MODEL_FEATURES, width, 1) for _ in ids)
+        if config.pair_forces:  # ModelConfig.pair_forces: the velocity change as forces (the parts' docstrings)
+            # Its own state less the horizontal position (relative to row 0: where the others are), and the action.
+            self.own = nn.ModuleList(_mlp(n_in - config.translation_dims, 3, width, 1) for _ in ids)
+            self.floor = nn.ModuleList(_mlp(width, 3, width, 1) for _ in ids)
+            self.pair = _mlp(2 * width + relation_width, 4, width, 1)
+            self.log_inverse_mass = nn.Parameter(torch.zeros(len(ids)))
+            self.register_buffer("force_unit", torch.ones(()))
+            self.register_buffer("rest_height", torch.zeros(len(ids)))  # per category: the lowest centre seen
         self._bind(config)
 
     def _bind(self, config: ModelConfig) -> None:
@@ -258,12 +293,7 @@ class TransformerDynamics(Dynamics):
             out = torch.cat([out[..., :2], z, out[..., 3:]], dim=-1)
         return out
 
-    def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Normalised predicted change ``[B, N * 15]`` for states ``[B, N, 15]``, actions ``[B, A]``.
-
-        Raises:
-            ValueError: ``N`` is not the number of rows the model is bound to (:meth:`bind_rows`).
-        """
+    def _encoded(self, model_state: torch.Tensor, action: torch.Tensor) -> _Encoded:
         self._check_rows(model_state)
         x = self._scale(self.inputs(self._relative(model_state), self.row_slots))
         scaled = (action / self.action_scale).unsqueeze(1) * self.row_action  # [B, N, A]: 0 where a row sees none
@@ -274,8 +304,65 @@ class TransformerDynamics(Dynamics):
         for _ in range(self.config.passes):
             for block in self.blocks:
                 tokens = block(tokens, relations, features[..., 6], envelope)
-        out = self._per_category(self.decoders, self.norm_out(tokens))
+        own = torch.cat([x[..., self.config.translation_dims:], scaled], dim=-1)
+        return _Encoded(own=own, tokens=self.norm_out(tokens), relations=relations, envelope=envelope)
+
+    def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Normalised predicted change ``[B, N * 15]`` for states ``[B, N, 15]``, actions ``[B, A]``.
+
+        Raises:
+            ValueError: ``N`` is not the number of rows the model is bound to (:meth:`bind_rows`).
+        """
+        encoded = self._encoded(model_state, action)
+        out = self._per_category(self.decoders, encoded.tokens)
+        if self.config.pair_forces:
+            terms = self._velocity_terms(model_state, encoded)
+            change = (terms.own + terms.floor + terms.pairs) * self.deltas.varies[self.row_slots][:, 3:6]
+            slots = self.row_slots
+            normalised = (change - self.deltas.mean[slots][:, 3:6]) / self.deltas.std[slots][:, 3:6]
+            out = torch.cat([out[..., :3], normalised, out[..., 6:]], dim=-1)
         return out.flatten(start_dim=-2)
+
+    def velocity_terms(self, model_state: torch.Tensor, action: torch.Tensor) -> VelocityTerms:
+        """What makes up each row's predicted velocity change (:attr:`ModelConfig.pair_forces`).
+
+        Raises:
+            ValueError: the model has no pair forces.
+        """
+        if not self.config.pair_forces:
+            raise ValueError("this transformer decodes its velocity changes (ModelConfig.pair_forces is off)")
+        return self._velocity_terms(model_state, self._encoded(model_state, action))
+
+    def _velocity_terms(self, model_state: torch.Tensor, encoded: _Encoded) -> VelocityTerms:
+        unit = self.force_unit
+        inverse_mass = torch.exp(self.log_inverse_mass)[self.row_slots][:, None]
+        floor = self._per_category(self.floor, encoded.tokens) * self.floor_gate(model_state).unsqueeze(-1)
+        pushed = self.pair_forces(encoded.tokens, encoded.relations, encoded.envelope).sum(2)
+        return VelocityTerms(own=unit * self._per_category(self.own, encoded.own), floor=unit * inverse_mass * floor,
+                             pairs=unit * inverse_mass * pushed, mass=1.0 / inverse_mass[:, 0])
+
+    def floor_gate(self, model_state: torch.Tensor) -> torch.Tensor:
+        """``[B, N]``: 1 for a row whose centre is within 0.1 of its height of resting on the floor (over one control
+        step of its downward velocity), falling smoothly to 0 at half a height above that: a box on another box, a
+        height up, gets no floor force (:attr:`ModelConfig.pair_forces`). A category's resting centre is the 1%
+        quantile of its rows' heights in the training data (:attr:`rest_height`), its height twice that."""
+        rest = self.rest_height[self.row_slots].clamp_min(1e-6)
+        z = model_state[..., 2] + self.config.kinematic_dt * model_state[..., 5].clamp(max=0.0)
+        x =(((z - rest) / (2 * rest) - 0.1) / 0.4).clamp(0.0, 1.0)
+        return 0.5 * (1 + torch.cos(math.pi * x))
+
+    def pair_forces(self, tokens: torch.Tensor, relations: torch.Tensor, envelope: torch.Tensor) -> torch.Tensor:
+        """``[B, N (i), N (j), 3]``: the force on ``i`` from ``j`` in units of :attr:`force_unit`, ``f_ij = -f_ji``:
+        ``g_ij (p_ij - p_ji)``, ``p_ij`` decoded from ``i``'s and ``j``'s tokens and ``j``'s relation to ``i``, the
+        gate ``g_ij`` a sigmoid of both orders' logits (symmetric); 0 on the diagonal."""
+        b, n, w = tokens.shape
+        both = torch.cat([tokens.unsqueeze(2).expand(b, n, n, w), tokens.unsqueeze(1).expand(b, n, n, w), relations],
+                         dim=-1)
+        raw: torch.Tensor = self.pair(both)
+        swapped = raw.transpose(1, 2)
+        others = ~torch.eye(n, dtype=torch.bool, device=tokens.device)
+        gate = torch.sigmoid(raw[..., 3] + swapped[..., 3] + SIGMOID_BIAS) * others * envelope
+        return gate.unsqueeze(-1) * (raw[..., :3] - swapped[..., :3])
 
     def _scale(self, x: torch.Tensor) -> torch.Tensor:
         """Normalised inputs as the encoders see them (:attr:`ModelConfig.input_scale`)."""
@@ -320,3 +407,13 @@ class TransformerDynamics(Dynamics):
         n = model_state.shape[-2]
         pairs = self._relation_features(model_state)[:, ~torch.eye(n, dtype=torch.bool)]  # i != j
         self.relations.fit(pairs)
+        if self.config.pair_forces:
+            # One unit for every row's forces (a per-category unit would break f_ij = -f_ji): the spread of the
+            # velocity changes of every row and feature that varies.
+            moving = self.deltas.varies[self.row_slots][:, 3:6] > 0
+            spread = (next_state - model_state)[..., 3:6][..., moving].double().std()
+            self.force_unit.fill_(float(spread) if torch.isfinite(spread) and spread > 0 else 1.0)
+            for k in range(len(self.rest_height)):  # 1% of a category's centres are lower (a landing's overlap)
+                rows = model_state[:, self.row_slots == k, 2].flatten()[: 1 << 24].float()
+                if rows.numel():
+                    self.rest_height[k] = torch.quantile(rows, 0.01)

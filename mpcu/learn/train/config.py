@@ -21,6 +21,7 @@ from mpcu.learn.models import (
     MAX_PASSES,
     MODEL_KINDS,
     POSITIONS,
+    VELOCITIES,
     ModelConfig,
     TrainedModels,
 )
@@ -94,6 +95,11 @@ class TrainConfig:
     """How the transformer predicts a position change (:data:`mpcu.learn.models.POSITIONS`): ``learned`` as every
     other feature's, or ``integrated``, the trapezoid of the velocity and the predicted next velocity over one
     control step plus a learned residual (:attr:`mpcu.learn.models.ModelConfig.kinematic_dt`). The MLP learns it."""
+    velocities: str = "decoded"
+    """How the transformer predicts a velocity change (:data:`mpcu.learn.models.VELOCITIES`): ``decoded`` from its
+    token as every other feature's, or ``forces``: its own acceleration plus the floor's and antisymmetric pair
+    forces over a learned mass per category, Newton's third law by construction
+    (:attr:`mpcu.learn.models.ModelConfig.pair_forces`; needs ``positions="integrated"`` and a scene of bodies)."""
     inputs: str = "linear"
     """How the transformer scales its normalised inputs (:data:`mpcu.learn.models.INPUT_SCALES`): ``linear``, or
     ``asinh``, logarithmic beyond about one spread (:attr:`mpcu.learn.models.ModelConfig.input_scale`). The MLP's
@@ -126,6 +132,10 @@ class TrainConfig:
             raise ValueError(f"inputs must be one of {', '.join(INPUT_SCALES)}, got {self.inputs!r}")
         if self.positions not in POSITIONS:
             raise ValueError(f"positions must be one of {', '.join(POSITIONS)}, got {self.positions!r}")
+        if self.velocities not in VELOCITIES:
+            raise ValueError(f"velocities must be one of {', '.join(VELOCITIES)}, got {self.velocities!r}")
+        if self.velocities == "forces" and self.positions != "integrated":
+            raise ValueError("velocities=forces needs positions=integrated (positions that follow the velocities)")
         if self.model == "transformer" and self.hidden % 4:
             raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
@@ -223,6 +233,9 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
     it scales its ``inputs`` (:attr:`TrainConfig.inputs`); the MLP keeps every transformer option at its default."""
     kind, height_cap = config.model, config.height_cap
     transformer = kind == "transformer"
+    if transformer and config.velocities == "forces" and any(r.kind != "body" for r in env.rows):
+        raise ValueError(f"velocities=forces needs a scene of bodies; {env.name} has joint rows (pair forces between "
+                         "an arm's joints are not forces)")
     bodies = [r.size for r in env.rows if r.kind == "body"]
     radius = config.neighbour_radius * max(bodies) if transformer and bodies else 0.0
     return ModelConfig(
@@ -237,5 +250,6 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         input_scale=config.inputs if transformer else "linear", passes=config.passes if transformer else 1,
         action_categories=tuple(sorted({env.categories[i] for i in env.actuated}))
         if transformer and config.action_to == "actuated" else (),
+        pair_forces=transformer and config.velocities == "forces",
     )
 
