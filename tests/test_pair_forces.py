@@ -53,7 +53,7 @@ def test_the_pair_forces_conserve_momentum_and_make_the_prediction(forces: Train
         terms = dyn.velocity_terms(state, push)
         change = dyn.step(state, push)[..., 3:6] - state[..., 3:6]
     assert terms.pairs.abs().max() > 1e-4  # forces there are, and they balance
-    momentum = (terms.mass[None, :, None] * terms.pairs).sum(1)
+    momentum = (terms.mass.unsqueeze(-1) * terms.pairs).sum(1)
     torch.testing.assert_close(momentum, torch.zeros_like(momentum), atol=1e-6, rtol=0)
     planar = torch.tensor([1.0, 0.0, 1.0])  # y never moves in tower2d, and the model holds it
     torch.testing.assert_close(change, (terms.own + terms.floor + terms.pairs) * planar, atol=1e-6, rtol=0)
@@ -111,3 +111,36 @@ def test_velocities_are_validated(tmp_path: Path) -> None:
         bad = run_cli("train", "--data", "x.npz", "--out", tmp_path / "bad", "--model", "transformer", *args)
         assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
         assert "velocities" in bad.stderr
+
+
+def test_row_masses_from_wx_scale_the_pair_forces_and_still_balance() -> None:
+    """``masses="wx"`` (``ModelConfig.mass_feature``): each row's mass is its category's times ``exp(wx)``, what
+    ``scripts/tower_mass_pilot.py`` writes; the pair forces' momentum still sums to 0 with unequal boxes."""
+    from mpcu.learn.models import make_dynamics
+
+    config = model_config_for(make_env("tower2d"), dataclasses.replace(FORCES, masses="wx"))
+    assert config.mass_feature == 12 and config.pair_forces
+    dyn = make_dynamics(config)
+    assert isinstance(dyn, TransformerDynamics)
+    state = _standing(3)
+    state[:, 1:, 12] = torch.log(torch.tensor([0.5, 1.0, 3.0]))  # the boxes' log mass factors
+    with torch.no_grad():
+        terms = dyn.velocity_terms(state, torch.tensor([[20.0, 5.0]]).expand(4, 2))
+    base = torch.exp(-dyn.log_inverse_mass)[dyn.row_slots]
+    torch.testing.assert_close(terms.mass, (base * torch.tensor([1.0, 0.5, 1.0, 3.0])).expand(4, 4))
+    momentum = (terms.mass.unsqueeze(-1) * terms.pairs).sum(1)
+    assert terms.pairs.abs().max() > 1e-4
+    torch.testing.assert_close(momentum, torch.zeros_like(momentum), atol=1e-6, rtol=0)
+
+
+def test_masses_are_validated(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"^masses must be one of category, wx, got 'kg'$"):
+        TrainConfig(masses="kg")
+    with pytest.raises(ValueError, match=r"^masses=wx needs velocities=forces"):
+        TrainConfig(model="transformer", masses="wx")
+    with pytest.raises(ValueError, match=r"^masses=wx needs a scene in the x-z plane, whose wx never moves; tower3d"):
+        model_config_for(make_env("tower3d"), dataclasses.replace(FORCES, masses="wx"))
+    with pytest.raises(ValueError, match=r"^mass_feature must be -1 or, with pair_forces, a feature in \[0, 15\)"):
+        ModelConfig(mass_feature=12)
+    bad = run_cli("train", "--data", "x.npz", "--out", tmp_path / "bad", "--masses", "kg")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1 and "--masses" in bad.stderr

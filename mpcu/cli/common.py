@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.models import ACTION_TO, ATTENTIONS, INPUT_SCALES, MODEL_KINDS, POSITIONS, VELOCITIES
+from mpcu.learn.models import ACTION_TO, ATTENTIONS, INPUT_SCALES, MASSES, MODEL_KINDS, POSITIONS, VELOCITIES
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 
@@ -220,6 +220,9 @@ def train_options(*, axis: bool = True) -> list[Option]:
         Option("--velocities", "the transformer's velocity change: decoded, or forces (its own, the floor's and "
                "antisymmetric pair forces over a mass per category; needs --positions integrated; default "
                f"{t.velocities})", choices=VELOCITIES),
+        Option("--masses", "the pair forces' masses: category (one each, learned), or wx (times exp of each row's "
+               f"wx, where scripts/tower_mass_pilot.py writes its log mass factor; default {t.masses})",
+               choices=MASSES),
         Option("--inputs", "how the transformer scales its normalised inputs: linear, or asinh (logarithmic beyond "
                f"about one spread; default {t.inputs})", choices=INPUT_SCALES),
         Option("--ema", "keep the moving average of the dynamics weights, this decay per step (try 0.999; default "

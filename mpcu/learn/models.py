@@ -40,6 +40,10 @@ POSITIONS = ("learned", "integrated")
 """How the transformer predicts a position change (:attr:`ModelConfig.kinematic_dt`, ``TrainConfig.positions``)."""
 VELOCITIES = ("decoded", "forces")
 """How the transformer predicts a velocity change (:attr:`ModelConfig.pair_forces`, ``TrainConfig.velocities``)."""
+MASSES = ("category", "wx")
+"""Where the pair forces' masses come from (``TrainConfig.masses``)."""
+MASS_FEATURES = {"category": -1, "wx": 12}
+"""Each :data:`MASSES` choice's :attr:`ModelConfig.mass_feature` (``wx``: the model state's angular velocity's x)."""
 INPUT_SCALES = ("linear", "asinh")
 """How the transformer scales its normalised inputs (:attr:`ModelConfig.input_scale`)."""
 M_POS = slice(0, 3)
@@ -154,6 +158,11 @@ class ModelConfig:
     and pushes them back as hard: the stack's momentum is the physics', however tall (Battaglia et al. 2016's
     interaction networks sum pair effects too, without the antisymmetry). Rotations stay decoded. ``False``
     (checkpoints older than the field): decoded from the token, as every other feature's."""
+    mass_feature: int = -1
+    """With :attr:`pair_forces`: the model-state feature that holds each row's log mass factor, so a row's mass is its
+    category's times ``exp`` of it (data whose bodies differ in mass per scenario: ``scripts/tower_mass_pilot.py``
+    writes it into ``wx``, feature 12, which a planar scene never moves); -1 (checkpoints older than the field): one
+    mass per category."""
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:
@@ -172,6 +181,9 @@ class ModelConfig:
             raise ValueError(f"kinematic_dt must be >= 0 seconds, got {self.kinematic_dt}")
         if not 1 <= self.passes <= MAX_PASSES:
             raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
+        if self.mass_feature != -1 and not (self.pair_forces and 0 <= self.mass_feature < MODEL_FEATURES):
+            raise ValueError(f"mass_feature must be -1 or, with pair_forces, a feature in [0, {MODEL_FEATURES}), "
+                             f"got {self.mass_feature}")
         if self.pair_forces and not (self.kind == "transformer" and self.kinematic_dt > 0):
             raise ValueError("pair_forces needs the transformer with kinematic_dt > 0 (positions integrated)")
         if self.kind == "transformer" and len(self.categories) != self.n_objects:

@@ -173,7 +173,8 @@ class VelocityTerms:
     pairs: torch.Tensor
     """The other objects' forces over the row's mass: ``sum_i mass_i * pairs_i`` is 0."""
     mass: torch.Tensor
-    """``[N]`` each row's learned mass (its category's), in the units that make the pair forces balance."""
+    """``[B, N]`` each row's mass (its category's, learned, times its factor: :attr:`ModelConfig.mass_feature`), in
+    the units that make the pair forces balance."""
 
 
 class TransformerDynamics(Dynamics):
@@ -335,11 +336,14 @@ class TransformerDynamics(Dynamics):
 
     def _velocity_terms(self, model_state: torch.Tensor, encoded: _Encoded) -> VelocityTerms:
         unit = self.force_unit
-        inverse_mass = torch.exp(self.log_inverse_mass)[self.row_slots][:, None]
+        inverse_mass = torch.exp(self.log_inverse_mass)[self.row_slots].expand(*model_state.shape[:-1])  # [B, N]
+        if self.config.mass_feature >= 0:  # ModelConfig.mass_feature: each row's log mass factor
+            inverse_mass = inverse_mass * torch.exp(-model_state[..., self.config.mass_feature])
+        inverse_mass = inverse_mass.unsqueeze(-1)
         floor = self._per_category(self.floor, encoded.tokens) * self.floor_gate(model_state).unsqueeze(-1)
         pushed = self.pair_forces(encoded.tokens, encoded.relations, encoded.envelope).sum(2)
         return VelocityTerms(own=unit * self._per_category(self.own, encoded.own), floor=unit * inverse_mass * floor,
-                             pairs=unit * inverse_mass * pushed, mass=1.0 / inverse_mass[:, 0])
+                             pairs=unit * inverse_mass * pushed, mass=1.0 / inverse_mass[..., 0])
 
     def floor_gate(self, model_state: torch.Tensor) -> torch.Tensor:
         """``[B, N]``: 1 for a row whose centre is within 0.1 of its height of resting on the floor (over one control

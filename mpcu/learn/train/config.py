@@ -18,6 +18,8 @@ from mpcu.learn.models import (
     ACTION_TO,
     ATTENTIONS,
     INPUT_SCALES,
+    MASS_FEATURES,
+    MASSES,
     MAX_PASSES,
     MODEL_KINDS,
     POSITIONS,
@@ -100,6 +102,10 @@ class TrainConfig:
     token as every other feature's, or ``forces``: its own acceleration plus the floor's and antisymmetric pair
     forces over a learned mass per category, Newton's third law by construction
     (:attr:`mpcu.learn.models.ModelConfig.pair_forces`; needs ``positions="integrated"`` and a scene of bodies)."""
+    masses: str = "category"
+    """The pair forces' masses (``velocities="forces"``; :data:`mpcu.learn.models.MASSES`): one learned per category,
+    or that times ``exp`` of each row's ``wx`` (a planar scene's unused feature, where ``scripts/tower_mass_pilot.py``
+    writes each box's log mass factor; :attr:`mpcu.learn.models.ModelConfig.mass_feature`)."""
     inputs: str = "linear"
     """How the transformer scales its normalised inputs (:data:`mpcu.learn.models.INPUT_SCALES`): ``linear``, or
     ``asinh``, logarithmic beyond about one spread (:attr:`mpcu.learn.models.ModelConfig.input_scale`). The MLP's
@@ -136,6 +142,10 @@ class TrainConfig:
             raise ValueError(f"velocities must be one of {', '.join(VELOCITIES)}, got {self.velocities!r}")
         if self.velocities == "forces" and self.positions != "integrated":
             raise ValueError("velocities=forces needs positions=integrated (positions that follow the velocities)")
+        if self.masses not in MASSES:
+            raise ValueError(f"masses must be one of {', '.join(MASSES)}, got {self.masses!r}")
+        if self.masses == "wx" and self.velocities != "forces":
+            raise ValueError("masses=wx needs velocities=forces (the masses the pair forces are divided by)")
         if self.model == "transformer" and self.hidden % 4:
             raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
@@ -233,6 +243,8 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
     it scales its ``inputs`` (:attr:`TrainConfig.inputs`); the MLP keeps every transformer option at its default."""
     kind, height_cap = config.model, config.height_cap
     transformer = kind == "transformer"
+    if transformer and config.masses == "wx" and env.view.plane_normal != (0.0, 1.0, 0.0):
+        raise ValueError(f"masses=wx needs a scene in the x-z plane, whose wx never moves; {env.name} is not one")
     if transformer and config.velocities == "forces" and any(r.kind != "body" for r in env.rows):
         raise ValueError(f"velocities=forces needs a scene of bodies; {env.name} has joint rows (pair forces between "
                          "an arm's joints are not forces)")
@@ -251,5 +263,6 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         action_categories=tuple(sorted({env.categories[i] for i in env.actuated}))
         if transformer and config.action_to == "actuated" else (),
         pair_forces=transformer and config.velocities == "forces",
+        mass_feature=MASS_FEATURES[config.masses] if transformer else -1,
     )
 
