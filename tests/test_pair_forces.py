@@ -104,6 +104,11 @@ def test_velocities_are_validated(tmp_path: Path) -> None:
         TrainConfig(model="transformer", velocities="forces")
     with pytest.raises(ValueError, match=r"^velocities=forces needs a scene of bodies; arm2d has joint rows"):
         model_config_for(make_env("arm2d"), dataclasses.replace(FORCES))
+    from mpcu.learn.train import TrainJobConfig
+
+    with pytest.raises(ValueError, match=r"^velocities=forces needs a scene of bodies; arm2d"):  # a lab job, at once
+        TrainJobConfig(**{**dataclasses.asdict(FORCES), "env": "arm2d"})
+    assert TrainJobConfig(**{**dataclasses.asdict(FORCES), "env": "tower2d-boxes5"}).velocities == "forces"
     with pytest.raises(ValueError, match="pair_forces needs the transformer with kinematic_dt > 0"):
         ModelConfig(pair_forces=True)
     assert not model_config_for(make_env("tower2d"), dataclasses.replace(FORCES, model="mlp")).pair_forces

@@ -188,6 +188,10 @@ class TrainJobConfig(TrainConfig):
         check_env_name(self.env)
         if self.n <= 0:
             raise ValueError(f"n must be positive, got {self.n}")
+        if self.model == "transformer" and (self.velocities != "decoded" or self.masses != "category"):
+            from mpcu.envs import make_env
+
+            model_config_for(make_env(self.env), self)  # the options the scene refuses, refused with the request
 
     def train_config(self) -> TrainConfig:
         """The :class:`TrainConfig` part."""
