@@ -23,7 +23,9 @@ boxes it predicts a tower of five. One control step, for model states ``[B, N, 1
    training data stay constant: :class:`CategoryNormaliser`). With ``config.kinematic_dt`` the position change
    is the trapezoid of the row's velocity and its predicted next velocity plus a decoded residual, so
    positions follow velocities by construction; the residual is normalised by the whole position change's
-   spread, so the loss weighs a position error as it does when positions are learned.
+   spread, so the loss weighs a position error as it does when positions are learned. With ``config.pair_forces``
+   the velocity change is made of forces instead: the row's own term, the floor's under what touches it, and
+   antisymmetric pair forces over a mass per category (:meth:`TransformerDynamics.velocity_terms`).
 
 Every weight and normaliser is per category or shared, none per row, so which rows a model predicts is
 only a binding (:meth:`TransformerDynamics.bind_rows`), not part of its weights. The action embedding
@@ -218,7 +220,7 @@ class TransformerDynamics(Dynamics):
             self.pair = _mlp(2 * width + relation_width, 4, width, 1)
             self.log_inverse_mass = nn.Parameter(torch.zeros(len(ids)))
             self.register_buffer("force_unit", torch.ones(()))
-            self.register_buffer("rest_height", torch.zeros(len(ids)))  # per category: the lowest centre seen
+            self.register_buffer("rest_height", torch.zeros(len(ids)))  # per category: where its centre rests
         self._bind(config)
 
     def _bind(self, config: ModelConfig) -> None:
@@ -352,7 +354,7 @@ class TransformerDynamics(Dynamics):
         quantile of its rows' heights in the training data (:attr:`rest_height`), its height twice that."""
         rest = self.rest_height[self.row_slots].clamp_min(1e-6)
         z = model_state[..., 2] + self.config.kinematic_dt * model_state[..., 5].clamp(max=0.0)
-        x =(((z - rest) / (2 * rest) - 0.1) / 0.4).clamp(0.0, 1.0)
+        x = (((z - rest) / (2 * rest) - 0.1) / 0.4).clamp(0.0, 1.0)
         return 0.5 * (1 + torch.cos(math.pi * x))
 
     def pair_forces(self, tokens: torch.Tensor, relations: torch.Tensor, envelope: torch.Tensor) -> torch.Tensor:
