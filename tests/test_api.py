@@ -428,6 +428,11 @@ def test_info_serves_every_config_field_with_its_default_and_doc(client: TestCli
     ("train", {"curiosity_fraction": 0.95}, "curiosity_fraction"),
     ("train", {"rollout_steps": "2"}, "rollout_steps"),
     ("train", {"data": 7}, "data"),
+    ("train", {"model": "transformer", "velocities": "forces"}, "velocities"),
+    ("train", {"env": "arm2d", "model": "transformer", "positions": "integrated", "velocities": "forces"},
+     "velocities"),
+    ("train", {"env": "tower3d", "model": "transformer", "positions": "integrated", "velocities": "forces",
+               "masses": "wx"}, "masses"),
     ("evaluate", {"budget": 0}, "budget"),
     ("evaluate", {"horizon": 1.5}, "horizon"),
 ])

@@ -100,13 +100,13 @@ def test_a_decoding_transformer_has_no_velocity_terms(tiny: TinyRuns) -> None:
 def test_velocities_are_validated(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"^velocities must be one of decoded, forces, got 'newton'$"):
         TrainConfig(velocities="newton")
-    with pytest.raises(ValueError, match=r"^velocities=forces needs positions=integrated"):
+    with pytest.raises(ValueError, match=r"^velocities must be decoded unless positions=integrated"):
         TrainConfig(model="transformer", velocities="forces")
-    with pytest.raises(ValueError, match=r"^velocities=forces needs a scene of bodies; arm2d has joint rows"):
+    with pytest.raises(ValueError, match=r"^velocities must be decoded for arm2d: pair forces need a scene of bodies"):
         model_config_for(make_env("arm2d"), dataclasses.replace(FORCES))
     from mpcu.learn.train import TrainJobConfig
 
-    with pytest.raises(ValueError, match=r"^velocities=forces needs a scene of bodies; arm2d"):  # a lab job, at once
+    with pytest.raises(ValueError, match=r"^velocities must be decoded for arm2d"):  # a lab job, at once
         TrainJobConfig(**{**dataclasses.asdict(FORCES), "env": "arm2d"})
     assert TrainJobConfig(**{**dataclasses.asdict(FORCES), "env": "tower2d-boxes5"}).velocities == "forces"
     with pytest.raises(ValueError, match="pair_forces needs the transformer with kinematic_dt > 0"):
@@ -141,9 +141,9 @@ def test_row_masses_from_wx_scale_the_pair_forces_and_still_balance() -> None:
 def test_masses_are_validated(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"^masses must be one of category, wx, got 'kg'$"):
         TrainConfig(masses="kg")
-    with pytest.raises(ValueError, match=r"^masses=wx needs velocities=forces"):
+    with pytest.raises(ValueError, match=r"^masses must be category unless velocities=forces"):
         TrainConfig(model="transformer", masses="wx")
-    with pytest.raises(ValueError, match=r"^masses=wx needs a scene in the x-z plane, whose wx never moves; tower3d"):
+    with pytest.raises(ValueError, match=r"^masses must be category for tower3d: wx holds a mass only in a scene"):
         model_config_for(make_env("tower3d"), dataclasses.replace(FORCES, masses="wx"))
     with pytest.raises(ValueError, match=r"^mass_feature must be -1 or, with pair_forces, a feature in \[0, 15\)"):
         ModelConfig(mass_feature=12)

@@ -141,11 +141,12 @@ class TrainConfig:
         if self.velocities not in VELOCITIES:
             raise ValueError(f"velocities must be one of {', '.join(VELOCITIES)}, got {self.velocities!r}")
         if self.velocities == "forces" and self.positions != "integrated":
-            raise ValueError("velocities=forces needs positions=integrated (positions that follow the velocities)")
+            raise ValueError("velocities must be decoded unless positions=integrated (forces need positions that "
+                             "follow the velocities)")
         if self.masses not in MASSES:
             raise ValueError(f"masses must be one of {', '.join(MASSES)}, got {self.masses!r}")
         if self.masses == "wx" and self.velocities != "forces":
-            raise ValueError("masses=wx needs velocities=forces (the masses the pair forces are divided by)")
+            raise ValueError("masses must be category unless velocities=forces (wx masses divide the pair forces)")
         if self.model == "transformer" and self.hidden % 4:
             raise ValueError(f"hidden must be a multiple of 4 for the transformer (its heads), got {self.hidden}")
         if not (0.0 < self.holdout < 1.0):
@@ -248,10 +249,11 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
     kind, height_cap = config.model, config.height_cap
     transformer = kind == "transformer"
     if transformer and config.masses == "wx" and env.view.plane_normal != (0.0, 1.0, 0.0):
-        raise ValueError(f"masses=wx needs a scene in the x-z plane, whose wx never moves; {env.name} is not one")
+        raise ValueError(f"masses must be category for {env.name}: wx holds a mass only in a scene in the x-z plane, "
+                         "whose wx never moves")
     if transformer and config.velocities == "forces" and any(r.kind != "body" for r in env.rows):
-        raise ValueError(f"velocities=forces needs a scene of bodies; {env.name} has joint rows (pair forces between "
-                         "an arm's joints are not forces)")
+        raise ValueError(f"velocities must be decoded for {env.name}: pair forces need a scene of bodies, and it has "
+                         "joint rows")
     bodies = [r.size for r in env.rows if r.kind == "body"]
     radius = config.neighbour_radius * max(bodies) if transformer and bodies else 0.0
     return ModelConfig(
