@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Sequence
 
 import mujoco
 import mujoco.rollout
@@ -57,7 +58,8 @@ class Simulator:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def run(self, qpos: FloatArray, qvel: FloatArray, action: FloatArray) -> Rollouts:
+    def run(self, qpos: FloatArray, qvel: FloatArray, action: FloatArray, *,
+            models: Sequence[mujoco.MjModel] | None = None) -> Rollouts:
         """Simulate every scenario to the horizon.
 
         Args:
@@ -66,12 +68,19 @@ class Simulator:
             action: ``[B, H, A]`` actions (the scene's :class:`~mpcu.envs.base.ActionSpace`); the scene's
                 ``to_ctrl`` turns them into MuJoCo's controls over the whole scenario, and its
                 ``disturbance`` of ``qpos`` (a shaken distractor; none in the main scenes) is added to them.
+            models: one MuJoCo model per scenario, each the scene's with other parameters (a box's mass, say: the
+                same sizes, which ``mujoco.rollout`` requires); ``None``: the scene's own for all.
+
+        Raises:
+            ValueError: ``models`` is not one per scenario.
 
         Returns:
             :class:`Rollouts` with the action space's ``T`` transitions.
         """
         env, m = self.env, self.env.model
         b = qpos.shape[0]
+        if models is not None and len(models) != b:
+            raise ValueError(f"models must give one model per scenario, got {len(models)} for {b}")
         n_t, steps = env.action_space.steps, env.steps_per_control
         qpos_t = np.empty((b, n_t + 1, m.nq))
         qvel_t = np.empty((b, n_t + 1, m.nv))
@@ -90,7 +99,8 @@ class Simulator:
             shaking = env.disturbance(qpos[lo:hi])
             if shaking is not None:
                 ctrl[:k] += shaking
-            self._pool.rollout(m, self._datas, state, ctrl[:k], state=out[:k], chunk_size=4)
+            model = m if models is None else list(models[lo:hi])
+            self._pool.rollout(model, self._datas, state, ctrl[:k], state=out[:k], chunk_size=4)
             sampled = out[:k, steps - 1 :: steps]
             qpos_t[lo:hi, 1:] = sampled[..., self._off_qpos : self._off_qpos + m.nq]
             qvel_t[lo:hi, 1:] = sampled[..., self._off_qvel : self._off_qvel + m.nv]

@@ -1,12 +1,12 @@
 """A pilot, not a feature: do three-box towers whose boxes differ in mass teach a transformer taller towers' loads?
 
 A box of a three-box tower never carries more than two boxes; the bottom box of five carries four. Here each
-scenario of ``tower2d-lift`` gets its own box masses, each box's the nominal times a factor log-uniform in
-``[LOW, HIGH]`` (inertia scaled with it), simulated by MuJoCo's rollout with one model per scenario. The model must
-know the masses, and the state layout has no mass feature: the pilot writes each box's log factor into its row's
-``wx`` (:data:`mpcu.state.ANGVEL`'s first slot), which a planar scene never moves (the script checks it is 0 before
-writing), so the dataset needs no new contract. The project's fixed test sets have nominal masses, hence ``wx = 0 =
-log 1`` as MuJoCo records it, and score the model unchanged.
+scenario of ``tower2d-lift`` gets its own box masses, each box's the nominal times a factor log-uniform in ``[LOW,
+HIGH]`` (inertia scaled with it), simulated with one model per scenario (:meth:`mpcu.sim.Simulator.run`'s
+``models``). The model must know the masses, and the state layout has no mass feature: the pilot writes each box's
+log factor into its row's ``wx`` (:data:`mpcu.state.ANGVEL`'s first slot), which a planar scene never moves (the
+script checks it is 0 before writing), so the dataset needs no new contract. The project's fixed test sets have
+nominal masses, hence ``wx = 0 = log 1`` as MuJoCo records it, and score the model unchanged.
 
 It writes one dataset per seed where a train sweep looks for it (``ROOT/tower2d-lift/transformer-sSEED/dataset.npz``,
 the same scenarios, actions and seed as the sweep's own ``tower2d-lift`` data, only the masses differ); the sweep
@@ -25,7 +25,6 @@ import copy
 from pathlib import Path
 
 import mujoco
-import mujoco.rollout
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -33,15 +32,13 @@ from tqdm import tqdm
 from mpcu.data import GenerateConfig, dataset_meta, sample_actions
 from mpcu.envs import make_env
 from mpcu.envs.base import Env, Layout
-from mpcu.sim import default_threads
+from mpcu.sim import Simulator
 from mpcu.state import ANGVEL, FloatArray
 from mpcu.storage import LAYOUT_PREFIX, DatasetWriter
 
 ENV = "tower2d-lift"
 MASS_SLOT = ANGVEL.start
 """``wx``: never moved by a planar scene's hinge about ``y``."""
-_FULL = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
-_BATCH = 512
 
 
 def mass_models(env: Env, boxes: list[int], factor: FloatArray) -> list[mujoco.MjModel]:
@@ -57,30 +54,6 @@ def mass_models(env: Env, boxes: list[int], factor: FloatArray) -> list[mujoco.M
     return out
 
 
-def simulate(env: Env, models: list[mujoco.MjModel], qpos: FloatArray, qvel: FloatArray,
-             action: FloatArray) -> FloatArray:
-    """Object states ``[S, T + 1, N, F]``, recorded at the control rate as :class:`mpcu.sim.Simulator` does."""
-    m0, n = env.model, len(models)
-    n_t, steps = env.action_space.steps, env.steps_per_control
-    off_q = mujoco.mj_stateSize(m0, int(mujoco.mjtState.mjSTATE_TIME))
-    off_v = off_q + m0.nq
-    qpos_t, qvel_t = np.empty((n, n_t + 1, m0.nq)), np.empty((n, n_t + 1, m0.nv))
-    qpos_t[:, 0], qvel_t[:, 0] = qpos, qvel
-    threads = default_threads()
-    datas = [mujoco.MjData(m0) for _ in range(threads)]
-    with mujoco.rollout.Rollout(nthread=threads) as pool:
-        for lo in tqdm(range(0, n, _BATCH), desc="simulate", unit="batch", leave=False):
-            hi = min(n, lo + _BATCH)
-            start = np.zeros((hi - lo, mujoco.mj_stateSize(m0, _FULL)))
-            start[:, off_q:off_v], start[:, off_v:off_v + m0.nv] = qpos[lo:hi], qvel[lo:hi]
-            out = np.empty((hi - lo, n_t * steps, start.shape[1]))
-            pool.rollout(models[lo:hi], datas, start, env.to_ctrl(action[lo:hi]), state=out, chunk_size=4)
-            sampled = out[:, steps - 1 :: steps]
-            qpos_t[lo:hi, 1:], qvel_t[lo:hi, 1:] = sampled[..., off_q:off_v], sampled[..., off_v:off_v + m0.nv]
-    states = env.object_states(qpos_t.reshape(-1, m0.nq), qvel_t.reshape(-1, m0.nv))
-    return states.reshape(n, n_t + 1, env.n_objects, -1)
-
-
 def write(path: Path, seed: int, n: int, low: float, high: float) -> None:
     env = make_env(ENV)
     # mpcu.data.generate's sampling, chunk by chunk, with the same seed: the sweep's own layouts and actions.
@@ -92,7 +65,8 @@ def write(path: Path, seed: int, n: int, low: float, high: float) -> None:
     boxes = [i for i, r in enumerate(env.rows) if r.name.startswith("box")]
     factor = np.exp(np.random.default_rng([seed, 99]).uniform(np.log(low), np.log(high), size=(n, len(boxes))))
     qpos, qvel = env.initial_qpos_qvel(layout)
-    states = simulate(env, mass_models(env, boxes, factor), qpos, qvel, action)
+    with Simulator(env) as sim:
+        states = sim.run(qpos, qvel, action, models=mass_models(env, boxes, factor)).states
     moved = float(np.abs(states[..., MASS_SLOT]).max())
     if moved > 1e-9:
         raise SystemExit(f"error: {ENV}'s wx moved ({moved:.3g}): the slot is not free for the mass")

@@ -305,6 +305,29 @@ def test_simulation_does_not_depend_on_batching_or_threads(env_name: str) -> Non
     np.testing.assert_array_equal(batch.states, single.states)
 
 
+def test_one_model_per_scenario_simulates_each_with_its_own() -> None:
+    """``Simulator.run(models=...)``: the scene's own model for every scenario is the plain run; a scenario whose
+    ball is ten times as heavy moves otherwise, and only that one; a list of the wrong length is refused."""
+    import copy
+
+    import mujoco
+
+    env = _tower("tower2d")
+    qpos, qvel, action = _scenarios(env, 6, seed=8)
+    heavy = copy.copy(env.model)
+    ball = mujoco.mj_name2id(heavy, mujoco.mjtObj.mjOBJ_BODY, "ball")
+    heavy.body_mass[ball] *= 10
+    with Simulator(env) as sim:
+        plain = sim.run(qpos, qvel, action)
+        same = sim.run(qpos, qvel, action, models=[env.model] * 6)
+        mixed = sim.run(qpos, qvel, action, models=[env.model] * 2 + [heavy] + [env.model] * 3)
+        with pytest.raises(ValueError, match=r"^models must give one model per scenario, got 5 for 6$"):
+            sim.run(qpos, qvel, action, models=[env.model] * 5)
+    np.testing.assert_array_equal(same.qpos, plain.qpos)
+    np.testing.assert_array_equal(np.delete(mixed.qpos, 2, axis=0), np.delete(plain.qpos, 2, axis=0))
+    assert np.abs(mixed.qpos[2, -1] - plain.qpos[2, -1]).max() > 1e-3
+
+
 @pytest.mark.parametrize("env_name", TOWERS)
 def test_sampled_layouts_never_overlap_and_gaps_in_range(env_name: str) -> None:
     env = _tower(env_name)

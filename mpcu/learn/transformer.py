@@ -156,7 +156,8 @@ class _Block(nn.Module):
 @dataclasses.dataclass(frozen=True)
 class _Encoded:
     own: torch.Tensor
-    """``[B, N, 15 - translation_dims + A]`` each row's own inputs (no horizontal position: it is relative to row 0)."""
+    """With pair forces, ``[B, N, 15 - translation_dims + A]`` each row's own inputs (no horizontal position: it is
+    relative to row 0); else the normalised inputs, unused."""
     tokens: torch.Tensor
     """``[B, N, D]`` after the attention blocks and the output norm."""
     relations: torch.Tensor
@@ -307,7 +308,8 @@ class TransformerDynamics(Dynamics):
         for _ in range(self.config.passes):
             for block in self.blocks:
                 tokens = block(tokens, relations, features[..., 6], envelope)
-        own = torch.cat([x[..., self.config.translation_dims:], scaled], dim=-1)
+        # Only pair forces use the rows' own inputs: no work for them on every other transformer's hot path.
+        own = torch.cat([x[..., self.config.translation_dims:], scaled], dim=-1) if self.config.pair_forces else x
         return _Encoded(own=own, tokens=self.norm_out(tokens), relations=relations, envelope=envelope)
 
     def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
