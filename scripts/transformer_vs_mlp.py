@@ -13,7 +13,11 @@ whose last ``F`` of scenarios are aimed pushes instead of random ones (:func:`wi
 Two more figures say what a rollout error is worth on this chaotic test set: the error of every model at
 ``HORIZONS`` steps (the targets are at 20), and MuJoCo's own sensitivity (:func:`chaos_floor`): the same
 scenarios simulated again with every force scaled by ``1 + eps * N(0, 1)``, scored against the originals
-as if they were a model's rollout. A model whose predicted push is off by ``eps`` cannot do better.
+as if they were a model's rollout: one such draw (``chaos_floor``), and the mean state of :data:`CHAOS_DRAWS`
+draws (``chaos_mean_floor``). A toppling tower's outcomes spread, and their mean is nearer the original than a
+typical draw is, so a model that predicts the average outcome of a push it knows only to ``eps`` can score below
+one draw: the mean is the lower of the two floors. ``--floor-only`` prints and writes them (``floors.json``) and
+trains nothing.
 
     OMP_NUM_THREADS=1 .venv/bin/python scripts/transformer_vs_mlp.py --out runs/transformer_vs_mlp
 """
@@ -53,6 +57,8 @@ AIMED_TRAIN_SEED = 1000
 :data:`mpcu.learn.testsets.TEST_SEED`)."""
 CHAOS_EPS = (1e-4, 1e-3, 1e-2)
 """Relative force perturbations of :func:`chaos_floor`."""
+CHAOS_DRAWS = 16
+"""Perturbed reruns averaged by :func:`chaos_floor`'s ``mean`` (draw ``k`` from seed ``k``; draw 0 is ``one``)."""
 
 
 def tower(boxes: int) -> Env:
@@ -107,12 +113,18 @@ def horizon_errors(env: Env, pred: torch.Tensor, true: torch.Tensor) -> dict[str
     return {"position": pos.mean((0, 2)).tolist(), "rotation": rot.mean((0, 2)).tolist()}
 
 
-def chaos_floor(env: Env, cases: Cases, true: SimulatedCases, eps: float) -> dict[str, list[float]]:
-    """MuJoCo against itself: the cases rerun with every force scaled by ``1 + eps * N(0, 1)`` (seed 0)."""
+def chaos_floor(env: Env, cases: Cases, true: SimulatedCases, eps: float,
+                draws: int = CHAOS_DRAWS) -> dict[str, dict[str, list[float]]]:
+    """MuJoCo against itself: the cases rerun ``draws`` times with every force scaled by ``1 + eps * N(0, 1)``
+    (draw ``k`` from seed ``k``), scored as a rollout: draw 0 alone (``one``) and the mean state of all draws
+    (``mean``)."""
     action = np.asarray(cases.action, dtype=float)
-    noise = np.random.default_rng(0).standard_normal(action.shape)
-    other = simulate_cases(env, dataclasses.replace(cases, action=action * (1 + eps * noise)), nthread=1)
-    return horizon_errors(env, other.true, true.true)
+    runs = []
+    for k in range(draws):
+        noise = np.random.default_rng(k).standard_normal(action.shape)
+        runs.append(simulate_cases(env, dataclasses.replace(cases, action=action * (1 + eps * noise)), nthread=1).true)
+    return {"one": horizon_errors(env, runs[0], true.true),
+            "mean": horizon_errors(env, torch.stack(runs).mean(0), true.true)}
 
 
 def stay_put(env: Env, cases: SimulatedCases) -> dict[str, float]:
@@ -143,15 +155,10 @@ def main() -> None:
                    help="share of the training scenarios replaced by aimed pushes (the test set's kind, another seed)")
     p.add_argument("--cases", type=int, default=300, help="aimed test cases per scene")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--floor-only", action="store_true", help="score MuJoCo against itself only; train nothing")
     args = p.parse_args()
     torch.set_num_threads(1)
     out = Path(args.out)
-    data_path = out / f"tower2d-{args.n}-seed{args.seed}.npz"
-    if not data_path.is_file():
-        generate(GenerateConfig(env="tower2d", n=args.n, seed=args.seed), data_path, nthread=1)
-    data = load_dataset(data_path)
-    if args.aimed_fraction:
-        data = with_aimed(data, tower(3), args.aimed_fraction, seed=AIMED_TRAIN_SEED + args.seed)
     base = TrainConfig(steps=args.steps, curiosity_steps=200, batch_size=args.batch_size, seed=args.seed,
                        eval_every=max(1, args.steps // 5))
     sizes = {"mlp": (args.mlp_hidden, args.mlp_layers), "transformer": (args.hidden, args.layers)}
@@ -161,7 +168,22 @@ def main() -> None:
     floors = {str(boxes): {f"{eps:g}": chaos_floor(env, tests[boxes], simulated[boxes], eps) for eps in CHAOS_EPS}
               for boxes, env in scenes.items()}
     still = {str(boxes): stay_put(env, simulated[boxes]) for boxes, env in scenes.items()}
-    results: dict[str, Any] = {"args": vars(args), "models": {}, "chaos_floor": floors, "stay_put": still}
+    results: dict[str, Any] = {
+        "args": vars(args), "models": {}, "stay_put": still, "chaos_draws": CHAOS_DRAWS,
+        "chaos_floor": {b: {e: f["one"] for e, f in fs.items()} for b, fs in floors.items()},
+        "chaos_mean_floor": {b: {e: f["mean"] for e, f in fs.items()} for b, fs in floors.items()},
+    }
+    if args.floor_only:
+        out.mkdir(parents=True, exist_ok=True)
+        print(table(results))
+        (out / "floors.json").write_text(json.dumps(results, indent=2) + "\n")
+        return
+    data_path = out / f"tower2d-{args.n}-seed{args.seed}.npz"
+    if not data_path.is_file():
+        generate(GenerateConfig(env="tower2d", n=args.n, seed=args.seed), data_path, nthread=1)
+    data = load_dataset(data_path)
+    if args.aimed_fraction:
+        data = with_aimed(data, tower(3), args.aimed_fraction, seed=AIMED_TRAIN_SEED + args.seed)
     for variant in args.variants.split(","):
         model, k, *rest = variant.split(":")
         kind, _, attention = model.partition("-")
@@ -211,9 +233,10 @@ def table(results: dict[str, Any]) -> str:
         for boxes, s in row["scenes"].items():
             if "horizons" in s:
                 lines.append(f"{label:<26}{boxes:>3} boxes  " + _horizons(s["horizons"]))
-    for boxes, floors in results["chaos_floor"].items():
-        for eps, h in floors.items():
-            lines.append(f"{'MuJoCo, force x(1+' + eps + 'N)':<26}{boxes:>3} boxes  " + _horizons(h))
+    for key, what in (("chaos_floor", "one"), ("chaos_mean_floor", f"mean of {results.get('chaos_draws')}")):
+        for boxes, floors in results.get(key, {}).items():
+            for eps, h in floors.items():
+                lines.append(f"{'MuJoCo x(1+' + eps + 'N), ' + what:<32}{boxes:>3} boxes  " + _horizons(h))
     return "\n".join(lines)
 
 
@@ -231,8 +254,10 @@ def checks(results: dict[str, Any]) -> dict[str, Any]:
         for f in ("position", "rotation"):
             goal = TARGET_ROLLOUT_RATIO * models[best]["scenes"]["3"][f"rollout_{f}"]
             floor = {eps: h[f][-1] for eps, h in results["chaos_floor"]["3"].items()}
+            mean = {eps: h[f][-1] for eps, h in results.get("chaos_mean_floor", {}).get("3", {}).items()}
             out["lines"].append(f"the 0.5x target, 3 boxes, rollout {f}: {goal:.3f}; MuJoCo itself with its forces "
-                                "off by " + ", ".join(f"{eps}: {v:.3f}" for eps, v in floor.items()))
+                                "off by " + ", ".join(f"{eps}: {v:.3f}" for eps, v in floor.items())
+                                + "; the mean of its draws " + ", ".join(f"{eps}: {v:.3f}" for eps, v in mean.items()))
     for label, row in models.items():
         if row["kind"] != "transformer":
             continue
