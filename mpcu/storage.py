@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from mpcu.envs.base import Layout
-from mpcu.learn.models import CuriosityModel, ModelConfig, TrainedModels, make_dynamics
+from mpcu.learn.model_config import ModelConfig
+from mpcu.learn.models import CuriosityModel, TrainedModels, make_dynamics
 
 if TYPE_CHECKING:
     from mpcu.learn.train import TrainState

@@ -404,7 +404,7 @@ def test_info_serves_every_config_field_with_its_default_and_doc(client: TestCli
 
     from mpcu.data import GenerateConfig
     from mpcu.evaluate import EvalJobConfig
-    from mpcu.learn.models import MODEL_KINDS
+    from mpcu.learn.model_config import MODEL_KINDS
     from mpcu.learn.train import TrainJobConfig
 
     info = client.get("/api/info").json()

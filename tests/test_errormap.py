@@ -27,8 +27,8 @@ from mpcu.plan.errormap import MAX_CELLS, ErrorMap, action_grid, error_map
 from mpcu.plan.probe import NonFiniteError, Probe
 from mpcu.sim import simulate
 from mpcu.storage import default_run_dir, load_run
+from tests.scenes import TIMEOUT_S, connect, drag_and_plan, drag_to, gui_uuid, wait_until
 from tests.support import Array
-from tests.test_scene import TIMEOUT_S, connect, drag_and_plan, drag_to, gui_uuid, wait_until
 
 _MODELS: dict[str, TrainedModels] = {}
 

@@ -14,7 +14,7 @@ from mpcu.bench.explore import Runs, efficiency, load_runs, report, scenarios_to
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
-from mpcu.learn.models import MODEL_KINDS
+from mpcu.learn.model_config import MODEL_KINDS
 from tests.support import run_cli
 
 TINY = {"rounds": 2, "per_round": 8, "initial": 30, "steps": 20, "curiosity_steps": 10, "batch_size": 64,

@@ -12,7 +12,8 @@ import pytest
 import torch
 
 from mpcu.envs import ENV_NAMES, make_env
-from mpcu.learn.models import MODEL_FEATURES, TrainedModels, pose_error, relative_inputs, to_model_state
+from mpcu.learn.model_config import MODEL_FEATURES
+from mpcu.learn.models import TrainedModels, pose_error, relative_inputs, to_model_state
 from mpcu.learn.train import TrainConfig, model_config_for
 from mpcu.plan.objectives import curiosity_objective
 from mpcu.state import N_FEATURES

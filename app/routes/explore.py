@@ -24,7 +24,7 @@ from mpcu.bench.explore import CURVE_METRICS, mean_ci
 from mpcu.envs import SCENE_NAMES
 from mpcu.explore.config import STRATEGY_NAMES
 from mpcu.explore.store import read_curves
-from mpcu.learn.models import MODEL_KINDS
+from mpcu.learn.model_config import MODEL_KINDS
 
 BOARD_METRICS = ("aimed_one_step_pose", "uniform_one_step_pose")
 """The board's two panels: one-step pose error on the interaction-rich (``aimed``) and the ``uniform`` test set."""

@@ -21,7 +21,7 @@ from app.jobs.kinds import KINDS, has_shipped_model, shipped_models
 from app.jobs.runners import EVAL_EPISODES
 from app.lab import Lab, LabDep
 from mpcu.envs import ENV_NAMES, make_env
-from mpcu.learn.models import MODEL_KINDS
+from mpcu.learn.model_config import MODEL_KINDS
 from mpcu.plan.planners import PLANNERS
 
 STATIC_DIR = Path(__file__).resolve().parent.parent.parent / "static"

@@ -13,7 +13,7 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.models import ACTION_TO, ATTENTIONS, INPUT_SCALES, MASSES, MODEL_KINDS, POSITIONS, VELOCITIES
+from mpcu.learn.model_config import ACTION_TO, ATTENTIONS, INPUT_SCALES, MASSES, MODEL_KINDS, POSITIONS, VELOCITIES
 from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress
 

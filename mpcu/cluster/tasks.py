@@ -34,7 +34,7 @@ from mpcu.bench.explore import fmt_ci, load_runs, mean_ci, report
 from mpcu.evaluate import EvalJobConfig
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.store import read_curves
-from mpcu.learn.models import MODEL_KINDS
+from mpcu.learn.model_config import MODEL_KINDS
 from mpcu.learn.testsets import TESTSET_KINDS
 from mpcu.learn.train import TrainJobConfig
 from mpcu.plan.planners import PLANNERS

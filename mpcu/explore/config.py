@@ -7,7 +7,7 @@ import math
 
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
-from mpcu.learn.models import MODEL_KINDS
+from mpcu.learn.model_config import MODEL_KINDS
 
 STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local")
 """Registered exploration strategies (:mod:`mpcu.explore.strategies` documents each)."""

@@ -22,7 +22,8 @@ import torch
 from torch import nn
 
 from mpcu.checks import NonFiniteError
-from mpcu.learn.models import Dynamics, DynamicsModel, ModelConfig, TrainedModels, relative_inputs
+from mpcu.learn.model_config import ModelConfig
+from mpcu.learn.models import Dynamics, DynamicsModel, TrainedModels, relative_inputs
 from mpcu.learn.targets import Transitions
 from mpcu.learn.train import lr_at
 

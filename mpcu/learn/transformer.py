@@ -41,7 +41,8 @@ import math
 import torch
 from torch import nn
 
-from mpcu.learn.models import MODEL_FEATURES, Dynamics, ModelConfig, Normaliser, _mlp
+from mpcu.learn.model_config import MODEL_FEATURES, ModelConfig
+from mpcu.learn.models import Dynamics, Normaliser, _mlp
 
 HEADS = 4
 """Attention heads of every block (the width must be a multiple)."""

@@ -14,7 +14,7 @@ import torch
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
 from mpcu.envs.base import Env
-from mpcu.learn.models import (
+from mpcu.learn.model_config import (
     ACTION_TO,
     ATTENTIONS,
     INPUT_SCALES,
@@ -25,8 +25,8 @@ from mpcu.learn.models import (
     POSITIONS,
     VELOCITIES,
     ModelConfig,
-    TrainedModels,
 )
+from mpcu.learn.models import TrainedModels
 from mpcu.learn.targets import HeldoutPairs
 
 HEIGHT_CAP_SIZES = 1.5
@@ -64,12 +64,12 @@ class TrainConfig:
     layers: int = 3
     """Hidden layers of the dynamics model (the transformer's attention blocks: 2-3)."""
     action_to: str = "all"
-    """Which of the transformer's tokens see the action (:data:`mpcu.learn.models.ACTION_TO`): ``all``, or
+    """Which of the transformer's tokens see the action (:data:`mpcu.learn.model_config.ACTION_TO`): ``all``, or
     ``actuated``, only those of the rows the action acts on (``Env.actuated``: the ball, the joints;
-    :attr:`mpcu.learn.models.ModelConfig.action_categories`). The MLP sees it whole."""
+    :attr:`mpcu.learn.model_config.ModelConfig.action_categories`). The MLP sees it whole."""
     passes: int = 1
     """How many times the transformer applies its attention blocks, sharing their weights
-    (:attr:`mpcu.learn.models.ModelConfig.passes`); the MLP has none."""
+    (:attr:`mpcu.learn.model_config.ModelConfig.passes`); the MLP has none."""
     eval_every: int = 500
     """Steps between held-out evaluations."""
     model: str = "mlp"
@@ -80,35 +80,38 @@ class TrainConfig:
     windows per step, so each step still sees ``batch_size`` transitions)."""
     attention: str = "softmax"
     """The transformer's attention over the other objects, ``softmax`` or ``sigmoid``
-    (:attr:`mpcu.learn.models.ModelConfig.attention`); the MLP has none."""
+    (:attr:`mpcu.learn.model_config.ModelConfig.attention`); the MLP has none."""
     neighbour_radius: float = 0.0
     """The transformer's interaction radius in sizes of the scene's largest body (1.9: a stacked box's neighbours
     are the boxes on and under it, not the ones beyond), at one control step's lookahead
-    (:attr:`mpcu.learn.models.ModelConfig.neighbour_radius`); 0: every pair interacts. The MLP has none."""
+    (:attr:`mpcu.learn.model_config.ModelConfig.neighbour_radius`); 0: every pair interacts. The MLP has none."""
     height_cap: float = HEIGHT_CAP_SIZES
     """The transformer's height cap in sizes of the scene's largest body
-    (:attr:`mpcu.learn.models.ModelConfig.height_cap`): its tokens see any height above it as it, so the floor acts
-    only on what is near it; 0: no cap. The MLP has none."""
+    (:attr:`mpcu.learn.model_config.ModelConfig.height_cap`): its tokens see any height above it as it, so the
+    floor acts only on what is near it; 0: no cap. The MLP has none."""
     height_lookahead: float = 0.0
     """Control steps over which the capped height looks ahead along the row's downward velocity
-    (:attr:`mpcu.learn.models.ModelConfig.height_lookahead`), so a low cap still shows a falling box the floor it
+    (:attr:`mpcu.learn.model_config.ModelConfig.height_lookahead`), so a low cap still shows a falling box the floor it
     reaches within the step; 0: the height now."""
     positions: str = "learned"
-    """How the transformer predicts a position change (:data:`mpcu.learn.models.POSITIONS`): ``learned`` as every
+    """How the transformer predicts a position change (:data:`mpcu.learn.model_config.POSITIONS`): ``learned`` as every
     other feature's, or ``integrated``, the trapezoid of the velocity and the predicted next velocity over one
-    control step plus a learned residual (:attr:`mpcu.learn.models.ModelConfig.kinematic_dt`). The MLP learns it."""
+    control step plus a learned residual (:attr:`mpcu.learn.model_config.ModelConfig.kinematic_dt`). The MLP
+    learns it."""
     velocities: str = "decoded"
-    """How the transformer predicts a velocity change (:data:`mpcu.learn.models.VELOCITIES`): ``decoded`` from its
+    """How the transformer predicts a velocity change (:data:`mpcu.learn.model_config.VELOCITIES`): ``decoded`` from its
     token as every other feature's, or ``forces``: its own acceleration plus the floor's and antisymmetric pair
     forces over a learned mass per category, Newton's third law by construction
-    (:attr:`mpcu.learn.models.ModelConfig.pair_forces`; needs ``positions="integrated"`` and a scene of bodies)."""
+    (:attr:`mpcu.learn.model_config.ModelConfig.pair_forces`; needs ``positions="integrated"`` and a scene of
+    bodies)."""
     masses: str = "category"
-    """The pair forces' masses (``velocities="forces"``; :data:`mpcu.learn.models.MASSES`): one learned per category,
-    or that times ``exp`` of each row's ``wx`` (a planar scene's unused feature, where ``scripts/tower_mass_pilot.py``
-    writes each box's log mass factor; :attr:`mpcu.learn.models.ModelConfig.mass_feature`)."""
+    """The pair forces' masses (``velocities="forces"``; :data:`mpcu.learn.model_config.MASSES`): one learned per
+    category, or that times ``exp`` of each row's ``wx`` (a planar scene's unused feature, where
+    ``scripts/tower_mass_pilot.py`` writes each box's log mass factor;
+    :attr:`mpcu.learn.model_config.ModelConfig.mass_feature`)."""
     inputs: str = "linear"
-    """How the transformer scales its normalised inputs (:data:`mpcu.learn.models.INPUT_SCALES`): ``linear``, or
-    ``asinh``, logarithmic beyond about one spread (:attr:`mpcu.learn.models.ModelConfig.input_scale`). The MLP's
+    """How the transformer scales its normalised inputs (:data:`mpcu.learn.model_config.INPUT_SCALES`): ``linear``, or
+    ``asinh``, logarithmic beyond about one spread (:attr:`mpcu.learn.model_config.ModelConfig.input_scale`). The MLP's
     are linear."""
     input_noise: float = 0.0
     """Noise injection (as GNS, Sanchez-Gonzalez et al. 2020): each training input state gets Gaussian noise of

@@ -16,7 +16,8 @@ import torch
 
 from mpcu.checks import NonFiniteError
 from mpcu.envs.actions import ActionSpace
-from mpcu.learn.models import CuriosityModel, Dynamics, ModelConfig, relative_inputs
+from mpcu.learn.model_config import ModelConfig
+from mpcu.learn.models import CuriosityModel, Dynamics, relative_inputs
 from mpcu.learn.targets import planning_inputs, window_errors
 from mpcu.learn.train.config import TrainConfig
 from mpcu.learn.train.schedule import Reports, check_loss, lr_at, report_every

@@ -12,7 +12,8 @@ import torch
 
 from mpcu.envs import make_env
 from mpcu.envs.base import Env
-from mpcu.learn.models import ModelConfig, TrainedModels, make_dynamics, row_scales, to_model_state
+from mpcu.learn.model_config import ModelConfig
+from mpcu.learn.models import TrainedModels, make_dynamics, row_scales, to_model_state
 from mpcu.learn.targets import calibration, heldout_pairs, transitions
 from mpcu.learn.train.config import CheckpointFn, TrainConfig, TrainResult, TrainState, model_config_for
 from mpcu.learn.train.curiosity import fit_curiosity
