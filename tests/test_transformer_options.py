@@ -14,10 +14,11 @@ import pytest
 import torch
 
 from mpcu.envs import make_env
+from mpcu.learn.attention import SIGMOID_BIAS, neighbour_envelope
 from mpcu.learn.model_config import ModelConfig
 from mpcu.learn.models import adapt_to_scene, make_dynamics, to_model_state
 from mpcu.learn.train import TrainConfig, TrainResult, model_config_for, train
-from mpcu.learn.transformer import SIGMOID_BIAS, TransformerDynamics, neighbour_envelope
+from mpcu.learn.transformer import TransformerDynamics
 from mpcu.storage import Dataset, load_dataset, load_run, save_run
 from tests.support import TinyRuns, run_cli, state_dicts_equal
 
