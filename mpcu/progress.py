@@ -20,6 +20,8 @@ class Progress:
     """Which part of the job this is (``"dynamics"``, ``"curiosity"``, ...)."""
     unit: str = ""
     """What ``step`` and ``total`` count, plural (``"scenarios"``, ``"steps"``, ``"episodes"``); empty: unnamed."""
+    note: str = ""
+    """What is under way, in words, for a progress bar's postfix (a sweep's: its running runs' own progress)."""
 
 
 ProgressFn = Callable[[Progress], None]

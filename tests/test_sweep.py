@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from mpcu.cluster.sweep import (
     run_grid,
     sweep,
 )
+from mpcu.cluster.tasks import progress_file, read_progress
 from mpcu.envs import make_env
 from mpcu.explore.config import ExploreConfig
 from mpcu.explore.store import EXPLORE_FORMAT, load_state, read_curves
@@ -418,3 +420,37 @@ def test_a_bad_for_is_one_line_and_writes_nothing(given: str, message: str, tmp_
     twice = main(["sweep", "train", "--env", "tower2d", "--seeds", "1", "--for", "mlp:hidden=8", "--for",
                   "mlp:layers=1", "--out", str(tmp_path / "root")])
     assert twice == 2 and "mlp has its --for already" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- progress within a run
+
+
+def test_a_run_writes_its_progress_at_most_once_a_second_but_every_phase_end(tmp_path: Path) -> None:
+    report = progress_file(tmp_path, every_s=3600.0)
+    since = time.time()
+    report(Progress(step=0, total=10, phase="dynamics", unit="steps", metrics={"loss": 1.0}))
+    report(Progress(step=5, total=10, phase="dynamics", unit="steps", metrics={}))  # within the second: skipped
+    seen = read_progress(tmp_path, since=since)
+    assert seen is not None and (seen.phase, seen.step, seen.total, seen.unit) == ("dynamics", 0, 10, "steps")
+    report(Progress(step=10, total=10, phase="dynamics", unit="steps", metrics={}))  # the phase's end: written
+    assert (seen := read_progress(tmp_path, since=since)) is not None and seen.step == 10
+    report(Progress(step=0, total=4, phase="curiosity", unit="steps", metrics={}))  # a new phase: written
+    assert (seen := read_progress(tmp_path, since=since)) is not None and seen.phase == "curiosity"
+    assert read_progress(tmp_path, since=time.time() + 60) is None  # written before the sweep began: stale
+    assert read_progress(tmp_path / "none", since=0) is None
+
+
+def test_a_sweep_notes_how_far_its_runs_under_way_are(tmp_path: Path) -> None:
+    specs = grid(tmp_path, ["tower2d"], ["mlp"], 1, kind="train", **{**TRAIN, "steps": 400})
+    reports: list[Progress] = []
+    records = run_grid(specs, LocalExecutor(1), on_progress=reports.append, poll_s=0.05)
+    assert [r.status for r in records] == ["succeeded"]
+    notes = [p.note for p in reports if p.note]
+    dynamics = [n for n in notes if n.startswith("tower2d/mlp-s0 dynamics ")]
+    assert dynamics, notes  # the poller saw the run training, in this process as on a pool or Ray
+    step, total = dynamics[-1].split()[2].split("/")
+    assert total == "400" and 0 <= int(step) <= 400 and dynamics[-1].endswith(" steps")
+    assert all(p.step == 0 and p.total == 1 for p in reports if p.note)  # notes come before the run ends
+    assert (reports[-1].step, reports[-1].total, reports[-1].note) == (1, 1, "")
+    final = read_progress(specs[0].out)
+    assert final is not None and (final.phase, final.step, final.total) == ("scoring", 1, 1)

@@ -63,10 +63,14 @@ def progress_bar(desc: str, *, unit: str = "it") -> Iterator[Any]:
         if p.unit:
             bar.unit = p.unit
         bar.set_description(f"{desc} {p.phase}".strip())
-        if p.metrics:
+        if p.note:
+            bar.set_postfix_str(p.note, refresh=False)
+        elif p.metrics:
             bar.set_postfix({k: f"{v:.4g}" for k, v in p.metrics.items() if "heldout" in k or k == "lr"},
                             refresh=False)
         bar.update(p.step - bar.n)
+        if p.note:
+            bar.refresh()  # a note comes with no step: update(0) would not redraw
 
     try:
         yield on_progress

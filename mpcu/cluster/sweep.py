@@ -20,21 +20,24 @@ system failure (a worker or node lost, a broken process pool) is retried up to `
 in the run too when ``retry_exceptions`` (Ray's meaning of both: one budget). A run that still fails is recorded with
 its error; the others go on. The sweep ends with ``ROOT/manifest.json`` (every run: config, status, error, attempts,
 the node of each attempt, wall times; rewritten as each run ends) and its kind's table per scene
-(:func:`mpcu.cluster.tasks.report_kind`: explore's is the bench's). Progress leaves through ``on_progress``, one
-report per finished run.
+(:func:`mpcu.cluster.tasks.report_kind`: explore's is the bench's). Progress leaves through ``on_progress``: one
+report per finished run, and between them, every :data:`POLL_S` seconds, one whose ``note`` tells how far the runs
+under way are (each run's own ``progress.json``, :func:`mpcu.cluster.tasks.read_progress`), so a sweep of a few long
+runs does not sit at 0 for its whole length.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
 from mpcu.cluster.executors import Attempt, Executor
-from mpcu.cluster.tasks import Task, make_tasks, report_kind
+from mpcu.cluster.tasks import Task, make_tasks, read_progress, report_kind
 from mpcu.progress import Progress, ProgressFn
 from mpcu.storage import write_json
 
@@ -130,31 +133,68 @@ def _relative(path: Path, root: Path) -> str:
         return str(path)
 
 
+POLL_S = 2.0
+"""How often a sweep reads its unfinished runs' progress files for its progress note."""
+NOTE_RUNS = 3
+"""The most runs under way a progress note names (then ``+K more``)."""
+
+
+def progress_note(records: Sequence[RunRecord], *, since: float) -> str:
+    """How far each unfinished run written to since ``since`` (``time.time()``) is: ``ENV/NAME-sSEED phase
+    step/total unit``, runs ``; ``-separated, at most :data:`NOTE_RUNS` of them; empty when none is under way."""
+    parts = []
+    for record in records:
+        if record.status != "pending":
+            continue
+        p = read_progress(record.spec.out, since=since)
+        if p is not None:
+            parts.append(f"{record.spec.task.key} {p.phase} {p.step}/{p.total} {p.unit}".replace("  ", " ").strip())
+    more = f"; +{len(parts) - NOTE_RUNS} more" if len(parts) > NOTE_RUNS else ""
+    return "; ".join(parts[:NOTE_RUNS]) + more
+
+
 OnChange = Callable[["RunRecord | None", list["RunRecord"]], None]
 """Told of each run that ended (its record) and, once before any runs, of the whole grid (``None``)."""
 
 
 def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int = 2, retry_exceptions: bool = True,
-             on_progress: ProgressFn | None = None, on_change: OnChange | None = None) -> list[RunRecord]:
+             on_progress: ProgressFn | None = None, on_change: OnChange | None = None,
+             poll_s: float = POLL_S) -> list[RunRecord]:
     """Run every spec not :func:`finished` yet on ``executor``, retrying failed attempts (the module docstring).
 
-    ``on_progress`` gets one report per finished run (the reused ones first), ``on_change`` that run's record and
-    every record (the manifest's writer), and ``None`` with every record once before the first run starts.
+    ``on_progress`` gets one report per finished run (the reused ones first) and, every ``poll_s`` seconds while runs
+    are under way, one noting their progress (:func:`progress_note`; from another thread, never at once with the
+    others); ``on_change`` gets that run's record and every record (the manifest's writer), and ``None`` with every
+    record once before the first run starts.
     Returns the records in ``specs``' order; a failed run is a record, never an exception.
     """
     if max_retries < 0:
         raise ValueError(f"max_retries must be >= 0, got {max_retries}")
     records = [RunRecord(spec=s) for s in specs]
     done = 0
+    started = time.time()
+    reporting = threading.Lock()  # the poller's reports and the ended runs' never overlap
+    finished_grid = threading.Event()
+
+    def report(note: str = "") -> None:
+        if on_progress is None:
+            return
+        with reporting:
+            metrics = {s: float(sum(r.status == s for r in records)) for s in ("succeeded", "failed")}
+            on_progress(Progress(step=done, total=len(records), metrics=metrics, unit="runs", phase="runs",
+                                 note=note))
+
+    def poll() -> None:
+        while not finished_grid.wait(poll_s):
+            if note := progress_note(records, since=started):
+                report(note)
 
     def ended(record: RunRecord) -> None:
         nonlocal done
         done += 1
         if on_change is not None:
             on_change(record, records)
-        if on_progress is not None:
-            metrics = {s: float(sum(r.status == s for r in records)) for s in ("succeeded", "failed")}
-            on_progress(Progress(step=done, total=len(records), metrics=metrics, unit="runs", phase="runs"))
+        report()
 
     for record in records:
         if finished(record.spec):
@@ -163,6 +203,9 @@ def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int =
     if on_change is not None:  # before anything runs: a driver that dies leaves the grid on record
         on_change(None, records)
     pending: dict[Any, RunRecord] = {executor.submit(r.spec): r for r in records if r.status == "pending"}
+    poller = threading.Thread(target=poll, name="mpcu-sweep-progress", daemon=True)
+    if on_progress is not None and pending:
+        poller.start()
     try:
         while pending:
             for handle, attempt in executor.wait(pending.keys()):
@@ -178,6 +221,9 @@ def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int =
                     record.status = "failed"
                 ended(record)
     finally:
+        finished_grid.set()
+        if poller.is_alive():
+            poller.join()
         executor.close(list(pending))
     return records
 

@@ -14,7 +14,10 @@ it, and knows whether its directory already holds it finished:
 * :class:`EvaluateTask`: ``mpcu evaluate`` of an :class:`~mpcu.evaluate.EvalJobConfig` on a run directory (``run``,
   every node must see it) or the shipped model: ``summary.json``.
 
-A train or evaluate run writes ``task.json`` (its kind and config) first and its result last, so a directory with
+Every run writes its latest progress report to ``progress.json`` in its directory as it goes (:func:`progress_file`,
+at most once a second), where a sweep's driver reads it (:func:`read_progress`) on any executor: the run directory
+is where the driver looks anyway. A train or evaluate run writes ``task.json`` (its kind and config) first and its
+result last, so a directory with
 both holds a finished run, and a directory holding another config's run is refused, not overwritten. Each kind
 prints its own table per scene from the finished run directories under the root (mean and 95% interval over
 seeds): explore, the bench's table (:func:`mpcu.bench.explore.report`); train, the errors of each model kind;
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, ClassVar
@@ -38,12 +42,16 @@ from mpcu.learn.model_config import MODEL_KINDS
 from mpcu.learn.testsets import TESTSET_KINDS
 from mpcu.learn.train import TrainJobConfig
 from mpcu.plan.planners import PLANNERS
+from mpcu.progress import Progress, ProgressFn
 from mpcu.storage import config_json, same_config, write_json
 
 Printer = Callable[[str], None]
 TASK_FILE = "task.json"
 SCORES = "scores.json"
 SUMMARY = "summary.json"
+PROGRESS = "progress.json"
+PROGRESS_EVERY_S = 1.0
+"""A run rewrites its ``progress.json`` at most this often (and always at the end of a phase)."""
 TEST_SETS = TESTSET_KINDS
 
 
@@ -111,6 +119,35 @@ class Task:
         return self._is_mine(_read(out / TASK_FILE)) and _read(out / self.result_file) is not None
 
 
+def progress_file(out: Path, every_s: float = PROGRESS_EVERY_S) -> ProgressFn:
+    """An ``on_progress`` that writes each report to ``out/progress.json`` (atomically, with the wall-clock time it
+    was written), at most once every ``every_s`` seconds but always a phase's first and last report."""
+    last_s, last_phase = -float("inf"), None
+
+    def write(p: Progress) -> None:
+        nonlocal last_s, last_phase
+        now = time.monotonic()
+        if p.phase == last_phase and p.step < p.total and now - last_s < every_s:
+            return
+        last_s, last_phase = now, p.phase
+        write_json(out / PROGRESS, {**dataclasses.asdict(p), "metrics": dict(p.metrics), "written": time.time()})
+
+    return write
+
+
+def read_progress(out: Path, *, since: float = 0.0) -> Progress | None:
+    """The run's latest report in ``out/progress.json`` if it was written at or after ``since`` (``time.time()``
+    seconds; an earlier attempt's file is stale), else ``None``."""
+    blob = _read(out / PROGRESS)
+    if blob is None or not float(blob.get("written", 0)) >= since:
+        return None
+    try:
+        return Progress(step=int(blob["step"]), total=int(blob["total"]), phase=str(blob.get("phase", "")),
+                        unit=str(blob.get("unit", "")), metrics={})
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
 def _read(path: Path) -> dict[str, Any] | None:
     """A JSON object file, or ``None`` when it is absent or not one."""
     try:
@@ -138,7 +175,7 @@ class ExploreTask(Task):
     def run(self, out: Path) -> None:
         from mpcu.explore.loop import explore
 
-        explore(self.config, out)
+        explore(self.config, out, on_progress=progress_file(out))
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -185,14 +222,18 @@ class TrainTask(Task):
 
         cfg = self.config
         self._claim(out)
+        report = progress_file(out)
         data_path = Path(cfg.data) if cfg.data is not None else out / "dataset.npz"
         if cfg.data is None and not data_path.exists():
-            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path)
+            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path, on_progress=report)
         data = load_dataset(data_path)
         if data.meta["env"] != cfg.env:
             raise ValueError(f"dataset {data_path} is for {data.meta['env']}, not {cfg.env}")
-        result = train(data, cfg.train_config())
+        result = train(data, cfg.train_config(), on_progress=report)
         save_run(out, result.models, history=result.history, summary=result.summary)
+        scenes = (cfg.env, *self.score_envs)
+        report(Progress(step=0, total=len(scenes), phase="scoring", unit="scenes", metrics={}))
+
         def scores(env_name: str) -> dict[str, Any]:
             env = make_env(env_name)
             try:
@@ -203,8 +244,13 @@ class TrainTask(Task):
                     raise
                 return {"refused": str(exc)}
 
-        others = {"scenes": {name: scores(name) for name in self.score_envs}} if self.score_envs else {}
-        write_json(out / SCORES, {"train": result.summary, **scores(cfg.env), **others})
+        own = scores(cfg.env)
+        others: dict[str, Any] = {}
+        for k, name in enumerate(self.score_envs, start=1):
+            report(Progress(step=k, total=len(scenes), phase="scoring", unit="scenes", metrics={}))
+            others[name] = scores(name)
+        report(Progress(step=len(scenes), total=len(scenes), phase="scoring", unit="scenes", metrics={}))
+        write_json(out / SCORES, {"train": result.summary, **own, **({"scenes": others} if others else {})})
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -228,7 +274,8 @@ class EvaluateTask(Task):
         self._claim(out)
         models = load_run(cfg.run or default_run_dir(cfg.env))
         base = EvalConfig(**{f.name: getattr(cfg, f.name) for f in dataclasses.fields(EvalConfig)})
-        write_json(out / SUMMARY, {**evaluate(base, models).summary, "run": cfg.run})
+        summary = evaluate(base, models, on_progress=progress_file(out)).summary
+        write_json(out / SUMMARY, {**summary, "run": cfg.run})
 
 
 TASKS: dict[str, type[Task]] = {t.kind: t for t in (ExploreTask, TrainTask, EvaluateTask)}
