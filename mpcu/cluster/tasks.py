@@ -225,7 +225,8 @@ class TrainTask(Task):
         report = progress_file(out)
         data_path = Path(cfg.data) if cfg.data is not None else out / "dataset.npz"
         if cfg.data is None and not data_path.exists():
-            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path, on_progress=report)
+            generate(GenerateConfig(env=cfg.env, n=cfg.n, seed=cfg.seed), data_path,
+                     on_progress=lambda p: report(dataclasses.replace(p, phase=p.phase or "generate")))
         data = load_dataset(data_path)
         if data.meta["env"] != cfg.env:
             raise ValueError(f"dataset {data_path} is for {data.meta['env']}, not {cfg.env}")
