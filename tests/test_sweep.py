@@ -93,12 +93,15 @@ def test_a_ray_sweep_spreads_over_both_nodes_and_gives_the_local_curves(ray_clus
                 if name in n["Resources"]}
     reports: list[Progress] = []
     result = sweep(tmp_path, grid(tmp_path, ["tower2d"], STRATEGIES, 2, **TINY), RayExecutor(ray_cluster.address),
-                   on_progress=reports.append)
+                   on_progress=reports.append, poll_s=0.2)
     manifest = _manifest(tmp_path)
     assert [e["status"] for e in manifest["runs"]] == ["succeeded"] * 4
     assert {e["node"] for e in manifest["runs"]} == {node_ids["head"], node_ids["worker"]}
     assert manifest["executor"]["backend"] == "ray" and manifest["executor"]["nodes_alive"] == 2
-    assert [(p.step, p.total) for p in reports] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    assert [(p.step, p.total) for p in reports if not p.note] == [(1, 4), (2, 4), (3, 4), (4, 4)]
+    keys = {r.spec.task.key for r in result.records}
+    noted = [part.split()[0] for p in reports if p.note for part in p.note.split("; ") if not part.startswith("+")]
+    assert noted and set(noted) <= keys, noted  # the runs under way, read from the nodes' progress.json
     local_root = local.manifest.parent
     for record in result.records:
         key = record.spec.key

@@ -32,6 +32,7 @@ import numpy as np
 
 from mpcu.explore.config import STRATEGY_NAMES
 from mpcu.explore.store import read_curves
+from mpcu.progress import ProgressFn
 
 Printer = Callable[[str], None]
 SEEDS = 5
@@ -48,10 +49,11 @@ def run_dir(root: str | Path, env: str, strategy: str, seed: int) -> Path:
 
 
 def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *, workers: int = 1,
-            out: Printer = print, **overrides: Any) -> None:
+            out: Printer = print, on_progress: ProgressFn | None = None, **overrides: Any) -> None:
     """Run (or resume) every strategy x seed of ``env`` under ``root``, ``workers`` processes at once (the grid
-    runner of ``mpcu sweep``, :func:`mpcu.cluster.sweep.run_grid`, on local processes). A run that still fails after
-    its retries is reported, and the others go on."""
+    runner of ``mpcu sweep``, :func:`mpcu.cluster.sweep.run_grid`, on local processes; ``on_progress`` gets its
+    reports: finished runs, and notes of the runs under way). A run that still fails after its retries is reported,
+    and the others go on."""
     from mpcu.cluster.executors import LocalExecutor
     from mpcu.cluster.sweep import RunRecord, finished, grid, run_grid
 
@@ -67,7 +69,7 @@ def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *
         elif record.status == "failed":
             out(f"  failed {record.spec.out} after {len(record.attempts)} attempts: {record.error}")
 
-    run_grid(specs, LocalExecutor(workers), on_change=ended)
+    run_grid(specs, LocalExecutor(workers), on_change=ended, on_progress=on_progress)
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -256,12 +258,13 @@ def plot(runs: Runs, path: str | Path) -> None:
 
 def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "bench-explore",
                   strategies: Sequence[str] = STRATEGY_NAMES, seeds: int = SEEDS, workers: int = 2,
-                  plot_path: str | None = "bench-explore.png", rounds: int | None = None) -> None:
-    """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given), then print and
-    plot them."""
+                  plot_path: str | None = "bench-explore.png", rounds: int | None = None,
+                  on_progress: ProgressFn | None = None) -> None:
+    """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given; progress of each
+    scene's grid to ``on_progress``), then print and plot them."""
     overrides = {} if rounds is None else {"rounds": rounds}
     for env in envs:
-        run_all(root, env, strategies, seeds, workers=workers, out=out, **overrides)
+        run_all(root, env, strategies, seeds, workers=workers, out=out, on_progress=on_progress, **overrides)
         runs = load_runs(root, env)
         report(runs, out)
         if plot_path:

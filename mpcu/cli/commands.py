@@ -204,11 +204,14 @@ def bench_cmd(args: argparse.Namespace) -> None:
     from mpcu import bench
 
     if args.section and "explore" in args.section:
+        from tqdm import tqdm
+
         from mpcu.bench.explore import bench_explore
 
-        bench_explore(args.env or ["tower2d"], print, root=args.runs, strategies=args.strategy or STRATEGY_NAMES,
-                      seeds=args.seeds, workers=args.workers, rounds=args.rounds,
-                      plot_path=args.plot or "bench-explore.png")
+        with progress_bar("bench explore", unit="run") as on_progress:  # lines go through tqdm: the bar stays whole
+            bench_explore(args.env or ["tower2d"], tqdm.write, root=args.runs,
+                          strategies=args.strategy or STRATEGY_NAMES, seeds=args.seeds, workers=args.workers,
+                          rounds=args.rounds, plot_path=args.plot or "bench-explore.png", on_progress=on_progress)
         args.section = [s for s in args.section if s != "explore"]
         if not args.section:
             return

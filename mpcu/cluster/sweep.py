@@ -256,7 +256,7 @@ def read_manifest(root: str | Path) -> dict[str, Any] | None:
 
 
 def sweep(root: str | Path, specs: Sequence[RunSpec], executor: Executor, *, max_retries: int = 2,
-          retry_exceptions: bool = True, on_progress: ProgressFn | None = None) -> SweepResult:
+          retry_exceptions: bool = True, on_progress: ProgressFn | None = None, poll_s: float = POLL_S) -> SweepResult:
     """Run (or resume) ``specs`` (:func:`grid`, one kind) under ``root`` on ``executor``, write ``ROOT/manifest.json``
     and build each scene's table (the module docstring). A failed run is in the result and the manifest, not raised.
 
@@ -288,7 +288,7 @@ def sweep(root: str | Path, specs: Sequence[RunSpec], executor: Executor, *, max
             **counts, "runs": [r.to_json(root) for r in records]})
 
     records = run_grid(specs, executor, max_retries=max_retries, retry_exceptions=retry_exceptions,
-                       on_progress=on_progress, on_change=write)
+                       on_progress=on_progress, on_change=write, poll_s=poll_s)
     write(None, records)
     tables: list[str] = []
     figures: dict[str, dict[str, Any]] = {}
