@@ -170,6 +170,8 @@ def run_grid(specs: Sequence[RunSpec], executor: Executor, *, max_retries: int =
     """
     if max_retries < 0:
         raise ValueError(f"max_retries must be >= 0, got {max_retries}")
+    if not poll_s > 0:
+        raise ValueError(f"poll_s must be > 0 seconds, got {poll_s}")
     records = [RunRecord(spec=s) for s in specs]
     done = 0
     started = time.time()
