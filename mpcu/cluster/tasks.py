@@ -130,7 +130,9 @@ def progress_file(out: Path, every_s: float = PROGRESS_EVERY_S) -> ProgressFn:
         if p.phase == last_phase and p.step < p.total and now - last_s < every_s:
             return
         last_s, last_phase = now, p.phase
-        write_json(out / PROGRESS, {**dataclasses.asdict(p), "metrics": dict(p.metrics), "written": time.time()})
+        fields = {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}  # metrics may be any Mapping
+        metrics = {k: float(v) for k, v in p.metrics.items()}  # numpy scalars too
+        write_json(out / PROGRESS, {**fields, "metrics": metrics, "written": time.time()})
 
     return write
 
