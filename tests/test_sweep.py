@@ -432,7 +432,7 @@ def test_a_bad_for_is_one_line_and_writes_nothing(given: str, message: str, tmp_
 def test_a_run_writes_its_progress_at_most_once_a_second_but_every_phase_end(tmp_path: Path) -> None:
     report = progress_file(tmp_path, every_s=3600.0)
     since = time.time()
-    report(Progress(step=0, total=10, phase="dynamics", unit="steps", metrics={"loss": np.float32(0.5)}))
+    report(Progress(step=0, total=10, phase="dynamics", unit="steps", metrics={"loss": np.float32(0.5)}))  # type: ignore[dict-item]
     report(Progress(step=5, total=10, phase="dynamics", unit="steps", metrics={}))  # within the second: skipped
     seen = read_progress(tmp_path, since=since)
     assert seen is not None and (seen.phase, seen.step, seen.total, seen.unit) == ("dynamics", 0, 10, "steps")
