@@ -221,9 +221,11 @@ def test_a_full_disk_is_reported_and_nothing_is_corrupted(small_disk: Path) -> N
     with server(data, log_dir=small_disk.parent, MPCU_MIN_FREE_BYTES="0") as (_, c):
         first = c.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 30}}).json()
         wait(c, first["id"], lambda j: j["status"] == "succeeded")
-        # A job that runs out of room while it writes its dataset (about 90 MB, on 24 MiB).
+        # A job that runs out of room while it writes its dataset (about 90 MB, with 3 MiB left: a few 1 MB
+        # chunks in, so the test does not wait for thousands of scenarios to be simulated first).
+        fill(small_disk, leave=3 << 20)
         big = c.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 20000,
-                                                                         "chunk": 2048}}).json()
+                                                                         "chunk": 256}}).json()
         failed = wait(c, big["id"], lambda j: j["status"] == "failed", timeout=180)
         assert "disk is full" in failed["error"], failed["error"]
         assert str(data) not in failed["error"]  # no absolute server paths
