@@ -186,7 +186,7 @@ def test_scene_draws_and_takes_a_mouse_drag(scene_server: Any, scene_browser: Br
     x, y = _project(session.client.camera, grip)
     page.mouse.move(x, y)
     page.mouse.down()
-    for step in range(1, 11):
+    for step in (3, 6, 10):  # 120 pixels in three moves: each waits for a software-rendered frame
         page.mouse.move(x + 12 * step, y)
         page.wait_for_timeout(30)
     page.mouse.up()

@@ -68,7 +68,7 @@ def test_an_arm_scene_takes_a_mouse_drag_and_animates_its_iterates(scene_server:
     step = (np.asarray(far) - np.asarray((x, y))) / 10  # screen pixels per cm of +x
     page.mouse.move(x, y)
     page.mouse.down()
-    for k in range(1, 11):
+    for k in (2.5, 5.0, 7.5, 10.0):  # 10 cm in four moves: each waits for a software-rendered frame
         page.mouse.move(x + step[0] * k, y + step[1] * k)
         page.wait_for_timeout(30)
     page.mouse.up()
