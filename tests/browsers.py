@@ -26,6 +26,32 @@ CHROMIUM_ARGS = [
     "--disable-component-update", "--no-first-run",
 ]
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost"})
+FRAME_INTERVAL_MS = 100
+"""Every page draws at most one animation frame per this many ms (10 per second, not the display's 60): software WebGL
+draws each frame on the CPU, and at 60 a 3-D view kept Chromium's main thread busy enough that a click waited 19 s
+for it on two shared cores. What is drawn is unchanged, only how often (``requestAnimationFrame``, init script)."""
+THROTTLE_FRAMES = f"""(() => {{
+  const raf = window.requestAnimationFrame.bind(window), caf = window.cancelAnimationFrame.bind(window);
+  const pending = new Map();
+  let last = 0, next = 1;
+  window.requestAnimationFrame = (callback) => {{
+    const id = next++, wait = Math.max(0, last + {FRAME_INTERVAL_MS} - performance.now());
+    const timer = setTimeout(() => pending.set(id, {{frame: raf((t) => {{
+      pending.delete(id);
+      last = performance.now();
+      callback(t);
+    }})}}), wait);
+    pending.set(id, {{timer}});
+    return id;
+  }};
+  window.cancelAnimationFrame = (id) => {{
+    const p = pending.get(id);
+    if (p === undefined) return;
+    if (p.timer !== undefined) clearTimeout(p.timer);
+    if (p.frame !== undefined) caf(p.frame);
+    pending.delete(id);
+  }};
+}})();"""
 SCENE_VIEWPORT = (960, 640)
 """The page size of a test of a 3-D view (viser's scene, rerun's viewer): software WebGL draws every pixel on the CPU,
 and such a test needs the drawing, not its size. Measured: the arm scene's test took 65 s at 1440 x 900 and 38 s
@@ -79,6 +105,7 @@ def hermetic_browser(profile_dir: Path, *, viewport: tuple[int, int] = (1440, 90
             viewport={"width": width, "height": height})
         try:
             context.route("**/*", only_loopback)
+            context.add_init_script(THROTTLE_FRAMES)
             yield Browser(context=context, blocked=blocked, requested=requested)
         finally:
             context.close()
