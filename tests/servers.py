@@ -113,7 +113,7 @@ def start_checkpointed_train(client: httpx.Client, data_dir: Path, *, curiosity_
     gen = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 40}}).json()
     wait(client, gen["id"], lambda j: j["status"] == "succeeded")
     train = client.post("/api/jobs", json={"kind": "train", "config": {
-        "env": "tower2d", "data": gen["id"], "steps": 8000, "curiosity_steps": curiosity_steps, "eval_every": 100,
+        "env": "tower2d", "data": gen["id"], "steps": 3000, "curiosity_steps": curiosity_steps, "eval_every": 100,
         "hidden": 32, "batch_size": 32}}).json()
     state = data_dir / "jobs" / train["id"] / "train_state.pt"
     wait(client, train["id"], lambda j: j["progress"].get("step", 0) >= 300 and state.exists())
