@@ -21,6 +21,16 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def exchange(port: int, data: bytes, *, timeout_s: float = 5.0) -> bytes:
+    """Send ``data`` on a fresh connection and read until the gateway closes it."""
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as sock:
+        sock.sendall(data)
+        chunks = []
+        while chunk := sock.recv(65536):
+            chunks.append(chunk)
+    return b"".join(chunks)
+
+
 BIND_RACE = "address already in use"
 """What a server logs when a port :func:`free_port` found free was taken before the server bound it (another
 process's loopback connection may use it as its own ephemeral port meanwhile)."""

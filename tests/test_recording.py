@@ -34,7 +34,7 @@ from app.viewer import LiveViewer, rerun_cli
 from mpcu.envs import make_env
 from mpcu.sim import Simulator
 from mpcu.state import quat_to_matrix, quat_to_rpy
-from tests.servers import stop
+from tests.servers import free_port, stop
 
 Array = npt.NDArray[np.floating[Any]]
 
@@ -46,14 +46,6 @@ METRIC_KEYS = (
     "dynamics_loss", "heldout_dynamics_loss", "dynamics_pose_error", "heldout_dynamics_pose_error",
     "curiosity_loss", "heldout_curiosity_loss", "lr",
 )  # fmt: skip
-
-
-def free_port() -> int:
-    """A loopback port nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        port: int = sock.getsockname()[1]
-        return port
 
 
 def port_open(port: int) -> bool:
