@@ -16,10 +16,13 @@ feature 0 (``x``), its angular velocity (rad/s) in feature 3 (``vx``), zeros els
 from __future__ import annotations
 
 import enum
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
-import torch
+
+if TYPE_CHECKING:  # imported where it is used: the scenes and the CLI's parser need no torch
+    import torch
 
 FloatArray = npt.NDArray[np.floating]
 
@@ -124,6 +127,8 @@ def rpy_to_rot6d(rpy: torch.Tensor) -> torch.Tensor:
     Returns:
         ``[..., 6]``: ``R[:, 0]`` then ``R[:, 1]``.
     """
+    import torch
+
     cr, sr = torch.cos(rpy[..., 0]), torch.sin(rpy[..., 0])
     cp, sp = torch.cos(rpy[..., 1]), torch.sin(rpy[..., 1])
     cy, sy = torch.cos(rpy[..., 2]), torch.sin(rpy[..., 2])

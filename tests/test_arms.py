@@ -12,6 +12,7 @@ import torch
 
 from mpcu.envs import Layout, make_env
 from mpcu.envs._arm import ArmEnv
+from mpcu.envs.actions import held_ctrl
 from mpcu.envs.base import Env, PushScene
 from mpcu.sim import simulate
 from mpcu.state import ANGVEL, CATEGORY, JOINT_DQ, JOINT_Q, LINVEL, N_FEATURES, POS, Category
@@ -209,6 +210,21 @@ def test_action_check_rejects_torques_past_the_limits(name: str) -> None:
     sample[3, 5, -1] = 1.01 * space.limit[-1]
     with pytest.raises(ValueError, match=f"{space.names[-1]}.*past the limit"):
         space.check(sample)
+
+
+@pytest.mark.parametrize("name", ["tower2d", *ARMS])
+def test_simulated_controls_are_the_models_per_step_actions_held(name: str) -> None:
+    # What MuJoCo is driven with (numpy) is what the models see (torch), each control step's action held over its
+    # physics steps; after the last action step (tower2d: a push of 2 control steps in a scenario of 20), zeros.
+    space = make_env(name, horizon=None if name == "tower2d" else 3).action_space
+    action = space.sample(4, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    held = held_ctrl(space, action.numpy(), 5)
+    assert held.shape == (4, space.steps * 5, space.dim)
+    np.testing.assert_array_equal(held[:, ::5], space.per_step(action).numpy())
+    np.testing.assert_array_equal(held[:, 4::5], held[:, ::5])
+    acted = space.horizon * space.hold * 5
+    assert held[:, :acted].all() and not held[:, acted:].any()
+    assert name != "tower2d" or acted < held.shape[1]
 
 
 @pytest.mark.parametrize("name", ARMS)

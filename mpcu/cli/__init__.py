@@ -182,20 +182,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``mpcu`` console script."""
-    from mpcu.evaluate import CasesError
-    from mpcu.storage import CheckpointError, DatasetError
-
     args = build_parser().parse_args(argv)
     try:
         status = args.func(args)  # None, or a command's own exit status (sweep: 1 if a run failed)
-    except (CliError, CasesError, CheckpointError, DatasetError, ValueError, OSError, ImportError) as exc:
-        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        sys.stderr.write(f"mpcu: error: {message}\n")
-        return EXIT_USAGE
     except KeyboardInterrupt:
         sys.stderr.write("mpcu: interrupted\n")
         return 130
+    except Exception as exc:
+        if not isinstance(exc, _user_errors()):
+            raise
+        message = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        sys.stderr.write(f"mpcu: error: {message}\n")
+        return EXIT_USAGE
     return int(status or 0)
+
+
+def _user_errors() -> tuple[type[Exception], ...]:
+    """What a user's input can cause, so one line on stderr and not a traceback. Imported once a command has
+    failed (by then it has imported them): the parser, and so ``mpcu --help``, start without torch."""
+    from mpcu.evaluate import CasesError
+    from mpcu.storage import CheckpointError, DatasetError
+
+    return (CliError, CasesError, CheckpointError, DatasetError, ValueError, OSError, ImportError)
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ from typing import Any, NoReturn
 from tqdm import tqdm
 
 from mpcu.learn.model_config import ACTION_TO, ATTENTIONS, INPUT_SCALES, MASSES, MODEL_KINDS, POSITIONS, VELOCITIES
-from mpcu.plan.planners import PLANNERS
+from mpcu.plan.names import PLANNER_NAMES
 from mpcu.progress import Progress
 
 EXIT_USAGE = 2
@@ -147,7 +147,7 @@ def model_options(parser: argparse.ArgumentParser, scenes: Sequence[str], *, pla
     the run directory (the scene's shipped model by default; with ``ensemble``, ``--run`` repeated: a list)."""
     parser.add_argument("--env", required=True, choices=scenes, help="the scene")
     if planner:
-        parser.add_argument("--planner", required=True, choices=sorted(PLANNERS), help="how actions are searched")
+        parser.add_argument("--planner", required=True, choices=sorted(PLANNER_NAMES), help="how actions are searched")
     if ensemble:
         parser.add_argument("--run", action="append", help="run directory (default: the shipped model); repeated, "
                             "the runs as one model, each step the mean of their predicted next states")

@@ -24,11 +24,11 @@ from mpcu.cli.common import (
     resources,
     train_options,
 )
-from mpcu.cluster.tasks import AXIS_NAMES, TASKS
+from mpcu.cluster.axes import AXIS_NAMES
 from mpcu.envs import SCENE_NAMES
 
 AXES = {"explore": "--strategies", "train": "--models", "evaluate": "--planners"}
-"""Each kind's axis flag (its values: :data:`mpcu.cluster.tasks.AXIS_NAMES`)."""
+"""Each kind's axis flag (its values: :data:`mpcu.cluster.axes.AXIS_NAMES`)."""
 
 
 def kind_options() -> dict[str, list[Option]]:
@@ -67,7 +67,7 @@ def add_parser(sub: Any) -> None:
                        "go on. Ends with the kind's table per scene (mean and 95%% interval over seeds) and "
                        "ROOT/manifest.json (every run: config, status, error, attempts, node, wall time); exit status "
                        "1 if a run failed. On Ray, ROOT must be a path every node sees (shared storage).")
-    w.add_argument("kind", nargs="?", choices=list(TASKS), default="explore", help="what each run is")
+    w.add_argument("kind", nargs="?", choices=list(AXIS_NAMES), default="explore", help="what each run is")
     w.add_argument("--env", required=True, action="append", choices=SCENE_NAMES, help="a scene; repeatable")
     for kind, flag in AXES.items():
         names = AXIS_NAMES[kind]

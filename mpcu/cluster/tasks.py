@@ -35,13 +35,12 @@ from typing import Any, ClassVar
 
 from mpcu.bench import _table as table
 from mpcu.bench.explore import fmt_ci, load_runs, mean_ci, report
+from mpcu.cluster.axes import AXIS_NAMES
 from mpcu.evaluate import EvalJobConfig
-from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
+from mpcu.explore.config import ExploreConfig
 from mpcu.explore.store import read_curves
-from mpcu.learn.model_config import MODEL_KINDS
 from mpcu.learn.testsets import TESTSET_KINDS
 from mpcu.learn.train import TrainJobConfig
-from mpcu.plan.planners import PLANNERS
 from mpcu.progress import Progress, ProgressFn
 from mpcu.storage import config_json, same_config, write_json
 
@@ -282,9 +281,8 @@ class EvaluateTask(Task):
 
 
 TASKS: dict[str, type[Task]] = {t.kind: t for t in (ExploreTask, TrainTask, EvaluateTask)}
-AXIS_NAMES: dict[str, tuple[str, ...]] = {"explore": STRATEGY_NAMES, "train": MODEL_KINDS,
-                                          "evaluate": tuple(sorted(PLANNERS))}
-"""Each kind's axis values, in the order its table lists them."""
+if tuple(TASKS) != tuple(AXIS_NAMES):  # the kinds the CLI offers before it imports any run
+    raise ImportError(f"mpcu.cluster.axes.AXIS_NAMES {tuple(AXIS_NAMES)} must list the kinds {tuple(TASKS)}")
 
 
 # ---------------------------------------------------------------- the tables

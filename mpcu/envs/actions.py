@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-import torch
 
 from mpcu.state import FloatArray
+
+if TYPE_CHECKING:  # the torch methods import it when called: a scene, its sampling and `mpcu --help` need no torch
+    import torch
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -57,10 +59,14 @@ class ActionSpace:
     @property
     def scale(self) -> torch.Tensor:
         """``[A]`` the natural unit of each dimension (the ball's radius; the box's bounds), float32."""
+        import torch
+
         return self.bound(torch.float32)
 
     def bound(self, dtype: torch.dtype) -> torch.Tensor:
         """``[A]`` :attr:`scale` in ``dtype``, rounded from the exact limits (float64 stays exact)."""
+        import torch
+
         bound = self.limit * self.dim if self.shape == "ball" else self.limit
         return torch.tensor(bound, dtype=dtype)
 
@@ -78,16 +84,21 @@ class ActionSpace:
             norm = action.norm(dim=-1, keepdim=True).clamp_min(1e-12)
             projected: torch.Tensor = action * (self.limit[0] / norm).clamp(max=1.0)
             return projected
+        import torch
+
         bound = self.bound(action.dtype)
         return torch.maximum(torch.minimum(action, bound), -bound)
 
-    def sample(self, n: int, *, generator: torch.Generator, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def sample(self, n: int, *, generator: torch.Generator, dtype: torch.dtype | None = None) -> torch.Tensor:
         """``n`` random feasible actions ``[n, H, A]``.
 
         A ball: every step uniform in the ball. A box: Gaussian coloured noise along ``H``
         (power spectrum ``~ 1/f^noise_beta``, as iCEM, Pinneri et al. 2020), unit variance,
         times ``noise_scale * limit``, clipped to the box: smooth torque sweeps, not jitter.
         """
+        import torch
+
+        dtype = torch.float32 if dtype is None else dtype
         shape = (n, self.horizon, self.dim)
         if n == 0:
             return torch.zeros(shape, dtype=dtype)
@@ -109,6 +120,8 @@ class ActionSpace:
 
     def per_step(self, action: torch.Tensor) -> torch.Tensor:
         """The action at each control step, ``[B, T, A]``, from actions ``[B, H, A]`` (differentiable)."""
+        import torch
+
         held = action.repeat_interleave(self.hold, dim=1)
         pad = self.steps - held.shape[1]
         if pad == 0:
@@ -158,5 +171,6 @@ class ActionSpace:
 
 def held_ctrl(space: ActionSpace, action: FloatArray, steps_per_control: int) -> FloatArray:
     """Controls ``[B, T * steps_per_control, A]``: each control step's action held over its physics steps."""
-    per_step = space.per_step(torch.from_numpy(np.asarray(action, dtype=np.float64))).numpy()
+    held = np.repeat(np.asarray(action, dtype=np.float64), space.hold, axis=1)  # as :meth:`ActionSpace.per_step`
+    per_step = np.pad(held, ((0, 0), (0, space.steps - held.shape[1]), (0, 0)))
     return np.repeat(per_step, steps_per_control, axis=1)

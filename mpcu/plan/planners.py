@@ -44,6 +44,7 @@ from mpcu.plan.base import (
     default_budget,
     gradient_budget,
 )
+from mpcu.plan.names import PLANNER_NAMES
 from mpcu.plan.peers import ICEMPlanner, MPPIPlanner
 
 
@@ -211,6 +212,8 @@ PLANNERS: dict[str, Planner] = {
     p.name: p
     for p in (GradientPlanner(), RandomPlanner(), SamplingPlanner(), CEMPlanner(), MPPIPlanner(), ICEMPlanner())
 }
+if tuple(PLANNERS) != PLANNER_NAMES:  # the names the CLI offers before it imports any planner
+    raise ImportError(f"mpcu.plan.names.PLANNER_NAMES {PLANNER_NAMES} must list the planners {tuple(PLANNERS)}")
 
 
 def make_planner(name: str) -> Planner:

@@ -18,6 +18,9 @@ The modules: :mod:`~mpcu.learn.train.config` (what a run is asked and hands back
 learning rate, the divergence check, the progress reports).
 """
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from mpcu.learn.train.config import (
     PHASES,
     PRESET_OVERRIDES,
@@ -29,9 +32,23 @@ from mpcu.learn.train.config import (
     default_preset,
     model_config_for,
 )
-from mpcu.learn.train.dynamics import rollout_loss
-from mpcu.learn.train.run import train
-from mpcu.learn.train.schedule import REPORT_POINTS, lr_at, report_every
+
+if TYPE_CHECKING:
+    from mpcu.learn.train.dynamics import rollout_loss
+    from mpcu.learn.train.run import train
+    from mpcu.learn.train.schedule import REPORT_POINTS, lr_at, report_every
+
+_NEEDS_TORCH = {"rollout_loss": "dynamics", "train": "run", "REPORT_POINTS": "schedule", "lr_at": "schedule",
+                "report_every": "schedule"}
+"""The names that import torch, each from its module, on first use (PEP 562): the configs above need none, so
+the CLI's parser and a lab job's validation start without it."""
+
+
+def __getattr__(name: str) -> Any:
+    if name in _NEEDS_TORCH:
+        return getattr(importlib.import_module(f"{__name__}.{_NEEDS_TORCH[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "PHASES", "PRESET_OVERRIDES", "REPORT_POINTS", "CheckpointFn", "TrainConfig", "TrainJobConfig", "TrainResult",

@@ -7,9 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import Any
-
-import torch
+from typing import TYPE_CHECKING, Any
 
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
@@ -26,8 +24,12 @@ from mpcu.learn.model_config import (
     VELOCITIES,
     ModelConfig,
 )
-from mpcu.learn.models import TrainedModels
-from mpcu.learn.targets import HeldoutPairs
+
+if TYPE_CHECKING:  # only the results' types: a config (the CLI's help, a lab job's validation) needs no torch
+    import torch
+
+    from mpcu.learn.models import TrainedModels
+    from mpcu.learn.targets import HeldoutPairs
 
 HEIGHT_CAP_SIZES = 1.5
 """The transformer's height cap (:attr:`ModelConfig.height_cap`) in sizes of the scene's largest body: the floor
