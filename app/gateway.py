@@ -15,17 +15,14 @@ import asyncio
 import collections
 import contextlib
 import dataclasses
-import http
-import re
 import threading
 from collections.abc import Callable, Iterable
 from types import TracebackType
 
-from app.security import AccessPolicy, Decision, header, without_token
+from app import http_heads as heads
+from app.http_heads import RequestHead
+from app.security import AccessPolicy, Decision, without_token
 
-_TOKEN = re.compile(r"^[!#$%&'*+.^_`|~0-9A-Za-z-]+$")
-_HOP_BY_HOP = frozenset({"connection", "keep-alive", "proxy-connection", "te", "trailer", "transfer-encoding",
-                         "upgrade", "proxy-authorization", "http2-settings"})
 _CHUNK = 64 * 1024
 
 
@@ -41,29 +38,6 @@ class Upstream:
     port: int
 
 
-@dataclasses.dataclass(frozen=True)
-class RequestHead:
-    """One parsed HTTP/1.x request line and its headers."""
-
-    method: str
-    target: str
-    version: str
-    headers: tuple[tuple[str, str], ...]
-
-    @property
-    def path(self) -> str:
-        return self.target.partition("?")[0]
-
-    def header(self, name: str) -> str | None:
-        return header(self.headers, name)
-
-    @property
-    def upgrade(self) -> bool:
-        """Whether it asks for a websocket (other upgrades, such as h2c, are dropped and served as plain HTTP)."""
-        connection = {t.strip().lower() for t in (self.header("connection") or "").split(",")}
-        return "upgrade" in connection and (self.header("upgrade") or "").strip().lower() == "websocket"
-
-
 Route = Callable[[RequestHead], "Upstream | Decision"]
 """Maps a request that passed the policy to its upstream, or to a refusal."""
 
@@ -76,55 +50,6 @@ def forward_to(upstream: Upstream, *, methods: Iterable[str] = ("GET", "HEAD")) 
         return upstream if head.method in allowed else Decision(405, f"{head.method} is not served here")
 
     return route
-
-
-def parse_head(raw: bytes) -> RequestHead | None:
-    """The request head ``raw`` (up to and including the blank line), or ``None`` when it is not strict HTTP/1.x.
-
-    Strict: CRLF line ends only, no folded or nameless header lines, an origin-form target (``/...``).
-    """
-    lines = raw.decode("latin-1").removesuffix("\r\n\r\n").split("\r\n")
-    parts = lines[0].split(" ")
-    if len(parts) != 3:
-        return None
-    method, target, version = parts
-    if version not in ("HTTP/1.1", "HTTP/1.0") or not _TOKEN.match(method) or not target.startswith("/"):
-        return None
-    headers: list[tuple[str, str]] = []
-    for line in lines[1:]:
-        name, sep, value = line.partition(":")
-        if not sep or not _TOKEN.match(name) or "\r" in value or "\n" in value or "\0" in value:
-            return None
-        headers.append((name, value.strip(" \t")))
-    if any(c in target for c in "\r\n\0 "):
-        return None
-    return RequestHead(method=method, target=target, version=version, headers=tuple(headers))
-
-
-def _response(status: int, reason: str = "", headers: Iterable[tuple[str, str]] = (), *, body: bool = True) -> bytes:
-    text = (reason + "\n").encode() if reason and body else b""
-    lines = [f"HTTP/1.1 {status} {http.HTTPStatus(status).phrase}", "Content-Type: text/plain; charset=utf-8",
-             f"Content-Length: {len(text)}", "Connection: close", *(f"{k}: {v}" for k, v in headers)]
-    return ("\r\n".join(lines) + "\r\n\r\n").encode("latin-1") + text
-
-
-def _closing(response: bytes) -> bytes:
-    """A response head with its connection headers replaced by ``Connection: close``."""
-    lines = response.decode("latin-1").removesuffix("\r\n\r\n").split("\r\n")
-    kept = [line for line in lines[1:]
-            if line.partition(":")[0].strip().lower() not in ("connection", "keep-alive", "proxy-connection")]
-    return ("\r\n".join([lines[0], *kept, "Connection: close"]) + "\r\n\r\n").encode("latin-1")
-
-
-def _content_length(response: bytes) -> int | None:
-    """The ``Content-Length`` of a response head, or ``None`` (chunked, or until the upstream closes)."""
-    for line in response.decode("latin-1").split("\r\n")[1:]:
-        name, _, value = line.partition(":")
-        if name.strip().lower() == "transfer-encoding":
-            return None
-        if name.strip().lower() == "content-length" and value.strip().isdigit():
-            return int(value.strip())
-    return None
 
 
 class Gateway:
@@ -299,7 +224,7 @@ class Gateway:
             return None  # the client went away
         except TimeoutError:
             return await self._refuse(reader, writer, "?", "?", Decision(408, "request head not received in time"))
-        head = parse_head(raw)
+        head = heads.parse_head(raw)
         if head is None:
             return await self._refuse(reader, writer, "?", "?", Decision(400, "malformed request (HTTP/1.1 only)"))
         lengths = {v.strip() for k, v in head.headers if k.lower() == "content-length"}
@@ -322,7 +247,7 @@ class Gateway:
                 asyncio.open_connection(target.host, target.port, limit=self.max_header_bytes * 2),
                 self.connect_timeout_s)
         except (OSError, TimeoutError):
-            writer.write(_response(502, f"the {self.name} server is not answering"))
+            writer.write(heads.response(502, f"the {self.name} server is not answering"))
             return None
         try:
             await self._forward(head, lengths.pop() if lengths else "0", reader, writer, up_reader, up_writer)
@@ -332,7 +257,7 @@ class Gateway:
     async def _refuse(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, method: str, path: str,
                       decision: Decision, *, body: bool = True, linger_s: float = 1.0) -> None:
         self.log.append((method, path, decision.status))
-        writer.write(_response(decision.status, decision.reason, decision.headers, body=body))
+        writer.write(heads.response(decision.status, decision.reason, decision.headers, body=body))
         await writer.drain()
         # Read (and drop) what the client is still sending for a moment: closing with unread input makes the
         # kernel reset the connection, and the client would see the reset instead of the refusal.
@@ -348,7 +273,7 @@ class Gateway:
                        up_writer: asyncio.StreamWriter) -> None:
         named = {t.strip().lower() for t in (head.header("connection") or "").split(",")}
         headers = [(k, v) for k, v in self.policy.strip_credentials(head.headers)
-                   if k.lower() not in _HOP_BY_HOP and k.lower() not in named]
+                   if k.lower() not in heads.HOP_BY_HOP and k.lower() not in named]
         if head.upgrade:
             headers += [("Connection", "Upgrade"), ("Upgrade", "websocket")]
         else:
@@ -364,7 +289,7 @@ class Gateway:
                 await self._send(writer, response)
                 await self._first_of(self._copy(reader, up_writer), self._copy(up_reader, writer, count=True))
                 return
-            await self._send(writer, _closing(response))
+            await self._send(writer, heads.closing(response))
             await self._first_of(self._copy(up_reader, writer, count=True), self._until_closed(reader))
             return
         # One request per connection: the response runs until the upstream closes, or the client does.
@@ -380,12 +305,12 @@ class Gateway:
             if not interim and self.response_headers is not None and (extra := self.response_headers(head)):
                 added = "".join(f"{k}: {v}\r\n" for k, v in extra).encode("latin-1")
                 response = response[:-2] + added + b"\r\n"
-            await self._send(writer, response if interim else _closing(response))
+            await self._send(writer, response if interim else heads.closing(response))
             if not interim:
                 break
         if head.method == "HEAD" or status in (b"204", b"304"):
             return
-        length = _content_length(response)
+        length = heads.content_length(response)
         await self._copy(up_reader, writer, limit=length, count=True, timed=False)
 
     async def _send(self, writer: asyncio.StreamWriter, data: bytes) -> None:

@@ -12,7 +12,8 @@ from fastapi import Depends, HTTPException, Request
 
 from app.db import JobStore, Status, StoreFullError
 from app.feed import JobFeed
-from app.gateway import Gateway, GatewayError, RequestHead, Upstream, forward_to
+from app.gateway import Gateway, GatewayError, Upstream, forward_to
+from app.http_heads import RequestHead
 from app.jobs.executors import make_executor
 from app.jobs.supervisor import Supervisor
 from app.jobs.worker import redact_paths

@@ -15,7 +15,8 @@ from typing import Any
 
 import pytest
 
-from app.gateway import Gateway, Upstream, forward_to, parse_head
+from app.gateway import Gateway, Upstream, forward_to
+from app.http_heads import parse_head
 from app.security import COOKIE_NAME, AccessPolicy, without_token
 from app.settings import Settings
 from tests.servers import exchange

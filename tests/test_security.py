@@ -28,7 +28,7 @@ from websockets.exceptions import InvalidStatus
 from websockets.sync.client import connect as ws_connect
 from websockets.typing import Origin
 
-from app.gateway import parse_head
+from app.http_heads import parse_head
 from app.scene.client import SceneClient
 from app.security import COOKIE_NAME, AccessPolicy, Decision
 from app.viewer import PROXY_READS, GuardedViewer, rerun_cli

@@ -7,7 +7,8 @@ from pathlib import Path
 from types import TracebackType
 from urllib.parse import quote
 
-from app.gateway import Gateway, GatewayError, RequestHead, Route, Upstream
+from app.gateway import Gateway, GatewayError, Route, Upstream
+from app.http_heads import RequestHead
 from app.security import AccessPolicy, Decision
 from app.viewer.live import LiveViewer, RecordingError, free_loopback_port
 from app.viewer.recordings import (
