@@ -37,7 +37,7 @@ import mpcu.envs
 from mpcu.data import GenerateConfig, generate, sample_actions
 from mpcu.envs import Layout, make_env
 from mpcu.envs.distractor import DistractorEnv, ShakeConfig
-from mpcu.envs.tower import TowerConfig
+from mpcu.envs.tower_config import TowerConfig
 from mpcu.learn.models import TrainedModels, pose_error, row_scales, to_model_state
 from mpcu.learn.targets import scenario_errors
 from mpcu.learn.train import TrainConfig, train

@@ -15,7 +15,8 @@ import torch
 
 from mpcu.envs import make_env
 from mpcu.envs.base import Env
-from mpcu.envs.tower import TowerConfig, TowerEnv
+from mpcu.envs.tower import TowerEnv
+from mpcu.envs.tower_config import TowerConfig
 from mpcu.learn.errors import model_errors
 from mpcu.learn.models import DynamicsModel, TrainedModels, adapt_to_scene, make_dynamics, to_model_state
 from mpcu.learn.testsets import fixed_cases

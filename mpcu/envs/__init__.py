@@ -14,7 +14,8 @@ from mpcu.envs.arm2d import make_arm2d
 from mpcu.envs.arm3d import make_arm3d
 from mpcu.envs.base import Env, Layout, Outcome, Row, ViewHints
 from mpcu.envs.distractor import DistractorEnv, ShakeConfig, make_tower2d_noise
-from mpcu.envs.tower import TowerConfig, TowerEnv, make_tower2d, make_tower3d, tower_variant
+from mpcu.envs.tower import TowerEnv, make_tower2d, make_tower3d, tower_variant
+from mpcu.envs.tower_config import TowerConfig
 
 REGISTRY: dict[str, Callable[[int | None], Env]] = {
     "tower2d": make_tower2d,
@@ -40,7 +41,7 @@ VARIANTS: dict[str, Callable[[int | None], Env]] = {
 """Research variants of the main scenes, without shipped models, each under its own name (checkpoints
 and datasets record it): taller towers, ``tower2d`` with a randomly shaken distractor box (the
 white-noise trap, :mod:`mpcu.envs.distractor`), and ``tower2d`` whose tower starts lifted in half the layouts
-(:attr:`mpcu.envs.tower.TowerConfig.max_lift`: three-box data with boxes as fast as a taller tower's), at rest
+(:attr:`mpcu.envs.tower_config.TowerConfig.max_lift`: three-box data with boxes as fast as a taller tower's), at rest
 (``tower2d-lift``), already falling (``tower2d-drop``: no box ever rests in the air), or falling, leaning and turning
 as a taller tower's upper boxes do when it topples (``tower2d-topple``). Factories as in :data:`REGISTRY`."""
 

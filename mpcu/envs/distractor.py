@@ -56,7 +56,8 @@ from typing import Any
 import numpy as np
 
 from mpcu.envs.base import BoolArray, Layout, Outcome, Row, contact_between, geoms_of
-from mpcu.envs.tower import TowerConfig, TowerEnv, _one_push
+from mpcu.envs.tower import TowerEnv, _one_push
+from mpcu.envs.tower_config import TowerConfig
 from mpcu.envs.tower_mjcf import tower_mjcf
 from mpcu.state import Category, FloatArray
 

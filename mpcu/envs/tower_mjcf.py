@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 from mpcu.envs.base import mjcf_head
 
 if TYPE_CHECKING:
-    from mpcu.envs.tower import TowerConfig
+    from mpcu.envs.tower_config import TowerConfig
 
 
 def tower_mjcf(name: str, c: TowerConfig, *, extra_bodies: str = "", extra_actuators: str = "",
