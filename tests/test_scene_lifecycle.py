@@ -19,9 +19,9 @@ import pytest
 from viser import _messages
 
 from app.scene import ModelCatalog, SceneServer
+from app.scene.archive import SessionArchive
 from app.scene.catalog import ModelLoadError
-from app.scene.panel import ITERATIONS, RESTARTS
-from app.scene.record import SessionArchive
+from app.scene.inputs import ITERATIONS, RESTARTS
 from app.scene.session import Session
 from app.settings import Settings
 from app.viewer import LiveViewer

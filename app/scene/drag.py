@@ -1,6 +1,6 @@
 """What a drag means in each scene, from its view hints: a tower's force arrow (:class:`ForceFrame`) or an arm's
-end-effector push (:class:`PushFrame`), how each becomes an action and how its search path is drawn, and the camera
-that frames the bodies and the drag (:func:`camera_preset`).
+end-effector push (:class:`PushFrame`), how each becomes an action and how its search path is drawn, the drag a layout
+starts with (:func:`default_drag`), and the camera that frames the bodies and the drag (:func:`camera_preset`).
 
 A force is ``initial_action="force"``: an arrow on the actuated body's centre along ``view.action_axes``, bounded by
 the action space. A push is ``initial_action="torques"``: a world force at the end effector that the scene maps to
@@ -36,6 +36,9 @@ FILL = 0.85
 the panel, or its height, whichever binds)."""
 MIN_CAMERA_DISTANCE = 0.3
 """Metres: the camera never comes closer to the framed point than this."""
+DEFAULT_PUSH = 0.4
+"""The starting force (or end-effector push), as a fraction of the largest: straight away from the focus bodies
+along the floor (a miss, for MPCu to improve on)."""
 
 def draggable(env: Env) -> str | None:
     """Why the 3-D scene cannot show ``env``, or ``None`` when it can: the scene says its drag is implemented
@@ -233,6 +236,17 @@ def body_positions(env: Env, qpos: FloatArray, bodies: tuple[str, ...] | list[st
     mujoco.mj_kinematics(env.model, data)
     ids = [mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, b) for b in bodies]
     return np.asarray(data.xpos[ids], dtype=float).reshape(len(bodies), 3)
+
+
+def default_drag(frame: DragFrame) -> FloatArray:
+    """:data:`DEFAULT_PUSH` of the largest force (push) along the floor, straight away from the view's focus
+    bodies: a miss, for MPCu to improve on."""
+    probe = frame.probe
+    focus = body_positions(probe.env, probe.qpos[0], probe.env.view.focus).mean(axis=0)
+    away = frame.origin - focus
+    away[2] = 0.0
+    away /= max(float(np.linalg.norm(away)), 1e-9)
+    return frame.clamp(away * DEFAULT_PUSH * frame.limit)
 
 
 def camera_preset(frame: DragFrame, dragged: FloatArray, *, fov: float, width: int, height: int,

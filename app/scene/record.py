@@ -1,15 +1,7 @@
 """Rerun recordings of a scene session: every plan, streamed live and exportable as one ``.rrd``.
 
-Every rerun stream made here is disconnected and released by the object that made it. rerun-sdk 0.41 keeps
-each :class:`rerun.RecordingStream` (two native threads, ``ChunkBatcher`` and ``RecordingStream``, plus its
-buffers) in a process-wide list after Python drops it, until ``flush_and_cleanup_orphaned_recordings`` runs,
-which only ``rr.init`` and interpreter exit call; and the blueprint stream behind ``send_blueprint`` and
-``set_sinks(default_blueprint=...)`` is held by its own memory sink, so without a disconnect even that never
-frees it. :func:`release_streams` and :func:`_with_blueprint` are the two halves of the cure.
-
-Making a stream and releasing streams never overlap (:data:`_registry_lock`): rerun makes a stream holding
-the GIL and waits for its registry, while the release holds the registry and, dropping a stream's data, waits
-for the GIL, a deadlock that froze the whole server when a session opened while another's streams were freed.
+Every rerun stream made here is disconnected and released by the object that made it, through
+:mod:`app.scene.streams` (which says why rerun needs that); a recorder owns at most its one live stream.
 """
 
 from __future__ import annotations
@@ -18,7 +10,6 @@ import contextlib
 import dataclasses
 import functools
 import logging
-import os
 import tempfile
 import threading
 import time
@@ -33,11 +24,11 @@ import rerun_bindings as bindings
 from app.palette import CHOSEN_RGB, USER_RGB, curiosity_colours
 from app.recording.trajectories import GHOST_STYLE, POST_STYLE, PRE_STYLE, SceneShapes, legend_markdown, send_trajectory
 from app.scene.errormap import ErrorMapRecord, send_error_map
+from app.scene.streams import new_stream, release_streams, with_blueprint
 from app.viewer import accepts_connections
 from mpcu.envs.actions import ActionSpace
 from mpcu.plan.probe import Trial
 from mpcu.state import FloatArray
-from mpcu.storage import atomic_path
 
 ITERATE_TIMELINE = "iterate"
 """Sequence timeline of the planner's iterates within one plan."""
@@ -51,8 +42,6 @@ LAYOUT_INTERVAL_S = 2.0
 sooner gets its tab with the next layout, which the session's thread sends when the interval is up."""
 
 _log = logging.getLogger(__name__)
-_registry_lock = threading.Lock()
-"""Held to make a rerun stream and to release streams: never both at once (see the module's docstring)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -83,90 +72,6 @@ class PlanRecord:
     shapes: SceneShapes
     """How the scene's rows are drawn (:func:`app.recording.trajectories.scene_shapes`)."""
     control_dt: float
-
-
-def release_streams() -> None:
-    """Free every rerun stream of this process that nothing refers to any more (their threads and buffers).
-
-    This is rerun's own ``flush_and_cleanup_orphaned_recordings`` (what ``rr.init`` calls for the same reason):
-    it flushes every live stream first (a few ms on loopback) and clears the global data recording, which the
-    lab never uses. When a live stream's viewer has gone away its flush fails and nothing is freed this time;
-    the next call tries again.
-    """
-    with _registry_lock:
-        try:
-            bindings.flush_and_cleanup_orphaned_recordings()
-        except Exception as exc:  # a severed gRPC sink fails its flush; the streams stay until the next call
-            _log.warning("rerun streams not released yet: %s", exc)
-
-
-class StreamReaper:
-    """Runs :func:`release_streams` on its own thread whenever a stream is retired, so a session that closes
-    never waits on the flush of every other session's live stream; then, once retiring has been quiet for
-    ``settle_s``, runs ``after`` (the scene server frees a closed session's memory there)."""
-
-    def __init__(self, *, after: Callable[[], None] | None = None, settle_s: float = 0.5) -> None:
-        self._after, self._settle_s = after, settle_s
-        self._cond = threading.Condition()
-        self._pending = False
-        self._closed = False
-        self._thread = threading.Thread(target=self._run, name="scene-stream-reaper", daemon=True)
-        self._thread.start()
-
-    def retired(self) -> None:
-        """A stream was disconnected and dropped: release it soon."""
-        with self._cond:
-            self._pending = True
-            self._cond.notify()
-
-    def _run(self) -> None:
-        while True:
-            with self._cond:
-                while not self._pending and not self._closed:
-                    self._cond.wait()
-                closed, self._pending = self._closed, False
-            release_streams()
-            if self._after is not None:
-                with self._cond:  # a burst of closes gets one ``after``, once the last one's references are gone
-                    if not self._closed and not self._pending:
-                        self._cond.wait(self._settle_s)
-                    if self._pending and not self._closed:
-                        continue
-                self._after()
-            if closed:
-                return
-
-    def close(self, *, timeout_s: float = 10.0) -> None:
-        """Release what is retired, then stop the thread."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
-        self._thread.join(timeout=timeout_s)
-
-
-def new_stream(application_id: str, recording_id: str) -> rr.RecordingStream:
-    """A data stream (neither global nor thread default), made under :data:`_registry_lock`."""
-    with _registry_lock:
-        return rr.RecordingStream(application_id, recording_id=recording_id)
-
-
-def _with_blueprint(application_id: str, blueprint: rrb.Blueprint,
-                    use: Callable[[bindings.PyMemorySinkStorage], None]) -> None:
-    """Call ``use`` with ``blueprint`` as the in-memory stream ``send_blueprint`` and ``set_sinks`` take.
-
-    The same steps as rerun's ``create_in_memory_blueprint`` (rerun-sdk 0.41, pinned), plus a disconnect after
-    use: that stream's memory sink refers back to the stream, so dropping it alone never frees its two native
-    threads. Nothing refers to the stream once this returns, so a release right after frees it.
-    """
-    with _registry_lock:
-        stream = rr.RecordingStream._from_native(bindings.new_blueprint(
-            application_id=application_id, make_default=False, make_thread_default=False, default_enabled=True))
-    try:
-        stream.set_time("blueprint", sequence=0)
-        blueprint._log_to_stream(stream)
-        use(stream.memory_recording().storage)
-    finally:
-        stream.disconnect()
 
 
 def _set_sink(sink: rr.GrpcSink | rr.FileSink, stream: rr.RecordingStream,
@@ -203,8 +108,8 @@ class SceneRecorder:
         if live_url is not None and accepts_connections(live_url):
             live = new_stream(application_id, self.recording_id)
             try:
-                _with_blueprint(application_id, _blueprint(0, 0),
-                                functools.partial(_set_sink, rr.GrpcSink(live_url), live))
+                with_blueprint(application_id, _blueprint(0, 0),
+                               functools.partial(_set_sink, rr.GrpcSink(live_url), live))
                 self._live = live
             except Exception as exc:  # the session works without the live viewer; its export still has everything
                 _log.warning("scene session %s: no live rerun stream: %s", session_id, exc)
@@ -274,9 +179,9 @@ class SceneRecorder:
         if self._live is None or not self._layout_due or (not force and now - self._layout_sent_at < LAYOUT_INTERVAL_S):
             return
         self._layout_due, self._layout_sent_at = False, now
-        _with_blueprint(self.application_id, _blueprint(max(0, self._count - 8), self._count,
-                                                        error_map=self._map_count - 1 if self._map_count else None),
-                        functools.partial(_send_layout_to, self._live))
+        with_blueprint(self.application_id, _blueprint(max(0, self._count - 8), self._count,
+                                                       error_map=self._map_count - 1 if self._map_count else None),
+                       functools.partial(_send_layout_to, self._live))
         self._on_retired()
 
     def export(self) -> bytes:
@@ -290,7 +195,7 @@ class SceneRecorder:
             try:
                 layout = _blueprint(max(first, first + len(plans) - 8), first + len(plans),
                                     error_map=first_map + len(maps) - 1 if maps else None)
-                _with_blueprint(self.application_id, layout, functools.partial(_set_sink, rr.FileSink(path), stream))
+                with_blueprint(self.application_id, layout, functools.partial(_set_sink, rr.FileSink(path), stream))
                 for k, plan in enumerate(plans):
                     _send_plan(stream, first + k, plan)
                 for k, record in enumerate(maps):
@@ -316,48 +221,6 @@ class SceneRecorder:
             del live
             self._on_retired()
         self._closed = True
-
-
-class SessionArchive:
-    """The folder of saved session recordings, pruned on every save to the newest ``keep`` files and at most
-    ``max_bytes`` in all (the newest file always stays)."""
-
-    def __init__(self, folder: Path, *, keep: int, max_bytes: int) -> None:
-        self.folder, self.keep, self.max_bytes = folder, keep, max_bytes
-        self._lock = threading.Lock()
-
-    @property
-    def enabled(self) -> bool:
-        return self.keep > 0
-
-    def save(self, name: str, data: bytes) -> Path | None:
-        """Write ``<name>.rrd`` atomically, then prune; ``None`` when saving is off (``keep`` 0)."""
-        if not self.enabled:
-            return None
-        path = self.folder / f"{name}.rrd"
-        with self._lock:
-            with atomic_path(path) as tmp:
-                tmp.write_bytes(data)
-            self.prune()
-        return path
-
-    def prune(self) -> list[Path]:
-        """Delete the oldest recordings past ``keep`` files or ``max_bytes``; returns the deleted paths."""
-        files: list[tuple[int, str, int, Path]] = []
-        for entry in os.scandir(self.folder) if self.folder.is_dir() else ():
-            if entry.name.endswith(".rrd") and not entry.name.startswith(".") and entry.is_file():
-                with contextlib.suppress(FileNotFoundError):
-                    st = entry.stat()
-                    files.append((st.st_mtime_ns, entry.name, st.st_size, Path(entry.path)))
-        files.sort()  # oldest first
-        total = sum(size for _, _, size, _ in files)
-        deleted: list[Path] = []
-        while len(files) > 1 and (len(files) > self.keep or total > self.max_bytes):
-            _, _, size, path = files.pop(0)
-            path.unlink(missing_ok=True)
-            total -= size
-            deleted.append(path)
-        return deleted
 
 
 def _send_plan(stream: rr.RecordingStream, index: int, plan: PlanRecord) -> None:

@@ -24,9 +24,10 @@ from pathlib import Path
 import torch
 import viser
 
+from app.scene.archive import SessionArchive
 from app.scene.catalog import ModelCatalog
-from app.scene.record import SessionArchive, StreamReaper, release_streams
 from app.scene.session import Session
+from app.scene.streams import StreamReaper, release_streams
 from app.settings import get_settings
 
 LINK_COOKIE = "mpcu_scene"

@@ -1,16 +1,14 @@
 """One browser tab's scene: its GUI, its dragged force or push, its plans, played back on its own worker thread.
 
 Every client gets its own :class:`Session` (own scene nodes, GUI, layout, model and recording), so two
-browsers never fight over one scene. Viser delivers events on its event loop; they only post work here.
-Plan requests are latest-wins (a drag posts many, only the newest is computed); GUI changes queue in order, at
-most :data:`MAX_PENDING_CHANGES` at once. Every value a client sends is checked before it costs anything
-(:mod:`app.scene.panel` holds the bounds): one client cannot make the server do unbounded work.
+browsers never fight over one scene. Viser delivers events on its event loop; they only post work to the
+session's :class:`~app.scene.inbox.Inbox` (latest-wins plan requests, ordered GUI changes, bounded). Every value a
+client sends is checked before it costs anything (:mod:`app.scene.inputs` holds the bounds): one client cannot
+make the server do unbounded work.
 """
 
 from __future__ import annotations
 
-import collections
-import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -20,51 +18,31 @@ import numpy as np
 import viser
 
 from app.recording.trajectories import scene_shapes
+from app.scene.animation import (
+    ANIMATION_BUDGET_S,
+    MIN_ANIMATION_S,
+    MIN_FRAME_GAP_S,
+    PREVIEW_INTERVAL_S,
+    PREVIEW_PLAN_S,
+    Timing,
+    animated_path,
+    animation_counts,
+    winning_ascent,
+)
+from app.scene.archive import SessionArchive
 from app.scene.catalog import ModelCatalog, ModelLoadError
-from app.scene.drag import DragFrame, body_positions, make_frame, scene_envs
+from app.scene.drag import DragFrame, default_drag, make_frame, scene_envs
 from app.scene.draw import SceneDrawing
 from app.scene.errormap import ErrorMapView
-from app.scene.panel import MAX_NAME_LENGTH, InputError, Panel, checked_scene, shown
-from app.scene.record import PlanRecord, SceneRecorder, SessionArchive, release_streams
+from app.scene.inbox import ClientGone, Inbox
+from app.scene.inputs import MAX_NAME_LENGTH, InputError, checked_scene, shown
+from app.scene.panel import Panel
+from app.scene.record import PlanRecord, SceneRecorder
+from app.scene.streams import release_streams
 from mpcu.envs import make_env
 from mpcu.plan.planners import Plan
 from mpcu.plan.probe import NonFiniteError, Probe, Trial
 from mpcu.state import FloatArray
-
-DEFAULT_PUSH = 0.4
-"""The starting force (or end-effector push), as a fraction of the largest: straight away from the focus bodies
-along the floor (a miss, for MPCu to improve on)."""
-PREVIEW_INTERVAL_S = 0.08
-"""Fewest seconds between two plans computed while the gizmo is being dragged."""
-PREVIEW_PLAN_S = 0.03
-"""While dragging, the ascent is previewed only when the last plan took at most this long (a tower's does, ~5 ms);
-otherwise (an arm's 20-step torque sequence, ~55 ms) only the dragged action's own path is drawn, so the session is
-free the moment the drag is released."""
-ANIMATION_BUDGET_S = 0.15
-"""Longest time from the first iterate to the last, plan included, after a release; then the trajectories appear."""
-MIN_ANIMATION_S = 0.06
-"""Shortest animation of the iterates after the plan, however long the plan took (an arm's: three or so steps)."""
-MIN_FRAME_GAP_S = 0.02
-"""Fewest seconds between two animation frames: viser sends a frame's messages in windows of 1/60 s and keeps only
-the newest message per node in one window, so frames closer than that would never reach the browser."""
-MAX_PENDING_CHANGES = 32
-"""GUI changes a session queues at most; past this a change is refused with a message (a person never gets here)."""
-
-
-@dataclasses.dataclass
-class Timing:
-    """Server-side latencies of one release, seconds from the drag-end message (after the flush to the socket).
-
-    The first iterate is the ascent's start, the dragged action itself (for an arm, drawn as the end-effector path
-    the dynamics model predicts for it); it is shown before the plan runs."""
-
-    plan_s: float
-    first_iterate_s: float
-    trajectories_s: float
-
-
-class ClientGone(Exception):
-    """The session closed while work was in flight."""
 
 
 class Session:
@@ -96,12 +74,8 @@ class Session:
         self.recorder = SceneRecorder(self.id, live_url=live_url, on_retired=on_retired)
         self.plans_done = 0
         self._rng = np.random.default_rng(seed if seed is not None else client.client_id)
-        self._cond = threading.Condition()
-        self._latest: tuple[str, FloatArray, float] | None = None  # (kind, dragged world [3], t_received)
-        self._control: collections.deque[tuple[str | None, Callable[[], None]]] = collections.deque()
-        self._closed = False
+        self._inbox = Inbox(on_full=lambda message: self.panel.error(message))
         self._drag_refused = False
-        self._full_reported = False
         self._last_preview = 0.0
         self._plan_s = 0.0
         """Seconds the last plan took."""
@@ -128,34 +102,14 @@ class Session:
 
     # -- called from viser's threads --------------------------------------------------------------
     def post(self, job: Callable[[], None], *, key: str | None = None, replace: bool = False) -> bool:
-        """Queue a GUI-driven change (run in order on the session's thread); returns whether it was queued.
-
-        While a change with the same ``key`` waits, a new one is dropped as a duplicate (a second download), or
-        with ``replace`` takes the waiting one's place (the newest time of a scrub). Past
-        :data:`MAX_PENDING_CHANGES` waiting, a change is refused with a message.
-        """
-        with self._cond:
-            waiting = next((i for i, (k, _) in enumerate(self._control) if key is not None and k == key), None)
-            if waiting is not None:
-                if replace:
-                    self._control[waiting] = (key, job)
-                return replace
-            full = len(self._control) >= MAX_PENDING_CHANGES
-            report = full and not self._full_reported
-            self._full_reported = full
-            if not full:
-                self._control.append((key, job))
-                self._cond.notify()
-        if report:
-            self.panel.error(f"too many changes at once: {MAX_PENDING_CHANGES} are waiting; later ones are ignored")
-        return not full
+        """Queue a GUI-driven change (run in order on the session's thread); returns whether it was queued
+        (:meth:`Inbox.post <app.scene.inbox.Inbox.post>`: duplicates by ``key``, ``replace``, the bound)."""
+        return self._inbox.post(job, key=key, replace=replace)
 
     def request_plan(self, kind: str, world: FloatArray, received: float) -> None:
         """Ask for a plan from the dragged ``world [3]`` vector: ``preview`` (while dragging) or ``full`` (on
         release)."""
-        with self._cond:
-            self._latest = (kind, np.asarray(world, dtype=float), received)
-            self._cond.notify()
+        self._inbox.request_plan(kind, world, received)
 
     def _on_drag(self, phase: str, world: FloatArray) -> None:
         now = time.perf_counter()
@@ -201,9 +155,7 @@ class Session:
 
     def close(self) -> None:
         """Stop the worker and save the session's recording (called when the client disconnects)."""
-        with self._cond:
-            self._closed = True
-            self._cond.notify()
+        self._inbox.close()
         if threading.current_thread() is not self._thread:
             self._thread.join(timeout=10)
         self.error_maps.close()
@@ -219,19 +171,10 @@ class Session:
     # -- the session's thread ----------------------------------------------------------------------
     def _loop(self) -> None:
         while True:
-            with self._cond:
-                while not self._closed and not self._control and self._latest is None:
-                    due = self._next_timer()
-                    wait = None if due is None else due - time.perf_counter()
-                    if wait is not None and wait <= 0:
-                        break
-                    self._cond.wait(timeout=wait)
-                if self._closed:
-                    return
-                control = self._control.popleft()[1] if self._control else None
-                latest = None
-                if control is None and self._latest is not None:
-                    latest, self._latest = self._latest, None
+            try:
+                control, latest = self._inbox.take(self._next_timer)
+            except ClientGone:
+                return
             try:
                 if control is not None:
                     control()
@@ -247,12 +190,6 @@ class Session:
                 self.panel.error(str(exc))
             except Exception as exc:  # one session's bug must not stop the others or the server
                 self.panel.error(f"{type(exc).__name__}: {exc}")
-
-    def _superseded(self) -> bool:
-        with self._cond:
-            if self._closed:
-                raise ClientGone
-            return self._latest is not None or bool(self._control)
 
     def _animating(self) -> bool:
         return self._playing and self._result is not None
@@ -321,21 +258,10 @@ class Session:
                                        control_dt=scene.control_dt)
         self._refresh_models()
         if env_changed or new_layout or reset or self._dragged is None or not np.any(self._dragged):
-            self._dragged = self._default_world(frame)
+            self._dragged = default_drag(frame)
         self.drawing.build(frame, self._dragged, reset_camera=env_changed or new_layout or reset)
         self.drawing.set_dragged(self._dragged)
         self.request_plan("full", self._dragged, time.perf_counter())
-
-    @staticmethod
-    def _default_world(frame: DragFrame) -> FloatArray:
-        """:data:`DEFAULT_PUSH` of the largest force (push) along the floor, straight away from the view's focus
-        bodies: a miss, for MPCu to improve on."""
-        probe = frame.probe
-        focus = body_positions(probe.env, probe.qpos[0], probe.env.view.focus).mean(axis=0)
-        away = frame.origin - focus
-        away[2] = 0.0
-        away /= max(float(np.linalg.norm(away)), 1e-9)
-        return frame.clamp(away * DEFAULT_PUSH * frame.limit)
 
     # -- planning ----------------------------------------------------------------------------------
     def _plan(self, kind: str, dragged: FloatArray, received: float) -> None:
@@ -379,7 +305,7 @@ class Session:
         pre, post = probe.trials(np.stack([action, chosen_action]))
         last = 0.0
         for i, k in enumerate(counts, start=1):
-            if self._superseded():
+            if self._inbox.superseded():
                 return
             due = max(animation + i * frame_s, last + MIN_FRAME_GAP_S)
             time.sleep(max(0.0, due - time.perf_counter()))
@@ -453,31 +379,3 @@ class Session:
             self.panel.error("nothing to download yet: drag the force first")
             return
         self.client.send_file_download(f"mpcu-scene-{self.id}.rrd", self.recorder.export())
-
-
-def animated_path(plan: Plan) -> tuple[FloatArray, FloatArray]:
-    """The search path the scene animates (``[K, H, A]`` actions, ``[K]`` scores).
-
-    For ``gradient`` it is restart 0, the ascent that starts at the dragged action: with one restart (the
-    default) the chosen action is its best iterate; with restarts on it may come from another restart
-    (:func:`winning_ascent`). Other planners animate their own best-so-far path.
-    """
-    if plan.all_iterates is not None and plan.all_scores is not None:
-        return plan.all_iterates[:, 0].double().numpy(), plan.all_scores[:, 0].double().numpy()
-    return plan.iterates.double().numpy(), plan.iterate_scores.double().numpy()
-
-
-def animation_counts(k: int, budget_s: float) -> list[int]:
-    """How many iterates each animation frame after the first shows: ``2 .. k`` when :data:`MIN_FRAME_GAP_S` apart
-    they fit in ``budget_s``, else as many evenly spaced counts as fit (the last always ``k``)."""
-    frames = max(1, min(k - 1, int(budget_s / MIN_FRAME_GAP_S)))
-    counts: list[int] = np.rint(np.linspace(1, k, frames + 1)[1:]).astype(int).tolist()
-    return sorted(set(counts))
-
-
-def winning_ascent(plan: Plan) -> tuple[FloatArray, int] | None:
-    """``([K] scores, restart)`` of the restart that produced the chosen action, when that is not the dragged
-    action's ascent (restart 0); ``None`` otherwise."""
-    if plan.all_scores is None or plan.best_restart == 0:
-        return None
-    return plan.iterate_scores.double().numpy(), plan.best_restart
