@@ -1,5 +1,5 @@
-"""Shared fixtures: per-scene tiny datasets and trained runs, built once per session; a hermetic Chromium; and how
-the suite spreads over pytest-xdist's workers (``make test`` runs two)."""
+"""Shared fixtures: per-scene tiny datasets and trained runs, built once per session; the lab in-process behind a
+TestClient; a hermetic Chromium; and how the suite spreads over pytest-xdist's workers (``make test`` runs two)."""
 
 from __future__ import annotations
 
@@ -7,13 +7,16 @@ import os
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 import torch
 
 from tests.browsers import SCENE_VIEWPORT, Browser, chromium_missing, hermetic_browser
 from tests.support import TinyRuns
+
+if TYPE_CHECKING:
+    from fastapi.testclient import TestClient
 
 # Starlette's TestClient sends ``Host: testserver``; the lab answers only to its own host names
 # (app/security.py), so let it answer to that one too, as Django's test runner adds it to ALLOWED_HOSTS.
@@ -52,6 +55,19 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> TinyRuns:
     """Each scene's tiny dataset (``tiny.dataset_path(env)``) and run (``tiny.run(env)``), lazily."""
     return TinyRuns(tmp_path_factory.mktemp("tiny"))
+
+
+@pytest.fixture
+def client(tmp_path: Path) -> Iterator[TestClient]:
+    """A TestClient of the real ASGI app (real SQLite, real worker processes) on ``tmp_path``, with
+    tests/servers.py's ``make_settings``."""
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from tests.servers import make_settings
+
+    with TestClient(create_app(make_settings(tmp_path))) as c:
+        yield c
 
 
 @pytest.fixture

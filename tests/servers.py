@@ -1,4 +1,5 @@
-"""A real uvicorn server of the lab, on a free loopback port, stopped by PID when done."""
+"""The lab for tests: its settings and its jobs in-process (through a TestClient of the real ASGI app), and a real
+uvicorn server of it on a free loopback port, stopped by PID when done."""
 
 from __future__ import annotations
 
@@ -13,6 +14,33 @@ from pathlib import Path
 from typing import IO, Any
 
 import httpx
+from fastapi.testclient import TestClient
+
+from app.settings import Settings
+
+TINY_TRAIN = {"env": "tower2d", "n": 120, "steps": 40, "curiosity_steps": 20, "eval_every": 20, "hidden": 32,
+              "batch_size": 64}
+"""A train job of a few seconds that generates its own dataset (the in-process run's counterpart is
+tests/support.py's ``TINY_TRAIN``)."""
+
+
+def make_settings(tmp: Path, **kw: Any) -> Settings:
+    """The lab's settings for a test: data in ``tmp``, no rerun viewer, no 3-D scene, room for the tests' jobs;
+    ``kw`` overrides any of them."""
+    return Settings(**{"data_dir": tmp, "rerun_enabled": False, "scene_enabled": False, "max_scenarios": 5000,
+                       "max_steps": 5000, **kw})
+
+
+def wait_for(client: TestClient, job_id: str, statuses: set[str], timeout: float = 90) -> dict[str, Any]:
+    """Poll a job of the in-process lab until its status is one of ``statuses``; fails the test after ``timeout``
+    seconds with the job's last state."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        job: dict[str, Any] = client.get(f"/api/jobs/{job_id}").json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
 
 
 def free_port() -> int:

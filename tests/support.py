@@ -1,4 +1,5 @@
-"""Helpers shared by the tests: tiny cached datasets and runs, plain-MuJoCo replay, CLI calls."""
+"""Helpers shared by the tests: tiny cached datasets and runs, cases documents and sampled starts of a scene,
+plain-MuJoCo replay, CLI calls."""
 
 from __future__ import annotations
 
@@ -14,7 +15,8 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from mpcu.data import GenerateConfig, generate
+from mpcu.data import GenerateConfig, generate, sample_actions
+from mpcu.envs import Env, Layout, TowerEnv, make_env
 from mpcu.learn.train import TrainConfig, TrainResult, train
 from mpcu.storage import Dataset, load_dataset, save_run
 
@@ -62,6 +64,48 @@ class TinyRuns:
             save_run(run_dir, result.models, history=result.history, summary=result.summary)
             self._runs[env] = TinyRun(env=env, dataset_path=path, dataset=data, result=result, run_dir=run_dir)
         return self._runs[env]
+
+
+TOWERS = ("tower2d", "tower3d")
+"""The tower scenes: the ones whose cases files may give a one-step ``force`` (the first release's format)."""
+
+
+def tower_env(name: str) -> TowerEnv:
+    env = make_env(name)
+    assert isinstance(env, TowerEnv)
+    return env
+
+
+def _touching(env: TowerEnv) -> float:
+    return env.config.box_edge / 2 + env.config.ball_radius + env.config.min_gap
+
+
+def cases_doc(env: Env, seed: int = 0) -> dict[str, Any]:
+    """A well-formed cases document for any scene: two sampled layouts and sampled actions ``[H, A]``."""
+    layout = env.sample_layouts(2, generator=np.random.default_rng(seed))
+    action = sample_actions(2, env, generator=torch.Generator().manual_seed(seed))
+    cases = [{**{k: layout[k][i].tolist() for k in env.layout_fields}, "action": action[i].tolist()}
+             for i in range(2)]
+    return {"env": env.name, "cases": cases}
+
+
+def push_cases_doc(env: TowerEnv) -> dict[str, Any]:
+    """A tower cases document in the first release's ``force`` format: a touching full push and a far ball."""
+    t = _touching(env)
+    if env.action_space.dim == 2:
+        cases = [{"ball": [0.2 - t], "tower": [0.2], "force": [env.max_force, 0.0]},
+                 {"ball": [0.9], "tower": [0.0], "force": [-3.0, 1.0]}]
+    else:
+        cases = [{"ball": [0.2 - t, 0.1], "tower": [0.2, 0.1], "force": [env.max_force, 0.0, 0.0]},
+                 {"ball": [0.5, 0.6], "tower": [0.0, 0.0], "force": [-3.0, 1.0, 2.0]}]
+    return {"env": env.name, "cases": cases}
+
+
+def sample_start(env: Env, n: int, seed: int) -> tuple[Layout, Array, Array]:
+    """``n`` layouts of ``env`` sampled from ``seed`` and their initial ``qpos [n, nq]``, ``qvel [n, nv]``."""
+    layout = env.sample_layouts(n, generator=np.random.default_rng(seed))
+    qpos, qvel = env.initial_qpos_qvel(layout)
+    return layout, qpos, qvel
 
 
 def plain_replay(export: dict[str, Any], qpos: Array, qvel: Array, action: Array) -> Array:

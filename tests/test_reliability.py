@@ -25,8 +25,7 @@ from app.db import JobStore, Status, allowed_actions
 from app.feed import EventStream
 from app.jobs.worker import describe_error, redact_paths
 from app.main import create_app
-from tests.servers import server, start_checkpointed_train, wait, worker_of
-from tests.test_api import TINY_TRAIN, make_settings, wait_for
+from tests.servers import TINY_TRAIN, make_settings, server, start_checkpointed_train, wait, wait_for, worker_of
 
 
 def strict_json(text: str) -> Any:
