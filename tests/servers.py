@@ -3,6 +3,7 @@ uvicorn server of it on a free loopback port, stopped by PID when done."""
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -41,6 +42,23 @@ def wait_for(client: TestClient, job_id: str, statuses: set[str], timeout: float
             return job
         time.sleep(0.1)
     raise AssertionError(f"job {job_id} still {job['status']} after {timeout} s: {job}")
+
+
+def progress_events(client: httpx.Client, job_id: str, timeout: float = 120) -> list[dict[str, Any]]:
+    """Every ``progress`` event of a job's server-sent stream (``/api/jobs/{id}/events``), read until its ``end``
+    event; the last is the job's final state."""
+    events: list[dict[str, Any]] = []
+    with client.stream("GET", f"/api/jobs/{job_id}/events", timeout=timeout) as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        name = ""
+        for line in stream.iter_lines():
+            if line.startswith("event: "):
+                name = line[7:]
+            elif line.startswith("data: ") and name == "progress":
+                events.append(json.loads(line[6:]))
+            elif name == "end":
+                break
+    return events
 
 
 def free_port() -> int:

@@ -17,7 +17,7 @@ from app.main import create_app
 from app.settings import Settings
 from mpcu.envs import ENV_NAMES, make_env
 from mpcu.storage import load_dataset, load_run
-from tests.servers import TINY_TRAIN, make_settings, wait_for
+from tests.servers import TINY_TRAIN, make_settings, progress_events, wait_for
 
 
 def test_health_info_and_openapi(client: TestClient) -> None:
@@ -65,17 +65,7 @@ def test_generate_job_runs_to_success_with_artifacts(client: TestClient, tmp_pat
 
 def test_train_job_streams_events_and_becomes_a_model(client: TestClient) -> None:
     job = client.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
-    events = []
-    with client.stream("GET", f"/api/jobs/{job['id']}/events") as stream:
-        assert stream.headers["content-type"].startswith("text/event-stream")
-        name = ""
-        for line in stream.iter_lines():
-            if line.startswith("event: "):
-                name = line[7:]
-            elif line.startswith("data: ") and name == "progress":
-                events.append(json.loads(line[6:]))
-            elif name == "end":
-                break
+    events = progress_events(client, job["id"])
     assert events[-1]["status"] == "succeeded", events[-1]["error"]
     steps = [e["progress"]["step"] for e in events if e["status"] == "running"]
     assert (steps and steps == sorted(steps)) or len({e["progress"]["phase"] for e in events}) > 1

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.db import JobStore, Status
 from app.main import create_app
-from tests.servers import TINY_TRAIN, make_settings, wait_for
+from tests.servers import TINY_TRAIN, make_settings, progress_events, wait_for
 
 
 def test_every_status_says_its_lifecycle_from_the_store(tmp_path: Path) -> None:
@@ -98,16 +98,7 @@ def test_train_job_reports_each_phase_in_its_own_units_and_keeps_its_curves(clie
     from mpcu.learn.targets import spearman
 
     job = client.post("/api/jobs", json={"kind": "train", "config": TINY_TRAIN}).json()
-    seen: list[dict[str, Any]] = []
-    with client.stream("GET", f"/api/jobs/{job['id']}/events") as stream:
-        name = ""
-        for line in stream.iter_lines():
-            if line.startswith("event: "):
-                name = line[7:]
-            elif line.startswith("data: ") and name == "progress":
-                seen.append(json.loads(line[6:]))
-            elif name == "end":
-                break
+    seen = progress_events(client, job["id"])
     done = seen[-1]
     assert done["status"] == "succeeded", done["error"]
     assert done["active"] is False and done["terminal"] is True

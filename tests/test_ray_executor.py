@@ -20,7 +20,7 @@ import pytest
 from app.jobs.executors import ray_task_options
 from mpcu.cluster.local import driver_env, group_pids
 from mpcu.cluster.ray import INSTALL_HINT
-from tests.servers import server, wait, worker_of
+from tests.servers import progress_events, server, wait, worker_of
 
 PIN = {"worker": 1}
 """Every job's task asks for the worker node's own resource: it runs there, not beside the lab on the head."""
@@ -55,16 +55,7 @@ def test_job_runs_as_a_ray_task_with_sse_progress(lab: tuple[httpx.Client, Path]
     job = client.post("/api/jobs", json={"kind": "generate", "config": {"env": "tower2d", "n": 300, "chunk": 50}})
     assert job.status_code == 201, job.text
     job_id = job.json()["id"]
-    events: list[dict[str, Any]] = []
-    with client.stream("GET", f"/api/jobs/{job_id}/events", timeout=120) as stream:
-        name = ""
-        for line in stream.iter_lines():
-            if line.startswith("event: "):
-                name = line[7:]
-            elif line.startswith("data: ") and name == "progress":
-                events.append(json.loads(line[6:]))
-            elif name == "end":
-                break
+    events = progress_events(client, job_id)
     assert events[-1]["status"] == "succeeded", events[-1]["error"]
     steps = [e["progress"].get("step", 0) for e in events if e["status"] == "running"]
     assert steps == sorted(steps) and any(0 < s < 300 for s in steps), steps  # progress arrived while it ran
