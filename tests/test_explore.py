@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mpcu.bench.explore import Runs, efficiency, load_runs, report, scenarios_to_reach, uniform_ratio
+from mpcu.bench.explore import main as bench_main
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
@@ -46,8 +47,10 @@ def test_every_strategy_runs_two_rounds_with_finite_monotone_curves(strategy: st
         assert row["aimed_cases"] == row["uniform_cases"] == 20
     assert rows[0]["decision_evaluations"] == 0  # round 0 is random for every strategy
     searched = rows[1]["collected_curious"]
-    assert searched == {"random": 0.0, "progress": 0.5}.get(strategy, 1.0)
-    if strategy != "random":
+    assert searched == {"random": 0.0, "progress": 0.5, "privileged": 0.5}.get(strategy, 1.0)
+    if strategy in ("random", "privileged"):  # neither asks a model anything
+        assert rows[1]["decision_evaluations"] == 0
+    else:
         assert config.budget is not None and 0 < rows[1]["decision_evaluations"] <= config.budget
     # The aimed test set is interaction-rich, the uniform one mostly free motion.
     assert rows[-1]["aimed_hits"] > rows[-1]["uniform_hits"]
@@ -145,7 +148,41 @@ def test_sample_efficiency_interpolates_the_curve_and_caps_a_curve_that_never_ge
     assert final == [pytest.approx(0.7 / 0.4)] and worst == [pytest.approx(0.7 / 0.4)]
 
 
-def test_bench_tables_are_rebuilt_from_run_directories(tmp_path: Path) -> None:
+@pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])
+def test_the_privileged_strategy_aims_the_progress_strategys_curious_share(env_name: str) -> None:
+    """The same layouts get random actions as under ``progress``; the others get the aimed test set's kind of
+    action (:func:`varied_aims`), which hit far more often than random ones."""
+    import torch
+
+    from mpcu.envs import make_env
+    from mpcu.evaluate import measure
+    from mpcu.explore.strategies import Context, choose
+    from mpcu.plan.privileged import aim_actions
+    from mpcu.sim import Simulator
+
+    env = make_env(env_name)
+    layout = env.sample_layouts(40, generator=np.random.default_rng(3))
+    ctx = Context(env=env, models=None, previous=None, ensemble=(), budget=None,  # type: ignore[arg-type]
+                  temperature=0.5, mix=0.25)
+    chosen = choose("privileged", ctx, layout, generator=torch.Generator().manual_seed(5))
+    gen = torch.Generator().manual_seed(5)
+    randoms = env.action_space.sample(40, generator=gen, dtype=torch.float64).numpy()
+    random_share = torch.randperm(40, generator=gen)[:10].numpy()
+    assert sorted(np.flatnonzero(~chosen.curious)) == sorted(random_share) and chosen.evaluations == 0.0
+    np.testing.assert_array_equal(chosen.action[~chosen.curious], randoms[~chosen.curious])
+    aimed = chosen.action[chosen.curious]
+    assert not np.allclose(aimed, randoms[chosen.curious])
+    np.testing.assert_allclose(env.action_space.project(torch.from_numpy(aimed)).numpy(), aimed, atol=1e-9)  # feasible
+    if env_name == "tower2d":  # a push along the ball-to-tower line, 0.6-1 of the full force, blurred
+        line = aim_actions(env, layout.take(np.flatnonzero(chosen.curious)))
+        cosine = (aimed * line).sum(-1) / (np.linalg.norm(aimed, axis=-1) * np.linalg.norm(line, axis=-1))
+        assert np.all(cosine > 0.9)
+    with Simulator(env) as sim:
+        hits = measure(env, sim, *env.initial_qpos_qvel(layout), chosen.action).interacted
+    assert hits[chosen.curious].mean() > hits[~chosen.curious].mean() + 0.2
+
+
+def test_bench_tables_are_rebuilt_from_run_directories(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for strategy in ("random", "mpcu"):
         for seed in (0, 1):
             explore(_tiny(strategy=strategy, seed=seed, rounds=1), tmp_path / "tower2d" / f"{strategy}-s{seed}")
@@ -155,6 +192,19 @@ def test_bench_tables_are_rebuilt_from_run_directories(tmp_path: Path) -> None:
     figures = report(runs, lines.append)
     assert any(line.startswith("best curiosity strategy by sample efficiency: mpcu") for line in lines)
     assert figures["random"]["efficiency"][0] == pytest.approx(1.0)
+    # The curves kept as JSON rebuild the same tables without the run directories; a run directory replaces the
+    # kept run of its strategy and seed.
+    kept = tmp_path / "kept.json"
+    bench_main([str(tmp_path), "--json", str(kept)])
+    capsys.readouterr()
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    bench_main([str(empty), "--kept", str(kept)])
+    assert capsys.readouterr().out == "".join(f"{line}\n" for line in lines)
+    assert load_runs(empty, "tower2d", json.loads(kept.read_text())["tower2d"]).curves == runs.curves
+    with pytest.raises(SystemExit) as exit_info:
+        bench_main([str(empty), "--kept", str(tmp_path / "missing.json")])
+    assert exit_info.value.code == 2 and "--kept" in capsys.readouterr().err
 
 
 def test_the_console_script_writes_a_rerun_recording_of_the_run(tmp_path: Path,

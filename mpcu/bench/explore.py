@@ -42,6 +42,9 @@ CURVE_METRICS = ("aimed_one_step_pose", "aimed_rollout_position", "uniform_one_s
                  "collected_interaction_rate", "curiosity_spearman")
 SHIPPED = "progress"
 """The strategy this lab ships as its answer (the distractor target is held to it)."""
+BASELINES = ("random", "privileged")
+"""Strategies that are not curiosity: the targets' "best curiosity strategy" is chosen among the others, and each
+curiosity strategy is also set against ``privileged`` (what knowing the objects' places buys)."""
 
 
 def run_dir(root: str | Path, env: str, strategy: str, seed: int) -> Path:
@@ -80,9 +83,11 @@ class Runs:
     curves: dict[str, dict[int, list[dict[str, Any]]]]
 
 
-def load_runs(root: str | Path, env: str) -> Runs:
-    """Every finished run of ``env`` under ``root``."""
-    curves: dict[str, dict[int, list[dict[str, Any]]]] = {}
+def load_runs(root: str | Path, env: str, kept: dict[str, Any] | None = None) -> Runs:
+    """Every finished run of ``env`` under ``root``, over the runs ``kept`` holds (``{strategy: {seed: rows}}``, as
+    ``--json`` writes them for one scene): a run directory replaces the kept run of its strategy and seed."""
+    curves: dict[str, dict[int, list[dict[str, Any]]]] = {
+        strategy: {int(seed): rows for seed, rows in seeds.items()} for strategy, seeds in (kept or {}).items()}
     for path in sorted((Path(root) / env).glob("*-s*")):
         try:
             blob = read_curves(path)
@@ -190,7 +195,7 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
                      fmt_ci(f["efficiency"], 2), fmt_ci(f["uniform_final"]), fmt_ci(f["uniform_worst"]),
                      fmt_ci(f["min_spearman"]), fmt_ci(f["collected_interaction"], 2), fmt_ci(f["wall_s"], 0)])
     _table(out, header, rows)
-    curious = [s for s in strategies if s != "random"]
+    curious = [s for s in strategies if s not in BASELINES]
     if curious and "random" in figures:
         best = max(curious, key=lambda s: figures[s]["efficiency"][0])
         eff, uni = figures[best]["efficiency"][0], figures[best]["uniform_final"][0]
@@ -200,7 +205,15 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
             eff, uni = figures[SHIPPED]["efficiency"][0], figures[SHIPPED]["uniform_final"][0]
             out(f"shipped strategy {SHIPPED}: {eff:.2f}x random: target >= 2 {_pass(eff >= 2)}; uniform at equal "
                 f"samples {uni:.3f} x random: target <= 1.10 {_pass(uni <= 1.10)}")
-        for s in curious:  # every run trains a curiosity model, whether or not its strategy uses it
+        if "privileged" in figures:
+            ref = figures["privileged"]
+            out(f"privileged heuristic: {ref['efficiency'][0]:.2f}x random on the aimed test set, uniform "
+                f"{ref['uniform_final'][0]:.3f} x random; the best curiosity strategy ({best}) is "
+                f"{figures[best]['aimed_one_step_pose'][0] / ref['aimed_one_step_pose'][0]:.3f} x its aimed error "
+                f"and {figures[best]['uniform_one_step_pose'][0] / ref['uniform_one_step_pose'][0]:.3f} x its "
+                "uniform error at the end")
+        for s in [*curious, *(b for b in BASELINES if b in figures and b != "random")]:
+            # every run trains a curiosity model, whether or not its strategy uses it
             sp = figures[s]["min_spearman_any_seed"]
             out(f"calibration {s}: lowest held-out Spearman over every round and seed {sp:.3f}: target >= 0.6 "
                 f"{_pass(sp >= 0.6)}")
@@ -281,11 +294,23 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--env", action="append")
     parser.add_argument("--plot")
     parser.add_argument("--json", help="also write every finished run's curves (the rows per round) to this file")
+    parser.add_argument("--kept", help="curves a --json wrote before (docs/bench-explore.json): their runs count too, "
+                        "unless a run directory of the same strategy and seed replaces them")
     args = parser.parse_args(argv)
-    envs = args.env or sorted(p.name for p in Path(args.root).iterdir() if p.is_dir())
+    kept: dict[str, Any] = {}
+    if args.kept:
+        import json
+
+        try:
+            kept = json.loads(Path(args.kept).read_text())
+        except (OSError, ValueError) as exc:
+            parser.error(f"--kept {args.kept}: {exc}")
+    root = Path(args.root)
+    found = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
+    envs = args.env or sorted({*found, *kept})
     curves = {}
     for env in envs:
-        runs = load_runs(args.root, env)
+        runs = load_runs(args.root, env, kept.get(env))
         curves[env] = runs.curves
         report(runs, print)
         if args.plot:

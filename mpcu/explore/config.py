@@ -9,7 +9,8 @@ from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
 from mpcu.learn.model_config import MODEL_KINDS
 
-STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local")
+STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local",
+                                   "privileged")
 """Registered exploration strategies (:mod:`mpcu.explore.strategies` documents each)."""
 
 
@@ -63,7 +64,8 @@ class ExploreConfig:
     temperature: float = 0.5
     """``haber``: Boltzmann temperature over the candidates' predicted log errors."""
     mix: float = 0.5
-    """``progress``: share of each round's actions drawn at random (coverage); the rest ascend learning progress."""
+    """``progress`` and ``privileged``: share of each round's actions drawn at random (coverage); the rest ascend
+    learning progress (``progress``) or are aimed at an object with the scene's true geometry (``privileged``)."""
     radius: float = 0.3
     """``local``: the trust region around each random anchor action, as a share of the action bound."""
     test_n: int = 300

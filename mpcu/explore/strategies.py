@@ -26,6 +26,12 @@ score and how they search:
   large where the model is learning and ~0 where it cannot (an unpredictable distractor errs as much
   before as after, so raw error draws MPCu to it and progress does not). Round 1 has no previous models
   yet: its curious share ascends the plain curiosity.
+* ``local``: plain curiosity ascended only within a trust region (``radius``) around a random anchor action.
+* ``privileged``: the privileged heuristic as a data collector, no model at all: the same ``mix`` share of
+  random actions as ``progress`` (the same layouts, drawn the same way), the rest aimed at an object with the
+  scene's true geometry and varied as the aimed test set's actions are
+  (:func:`mpcu.plan.privileged.varied_aims`). It knows what the aimed test set asks and where the objects are,
+  which no curiosity strategy does: the bar a learned strategy has to clear to be worth its models.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ from mpcu.plan.base import CostedObjective, Objective, candidates_in
 from mpcu.plan.objectives import curiosity_objective, predicted_log_error
 from mpcu.plan.peers import ICEMPlanner
 from mpcu.plan.planners import make_planner
+from mpcu.plan.privileged import varied_aims
 
 BASE_CANDIDATES = 256
 """A decision's default budget buys this many candidate scorings of the strategy's objective."""
@@ -230,9 +237,16 @@ def choose(strategy: str, ctx: Context, layout: Any, *, generator: torch.Generat
     if strategy in ("disagreement", "disagreement-icem") and len(ctx.ensemble) < 2:
         raise ValueError(f"strategy {strategy} needs an ensemble of at least 2 dynamics models")
     curious = np.ones(k, dtype=bool)
-    if strategy == "progress":
+    if strategy in ("progress", "privileged"):
         n_random = round(ctx.mix * k)
         curious[torch.randperm(k, generator=generator)[:n_random].numpy()] = False
+    if strategy == "privileged":
+        rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,), generator=generator)))
+        aimed = np.flatnonzero(curious)
+        actions = randoms.copy()
+        if aimed.size:
+            actions[aimed] = varied_aims(env, layout.take(aimed), randoms[aimed], rng)
+        return Choice(action=actions, evaluations=0.0, curious=curious)
     actions = randoms.copy()
     evaluations = 0
     if strategy in ("disagreement", "disagreement-icem"):

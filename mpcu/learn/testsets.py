@@ -6,9 +6,9 @@ Made the same way every time, from :data:`TEST_SEED` (a stream no ``generate``, 
 * ``uniform``: held-out layouts with the scene's own random actions (uniform pushes in the ball; the
   arms' coloured-noise torques): mostly free motion; 0.06 (tower3d) to 0.30 (tower2d) of them hit.
 * ``aimed``: held-out layouts with interaction-rich actions: the privileged heuristic's aim at an
-  object (:func:`mpcu.plan.privileged.aim_actions`; an arm aims at a random one of its objects),
-  a push scaled by ``U(0.6, 1)``, every action blurred by :data:`BLUR` of a random one, then projected
-  back: 0.94 (the arms) to 1.00 (tower2d) of them hit, in varied ways (300 cases each).
+  object (:func:`mpcu.plan.privileged.varied_aims`: an arm aims at a random one of its objects, a push is
+  scaled by ``U(0.6, 1)``, every action blurred by ``BLUR`` of a random one, then projected back): 0.94
+  (the arms) to 1.00 (tower2d) of them hit, in varied ways (300 cases each).
 """
 
 from __future__ import annotations
@@ -21,14 +21,12 @@ import torch
 from mpcu.data import sample_actions
 from mpcu.envs.base import Env
 from mpcu.evaluate import Cases
-from mpcu.plan.privileged import aim_actions
+from mpcu.plan.privileged import varied_aims
 
 TEST_SEED = 0x7E57
 """The test sets' seed; a test set is a function of the scene, its kind, its size and this."""
 TestSetKind = Literal["uniform", "aimed"]
 TESTSET_KINDS: tuple[TestSetKind, ...] = ("uniform", "aimed")
-BLUR = 0.15
-"""The share of a random action added to each aimed one."""
 
 
 def fixed_cases(env: Env, kind: TestSetKind, n: int = 1000, *, seed: int = TEST_SEED) -> Cases:
@@ -45,15 +43,4 @@ def fixed_cases(env: Env, kind: TestSetKind, n: int = 1000, *, seed: int = TEST_
     noise = sample_actions(n, env, generator=gen)
     if kind == "uniform":
         return Cases(layout=layout, action=noise)
-    fields = list(getattr(env, "fields", {})) or [None]
-    choice = rng.integers(len(fields), size=n)
-    aimed = np.zeros_like(noise)
-    for k, field in enumerate(fields):
-        idx = np.flatnonzero(choice == k)
-        if idx.size:
-            aimed[idx] = aim_actions(env, layout.take(idx), target=field)
-    # A push varies in strength; a torque sequence is a closed-loop path whose scaling would stop it short.
-    space = env.action_space
-    scale = rng.uniform(0.6, 1.0, size=(n, 1, 1)) if space.shape == "ball" else np.ones((n, 1, 1))
-    action = space.project(torch.from_numpy(aimed * scale + BLUR * noise)).numpy()
-    return Cases(layout=layout, action=action)
+    return Cases(layout=layout, action=varied_aims(env, layout, noise, rng))

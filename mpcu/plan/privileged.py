@@ -100,6 +100,38 @@ def aim_actions(env: Env, layout: Layout, *, target: str | None = None) -> Float
     raise TypeError(f"no privileged heuristic for scene {env.name!r} ({type(env).__name__})")
 
 
+
+BLUR = 0.15
+"""The share of a random action added to each aim in :func:`varied_aims`."""
+
+
+def varied_aims(env: Env, layout: Layout, noise: FloatArray, rng: np.random.Generator) -> FloatArray:
+    """Interaction-rich actions that vary: the aimed test set's (:mod:`mpcu.learn.testsets`) and the ``privileged``
+    exploration strategy's (:mod:`mpcu.explore.strategies`).
+
+    Each layout aims (:func:`aim_actions`) at one of the scene's objects drawn from ``rng`` (a tower scene has
+    one); a push is scaled by ``U(0.6, 1)`` (a torque sequence is a closed-loop path whose scaling would stop it
+    short); :data:`BLUR` of that layout's random action ``noise [B, H, A]`` is added; the sum is projected back
+    onto the action space.
+
+    Returns:
+        ``[B, H, A]`` float64 actions inside ``env.action_space``'s bounds.
+    """
+    import torch
+
+    n = len(layout)
+    fields = list(getattr(env, "fields", {})) or [None]
+    choice = rng.integers(len(fields), size=n)
+    aimed = np.zeros_like(noise, dtype=float)
+    for k, field in enumerate(fields):
+        idx = np.flatnonzero(choice == k)
+        if idx.size:
+            aimed[idx] = aim_actions(env, layout.take(idx), target=field)
+    space = env.action_space
+    scale = rng.uniform(0.6, 1.0, size=(n, 1, 1)) if space.shape == "ball" else np.ones((n, 1, 1))
+    blurred = torch.from_numpy(aimed * scale + BLUR * np.asarray(noise, dtype=float))
+    return np.asarray(space.project(blurred).numpy(), dtype=float)
+
 # -- towers ---------------------------------------------------------------------------------
 def _push_at_tower(env: TowerEnv, layout: Layout) -> FloatArray:
     """``[B, 1, A]``: the largest force, horizontal, from the ball's centre towards the tower's axis."""
