@@ -109,6 +109,15 @@ def ray_cluster() -> Iterator[Any]:
                     os.environ[k] = v
 
 
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    """One scene server per test module of the 3-D scene (tests/scenes.py's ``scene_server``: the shipped models
+    plus a broken, a NaN and a replaceable one), stopped after the module."""
+    from tests.scenes import scene_server as start_scene_server
+
+    yield from start_scene_server(tmp_path_factory)
+
+
 @pytest.fixture
 def scene_server(tmp_path: Path) -> Iterator[Any]:
     """The 3-D scene's viser server in-process (so a test sees what it received), serving the shipped models."""

@@ -6,7 +6,6 @@ from __future__ import annotations
 import re
 import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -26,15 +25,9 @@ from tests.scenes import (
     drag_and_plan,
     drag_to,
     gui_uuid,
-    scene_server,
     send_value,
     wait_until,
 )
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SceneServer]:
-    yield from scene_server(tmp_path_factory)
 
 
 def test_a_drag_plans_from_the_dragged_force_and_moves_the_scene(scene: SceneServer) -> None:

@@ -35,17 +35,10 @@ from tests.scenes import (
     drag_to,
     gui_uuid,
     notification,
-    scene_server,
     send_value,
     wait_until,
 )
 from tests.servers import free_port
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SceneServer]:
-    yield from scene_server(tmp_path_factory)
-
 
 # -- long-lived resources: threads, files --------------------------------------------------------------------
 RERUN_THREADS = ("ChunkBatcher", "RecordingStream", "message_proxy")

@@ -4,22 +4,15 @@ drops the query string when it connects)."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
-import pytest
 
 from app.scene import SceneServer
 from app.scene.drag import scene_envs
 from app.scene.server import LINK_COOKIE, link_cookie, link_params
-from tests.scenes import connect, notification, scene_server
+from tests.scenes import connect, notification
 from tests.servers import server
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SceneServer]:
-    yield from scene_server(tmp_path_factory)
 
 
 def test_the_scene_gateway_sets_the_link_cookie(tmp_path: Path) -> None:

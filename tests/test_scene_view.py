@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
 
 import mujoco
 import numpy as np
@@ -21,14 +20,8 @@ from tests.scenes import (
     connect,
     drag_and_plan,
     notification,
-    scene_server,
     send_value,
 )
-
-
-@pytest.fixture(scope="module")
-def scene(tmp_path_factory: pytest.TempPathFactory) -> Iterator[SceneServer]:
-    yield from scene_server(tmp_path_factory)
 
 
 def test_the_scene_is_built_from_the_mjmodel(scene: SceneServer) -> None:
