@@ -128,3 +128,26 @@ def engine_scenario_rate(env: Env, qpos: FloatArray, qvel: FloatArray, action: F
     with Simulator(env, nthread=1) as sim:
         sim.run(qpos, qvel, action)
     return float(qpos.shape[0] / (time.perf_counter() - start))
+
+
+def random_action_rates(env: Env, n: int = 2000, seed: int = 0) -> dict[str, float]:
+    """What ``n`` random scenarios of ``env`` do (layouts and actions drawn from ``seed``: the scene's own sampler),
+    and how fast they simulate (``mpcu env rates``).
+
+    Returns the :meth:`~mpcu.envs.base.Outcome.rates` plus ``scenarios_per_s`` (every core) and
+    ``engine_scenarios_per_s`` (one thread, :func:`engine_scenario_rate` on at most 200 of them).
+    """
+    import torch
+
+    layout = env.sample_layouts(n, generator=np.random.default_rng(seed))
+    qpos, qvel = env.initial_qpos_qvel(layout)
+    action = env.action_space.sample(n, generator=torch.Generator().manual_seed(seed)).double().numpy()
+    with Simulator(env) as sim:
+        start = time.perf_counter()
+        rollouts = sim.run(qpos, qvel, action)
+        rate = n / (time.perf_counter() - start)
+    out = env.measure(rollouts.states, rollouts.qpos).rates()
+    k = min(n, 200)
+    out["scenarios_per_s"] = rate
+    out["engine_scenarios_per_s"] = engine_scenario_rate(env, qpos[:k], qvel[:k], action[:k])
+    return out

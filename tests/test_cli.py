@@ -80,6 +80,24 @@ def test_env_export_json(env_name: str) -> None:
     assert doc == json.loads(json.dumps(make_env(env_name).export()))
 
 
+def test_env_rates_prints_what_random_actions_do_in_each_scene() -> None:
+    from mpcu.sim import random_action_rates
+
+    proc = run_cli("env", "rates", "--env", "arm2d", "--env", "tower2d", "--n", "40", "--seed", "3", "--json")
+    assert proc.returncode == 0, proc.stderr
+    docs = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert [d["env"] for d in docs] == ["arm2d", "tower2d"]
+    for doc in docs:
+        library = random_action_rates(make_env(doc["env"]), n=40, seed=3)
+        for key, value in library.items():
+            if key.endswith("_rate"):  # the same scenarios: the same rates (the speeds are timings)
+                assert doc[key] == value and 0.0 <= value <= 1.0
+        assert doc["scenarios_per_s"] > 0 and doc["engine_scenarios_per_s"] > 0
+    assert "topple_rate" in docs[1] and "topple_rate" not in docs[0]  # an arm has no tower to topple
+    proc = run_cli("env", "rates", "--n", "0")
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1 and "--n" in proc.stderr
+
+
 def test_generate_tiny_matches_library(tmp_path: Path) -> None:
     out = tmp_path / "d.npz"
     proc = run_cli("generate", "--env", "tower3d", "--n", "12", "--seed", "5", "--out", out)

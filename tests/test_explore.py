@@ -10,7 +10,20 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mpcu.bench.explore import Runs, efficiency, load_runs, report, scenarios_to_reach, uniform_ratio
+from mpcu.bench.explore import (
+    LONG,
+    Runs,
+    at_seconds,
+    bench_explore,
+    efficiency,
+    equal_time,
+    learning_seconds,
+    load_runs,
+    report,
+    report_equal_time,
+    scenarios_to_reach,
+    uniform_ratio,
+)
 from mpcu.bench.explore import main as bench_main
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
@@ -149,6 +162,63 @@ def test_sample_efficiency_interpolates_the_curve_and_caps_a_curve_that_never_ge
 
 
 @pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])
+def _timed(errors: list[float], scenarios: list[int], seconds: list[float]) -> list[dict[str, Any]]:
+    """Rows whose rounds took ``seconds`` each, split over choosing, simulating and training as a run splits them."""
+    return [{**row, "choose_s": t / 2, "simulate_s": t / 4, "train_s": t / 4, "metrics_s": 99.0}
+            for row, t in zip(_rows(errors, scenarios), seconds, strict=True)]
+
+
+def test_equal_time_reads_the_long_baseline_after_as_many_seconds_of_learning() -> None:
+    # The scoring of the test sets (metrics_s) is not learning: it does not count.
+    slow = _timed([1.0, 0.5], [100, 200], [10.0, 30.0])
+    assert learning_seconds(slow) == [10.0, 40.0]
+    cheap = _timed([1.0, 0.8, 0.6, 0.55, 0.5], [100, 200, 300, 400, 500], [10.0, 10.0, 10.0, 10.0, 10.0])
+    assert at_seconds(cheap, 40.0, "aimed_one_step_pose") == (pytest.approx(0.55), pytest.approx(400))
+    assert at_seconds(cheap, 35.0, "aimed_one_step_pose") == (pytest.approx(0.575), pytest.approx(350))
+    assert all(math.isnan(x) for x in at_seconds(cheap, 51.0, "aimed_one_step_pose"))  # past the long run's end
+    runs = Runs(env="arm2d", curves={"mpcu": {0: slow, 1: _timed([1.0, 0.5], [100, 200], [10.0, 60.0])}})
+    long = Runs(env="arm2d", curves={"random": {0: cheap, 1: cheap}})
+    ratios, scenarios = equal_time(runs, long, "mpcu", "random", "aimed_one_step_pose")
+    assert ratios[0] == pytest.approx(0.5 / 0.55) and scenarios[0] == pytest.approx(400)
+    assert math.isnan(ratios[1]) and math.isnan(scenarios[1])  # 70 s: more than the long run's 50
+    lines: list[str] = []
+    figures = report_equal_time(runs, long, lines.append)
+    assert figures["mpcu"]["random"]["seeds_past_the_long_run"] == 1
+    assert figures["mpcu"]["random"]["aimed_ratio"][0] == pytest.approx(0.5 / 0.55)  # the seed within its run
+    assert any(line.lstrip().startswith("at equal wall time on arm2d") for line in lines)
+
+
+def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    small = {k: v for k, v in TINY.items() if k != "rounds"}
+    lines: list[str] = []
+    bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["random", "haber"], seeds=1, workers=1,
+                  rounds=1, long_rounds=3, plot_path=str(tmp_path / "curves.png"), **small)
+    short = read_curves(tmp_path / "tower2d" / "random-s0")["rows"]
+    long = read_curves(tmp_path / LONG / "tower2d" / "random-s0")["rows"]
+    assert [r["scenarios"] for r in long] == [30, 38, 46, 54]
+    assert _science(long[:2]) == _science(short)  # the long run's first rounds are the short run's
+    assert not (tmp_path / LONG / "tower2d" / "haber-s0").exists()  # only baselines run longer
+    table = lines.index(next(line for line in lines if line.lstrip().startswith("at equal wall time on tower2d")))
+    assert [line.split()[:2] for line in lines[table + 3:table + 5]] == [["random", "random"], ["haber", "random"]]
+    assert (tmp_path / "curves-wall.png").stat().st_size > 10_000
+    # The kept JSON holds the long runs under their own key and rebuilds the same tables without the directories.
+    kept = tmp_path / "kept.json"
+    bench_main([str(tmp_path), "--json", str(kept)])
+    printed = capsys.readouterr().out
+    assert set(json.loads(kept.read_text())) == {"tower2d", LONG}
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    bench_main([str(empty), "--kept", str(kept)])
+    assert capsys.readouterr().out == printed
+    assert "at equal wall time on tower2d" in printed
+    with pytest.raises(ValueError, match="long_rounds must be more than"):
+        bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["random"], seeds=1, rounds=3,
+                      long_rounds=3)
+    with pytest.raises(ValueError, match="needs a baseline"):
+        bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["haber"], seeds=1, long_rounds=9)
+
+
 def test_the_privileged_strategy_aims_the_progress_strategys_curious_share(env_name: str) -> None:
     """The same layouts get random actions as under ``progress``; the others get the aimed test set's kind of
     action (:func:`varied_aims`), which hit far more often than random ones."""

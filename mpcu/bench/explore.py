@@ -16,6 +16,13 @@ The figures, each a mean over seeds with its 95% interval:
 * **distractor** (a scene with a white-noise distractor): the share of chosen actions that touched it (and
   that were aimed at it: half of random pushes by symmetry). Target: the shipped strategy's touch share within
   2x ``random``'s.
+* **equal wall time**, where the baselines also ran longer (``--long-rounds N``: ``random`` and ``privileged``
+  for ``N`` rounds under ``RUNS/long``, the same layouts and draws as their short runs, so their first rounds are
+  the short runs' rounds): each strategy's final error over a baseline's error after as many seconds of learning
+  (:func:`learning_seconds`: choosing, simulating and training; the test sets' scoring is the bench's, not the
+  loop's), read off the baseline's long curve. A cheap baseline spends the time a strategy spends choosing on
+  more data. Wall times are only comparable between runs made under like loads (the bench runs both grids with
+  the same ``--workers``).
 """
 
 from __future__ import annotations
@@ -30,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcu.explore.config import STRATEGY_NAMES
+from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.store import read_curves
 from mpcu.progress import ProgressFn
 
@@ -42,6 +49,8 @@ CURVE_METRICS = ("aimed_one_step_pose", "aimed_rollout_position", "uniform_one_s
                  "collected_interaction_rate", "curiosity_spearman")
 SHIPPED = "progress"
 """The strategy this lab ships as its answer (the distractor target is held to it)."""
+LONG = "long"
+"""The folder under the bench's run root (and the key of the kept JSON) holding the baselines' longer runs."""
 BASELINES = ("random", "privileged")
 """Strategies that are not curiosity: the targets' "best curiosity strategy" is chosen among the others, and each
 curiosity strategy is also set against ``privileged`` (what knowing the objects' places buys)."""
@@ -163,8 +172,73 @@ def uniform_ratio(runs: Runs, strategy: str, metric: str = "uniform_one_step_pos
     return final, worst
 
 
-def report(runs: Runs, out: Printer) -> dict[str, Any]:
-    """Print the tables of one scene's runs; returns the figures."""
+def learning_seconds(rows: list[dict[str, Any]]) -> list[float]:
+    """Cumulative seconds of learning after each round: choosing, simulating and training (not the test sets'
+    scoring, which only the bench does)."""
+    return [float(x) for x in np.cumsum([r["choose_s"] + r["simulate_s"] + r["train_s"] for r in rows])]
+
+
+def at_seconds(rows: list[dict[str, Any]], seconds: float, metric: str) -> tuple[float, float]:
+    """``(metric, scenarios)`` of a curve after ``seconds`` of learning, linear between rounds; NaN past its end
+    (and, before its first round ends, its first round's figures: nothing is learned sooner)."""
+    xs = learning_seconds(rows)
+    if seconds > xs[-1]:
+        return math.nan, math.nan
+    ys = [float(r[metric]) for r in rows]
+    ns = [float(r["scenarios"]) for r in rows]
+    return float(np.interp(seconds, xs, ys)), float(np.interp(seconds, xs, ns))
+
+
+def equal_time(runs: Runs, long: Runs, strategy: str, baseline: str, metric: str) -> tuple[list[float], list[float]]:
+    """Per seed with a long run of ``baseline``: ``strategy``'s final ``metric`` over the baseline's after as many
+    seconds of learning, and the scenarios the baseline had collected by then (NaN where its long run ended
+    sooner)."""
+    ratios, scenarios = [], []
+    for seed, rows in runs.curves.get(strategy, {}).items():
+        base = long.curves.get(baseline, {}).get(seed)
+        if base is None:
+            continue
+        value, n = at_seconds(base, learning_seconds(rows)[-1], metric)
+        ratios.append(float(rows[-1][metric]) / value)
+        scenarios.append(n)
+    return ratios, scenarios
+
+
+def report_equal_time(runs: Runs, long: Runs, out: Printer) -> dict[str, Any]:
+    """The table of every strategy against each long baseline at equal seconds of learning; returns its figures
+    (``{strategy: {baseline: {...}}}``)."""
+    bases = [b for b in BASELINES if b in long.curves]
+    strategies = [s for s in STRATEGY_NAMES if s in runs.curves]
+    if not bases or not strategies:
+        return {}
+    lengths = {b: max(len(rows) - 1 for rows in long.curves[b].values()) for b in bases}
+    out(f"\nat equal wall time on {runs.env}: each strategy's error at its end over a baseline's after as many "
+        "seconds of learning (choose + simulate + train), read off the baseline's longer run ("
+        + ", ".join(f"{b}: {n} rounds, {len(long.curves[b])} seeds" for b, n in lengths.items()) + ")")
+    figures: dict[str, Any] = {}
+    rows = []
+    for s in strategies:
+        seconds = mean_ci([learning_seconds(r)[-1] for r in runs.curves[s].values()])
+        for b in bases:
+            aimed, n = equal_time(runs, long, s, b, PRIMARY)
+            uniform, _ = equal_time(runs, long, s, b, "uniform_one_step_pose")
+            if not aimed:
+                continue
+            short = sum(math.isnan(x) for x in aimed)
+            figures.setdefault(s, {})[b] = {"seconds": seconds, "baseline_scenarios": mean_ci(n),
+                                            "aimed_ratio": mean_ci(aimed), "uniform_ratio": mean_ci(uniform),
+                                            "seeds": len(aimed), "seeds_past_the_long_run": short}
+            f = figures[s][b]
+            rows.append([s, b, fmt_ci(seconds, 0), fmt_ci(f["baseline_scenarios"], 0), fmt_ci(f["aimed_ratio"]),
+                         fmt_ci(f["uniform_ratio"]), f"{len(aimed) - short}/{len(aimed)}"])
+    _table(out, ["strategy", "against", "learning s", "its scenarios then", "aimed one-step / its",
+                 "uniform one-step / its", "seeds within its run"], rows)
+    return figures
+
+
+def report(runs: Runs, out: Printer, long: Runs | None = None) -> dict[str, Any]:
+    """Print the tables of one scene's runs (and, given the baselines' ``long`` runs, the equal-wall-time table:
+    :func:`report_equal_time`, its figures under each strategy's ``equal_time``); returns the figures."""
     strategies = [s for s in STRATEGY_NAMES if s in runs.curves]
     seeds = {s: len(runs.curves[s]) for s in strategies}
     out(f"\n## explore on {runs.env}: {', '.join(f'{s} ({n} seeds)' for s, n in seeds.items())}")
@@ -212,21 +286,24 @@ def report(runs: Runs, out: Printer) -> dict[str, Any]:
                 f"{figures[best]['aimed_one_step_pose'][0] / ref['aimed_one_step_pose'][0]:.3f} x its aimed error "
                 f"and {figures[best]['uniform_one_step_pose'][0] / ref['uniform_one_step_pose'][0]:.3f} x its "
                 "uniform error at the end")
-        for s in [*curious, *(b for b in BASELINES if b in figures and b != "random")]:
-            # every run trains a curiosity model, whether or not its strategy uses it
-            sp = figures[s]["min_spearman_any_seed"]
-            out(f"calibration {s}: lowest held-out Spearman over every round and seed {sp:.3f}: target >= 0.6 "
-                f"{_pass(sp >= 0.6)}")
-        if "collected_distractor_rate" in figures["random"]:
-            # Aimed (the push points at it) is half of random pushes by symmetry; touched is the stricter share.
-            base = figures["random"]["collected_distractor_rate"][0]
-            out("distractor: share of chosen actions that touched it (and that were aimed at it), rounds 1..R "
-                f"(random touched {base:.3f}; target for {SHIPPED}: <= {2 * base:.3f})")
-            for s in strategies:
-                share = figures[s]["collected_distractor_rate"][0]
-                aimed = figures[s].get("collected_aimed_at_distractor", (math.nan, math.nan))
-                out(f"  {s:18s} touched {fmt_ci(figures[s]['collected_distractor_rate'])}  aimed {fmt_ci(aimed)}  "
-                    f"{share / base:.2f}x random" + (f" {_pass(share <= 2 * base)}" if s == SHIPPED else ""))
+    for s in [*curious, *(b for b in BASELINES if b in figures and b != "random")]:
+        # every run trains a curiosity model, whether or not its strategy uses it
+        sp = figures[s]["min_spearman_any_seed"]
+        out(f"calibration {s}: lowest held-out Spearman over every round and seed {sp:.3f}: target >= 0.6 "
+            f"{_pass(sp >= 0.6)}")
+    if "random" in figures and "collected_distractor_rate" in figures["random"]:
+        # Aimed (the push points at it) is half of random pushes by symmetry; touched is the stricter share.
+        base = figures["random"]["collected_distractor_rate"][0]
+        out("distractor: share of chosen actions that touched it (and that were aimed at it), rounds 1..R "
+            f"(random touched {base:.3f}; target for {SHIPPED}: <= {2 * base:.3f})")
+        for s in strategies:
+            share = figures[s]["collected_distractor_rate"][0]
+            aimed = figures[s].get("collected_aimed_at_distractor", (math.nan, math.nan))
+            out(f"  {s:18s} touched {fmt_ci(figures[s]['collected_distractor_rate'])}  aimed {fmt_ci(aimed)}  "
+                f"{share / base:.2f}x random" + (f" {_pass(share <= 2 * base)}" if s == SHIPPED else ""))
+    if long is not None:
+        for s, against in report_equal_time(runs, long, out).items():
+            figures[s]["equal_time"] = against
     return figures
 
 
@@ -269,33 +346,85 @@ def plot(runs: Runs, path: str | Path) -> None:
     plt.close(fig)
 
 
+def plot_wall(runs: Runs, long: Runs, path: str | Path) -> None:
+    """The one-step errors against seconds of learning (:func:`learning_seconds`): every strategy's curve and the
+    baselines' long ones (dashed), each the mean over seeds of the rounds' times and errors."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for ax, metric in zip(axes, (PRIMARY, "uniform_one_step_pose"), strict=True):
+        for source, style in ((runs, "-"), (long, "--")):
+            for s in (s for s in STRATEGY_NAMES if s in source.curves):
+                per_seed = list(source.curves[s].values())
+                rounds = min(len(rows) for rows in per_seed)
+                xs = np.mean([learning_seconds(rows)[:rounds] for rows in per_seed], axis=0)
+                ys = np.mean([[float(r[metric]) for r in rows[:rounds]] for rows in per_seed], axis=0)
+                label = f"{s} ({rounds - 1} rounds)" if source is long else s
+                ax.plot(xs, ys, style, marker="o", ms=3, label=label, color=f"C{STRATEGY_NAMES.index(s)}")
+        ax.set_title(metric.replace("_", " "))
+        ax.set_xlabel("seconds of learning (choose + simulate + train)")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"explore on {runs.env} at equal wall time: mean over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plots(runs: Runs, long: Runs | None, path: Path, out: Printer) -> None:
+    plot(runs, path)
+    out(f"learning curves: {path}")
+    if long is not None and long.curves:
+        wall = path.with_name(f"{path.stem}-wall{path.suffix}")
+        plot_wall(runs, long, wall)
+        out(f"at equal wall time: {wall}")
+
+
 def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "bench-explore",
                   strategies: Sequence[str] = STRATEGY_NAMES, seeds: int = SEEDS, workers: int = 2,
                   plot_path: str | None = "bench-explore.png", rounds: int | None = None,
-                  on_progress: ProgressFn | None = None) -> None:
-    """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given; progress of each
-    scene's grid to ``on_progress``), then print and plot them."""
-    overrides = {} if rounds is None else {"rounds": rounds}
+                  long_rounds: int | None = None, on_progress: ProgressFn | None = None, **config: Any) -> None:
+    """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given; ``config``: other
+    fields of every run's :class:`~mpcu.explore.config.ExploreConfig`; progress of each scene's grid to
+    ``on_progress``), and with ``long_rounds`` the baselines among them for that many rounds under ``ROOT/long``
+    (the equal-wall-time comparison), then print and plot them."""
+    overrides = {**config, **({} if rounds is None else {"rounds": rounds})}
+    baselines = [s for s in strategies if s in BASELINES]
+    if long_rounds is not None:
+        if not baselines:
+            raise ValueError(f"long_rounds needs a baseline among the strategies ({', '.join(BASELINES)})")
+        short = ExploreConfig().rounds if rounds is None else rounds
+        if long_rounds <= short:
+            raise ValueError(f"long_rounds must be more than the runs' {short} rounds, got {long_rounds}")
     for env in envs:
         run_all(root, env, strategies, seeds, workers=workers, out=out, on_progress=on_progress, **overrides)
+        long = None
+        if long_rounds is not None:
+            run_all(Path(root) / LONG, env, baselines, seeds, workers=workers, out=out, on_progress=on_progress,
+                    **{**overrides, "rounds": long_rounds})
+            long = load_runs(Path(root) / LONG, env)
         runs = load_runs(root, env)
-        report(runs, out)
+        report(runs, out, long)
         if plot_path:
             path = Path(plot_path)
-            target = path if len(envs) == 1 else path.with_name(f"{path.stem}-{env}{path.suffix}")
-            plot(runs, target)
-            out(f"learning curves: {target}")
+            _plots(runs, long, path if len(envs) == 1 else path.with_name(f"{path.stem}-{env}{path.suffix}"), out)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    """``python -m mpcu.bench.explore RUNS [--env ENV] [--plot FILE]``: the tables (and plot) from run directories."""
+    """``python -m mpcu.bench.explore RUNS [--env ENV] [--plot FILE] [--json FILE] [--kept FILE]``: the tables (and
+    plots) from run directories, the baselines' long runs under ``RUNS/long`` included."""
     parser = argparse.ArgumentParser(prog="python -m mpcu.bench.explore")
     parser.add_argument("root")
     parser.add_argument("--env", action="append")
     parser.add_argument("--plot")
     parser.add_argument("--json", help="also write every finished run's curves (the rows per round) to this file")
     parser.add_argument("--kept", help="curves a --json wrote before (docs/bench-explore.json): their runs count too, "
-                        "unless a run directory of the same strategy and seed replaces them")
+                        "unless a run directory of the same strategy and seed replaces them (the baselines' long "
+                        "runs under its 'long' key, and under RUNS/long)")
     args = parser.parse_args(argv)
     kept: dict[str, Any] = {}
     if args.kept:
@@ -306,18 +435,21 @@ def main(argv: Sequence[str] | None = None) -> None:
         except (OSError, ValueError) as exc:
             parser.error(f"--kept {args.kept}: {exc}")
     root = Path(args.root)
-    found = sorted(p.name for p in root.iterdir() if p.is_dir()) if root.is_dir() else []
-    envs = args.env or sorted({*found, *kept})
-    curves = {}
+    found = sorted(p.name for p in root.iterdir() if p.is_dir() and p.name != LONG) if root.is_dir() else []
+    envs = args.env or sorted({*found, *kept} - {LONG})
+    kept_long = kept.get(LONG, {})
+    curves: dict[str, Any] = {}
     for env in envs:
         runs = load_runs(args.root, env, kept.get(env))
+        long = load_runs(root / LONG, env, kept_long.get(env))
         curves[env] = runs.curves
-        report(runs, print)
+        if long.curves:
+            curves.setdefault(LONG, {})[env] = long.curves
+        report(runs, print, long if long.curves else None)
         if args.plot:
             plot_path = Path(args.plot)
             target = plot_path if len(envs) == 1 else plot_path.with_name(f"{plot_path.stem}-{env}.png")
-            plot(runs, target)
-            print(f"learning curves: {target}")
+            _plots(runs, long if long.curves else None, target, print)
     if args.json:
         from mpcu.storage import write_json
 

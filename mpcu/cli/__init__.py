@@ -42,17 +42,24 @@ def build_parser() -> argparse.ArgumentParser:
     # Each command's help is its one line in `mpcu --help` (app/cli.py adds `serve`); its description, its page.
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser, metavar="COMMAND", title="commands")
 
-    e = sub.add_parser("env", help="list scenes, or export one for plain MuJoCo",
-                       description="List the scenes, or export one scene's MJCF and every constant a "
-                       "plain-MuJoCo replay needs.")
+    e = sub.add_parser("env", help="list scenes, export one for plain MuJoCo, or measure random actions",
+                       description="List the scenes, export one scene's MJCF and every constant a plain-MuJoCo "
+                       "replay needs, or measure what random actions do in a scene.")
     esub = e.add_subparsers(dest="env_command", required=True, parser_class=Parser, metavar="ACTION",
-                            help="list or export")
+                            help="list, export or rates")
     esub.add_parser("list", help="every scene: the main ones, then the research variants",
                     description="Every scene: the main ones, then the research variants (no shipped model).")
     ex = esub.add_parser("export", help="the scene's MJCF and every constant a plain-MuJoCo replay needs",
                          description="The scene's MJCF and every constant a plain-MuJoCo replay needs.")
     ex.add_argument("env", choices=SCENE_NAMES, help="the scene")
     ex.add_argument("--json", action="store_true", help="print one JSON object")
+    er = esub.add_parser("rates", help="what random actions do in a scene, and how fast it simulates",
+                         description="What the scene's random actions do (the share that touch an object, topple, "
+                         "...) and how fast it simulates: every core, and one thread in C.")
+    er.add_argument("--env", action="append", choices=SCENE_NAMES, help="repeatable; default: every main scene")
+    er.add_argument("--n", type=positive, default=2000, help="random scenarios per scene")
+    er.add_argument("--seed", type=int, default=0, help="seed of the layouts and actions")
+    er.add_argument("--json", action="store_true", help="print one JSON object per scene")
     e.set_defaults(func=commands.env_cmd)
 
     g = sub.add_parser("generate", help="simulate random layouts x random actions",
@@ -112,6 +119,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", type=positive, default=5, help="explore: seeds per strategy")
     b.add_argument("--workers", type=positive, default=2, help="explore: runs at once")
     b.add_argument("--rounds", type=positive, help=f"explore: rounds per run (default {explored.rounds})")
+    b.add_argument("--long-rounds", type=positive, help="explore: also run the baselines among the strategies "
+                   "(random, privileged) for this many rounds under RUNS/long, and set every strategy against them "
+                   "at equal wall time")
     b.add_argument("--episodes", type=positive, default=500, help="cases per figure")
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")
     b.add_argument("--plot", help="PNG the dimension section writes, and PNG.json with every cell (default "

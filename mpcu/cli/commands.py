@@ -23,6 +23,18 @@ def env_cmd(args: argparse.Namespace) -> None:
             print(f"{name}\trows={env.n_objects}\taction=[H={space.horizon}, A={space.dim}] ({space.size} numbers, "
                   f"{bound} {space.unit}){kind}")
         return
+    if args.env_command == "rates":
+        from mpcu.sim import default_threads, random_action_rates
+
+        for name in args.env or ENV_NAMES:
+            env = make_env(name)
+            rates = random_action_rates(env, n=args.n, seed=args.seed)
+            if args.json:
+                print(json.dumps({"env": name, "n": args.n, "seed": args.seed, "threads": default_threads(), **rates}))
+            else:
+                print(f"{name}: {args.n} random scenarios (action {env.action_space.size} numbers): "
+                      + ", ".join(f"{k} {v:.4g}" for k, v in rates.items()) + f" ({default_threads()} threads)")
+        return
     env = make_env(args.env)
     doc = env.export()
     if args.json:
@@ -211,7 +223,8 @@ def bench_cmd(args: argparse.Namespace) -> None:
         with progress_bar("bench explore", unit="run") as on_progress:  # lines go through tqdm: the bar stays whole
             bench_explore(args.env or ["tower2d"], tqdm.write, root=args.runs,
                           strategies=args.strategy or STRATEGY_NAMES, seeds=args.seeds, workers=args.workers,
-                          rounds=args.rounds, plot_path=args.plot or "bench-explore.png", on_progress=on_progress)
+                          rounds=args.rounds, long_rounds=args.long_rounds, plot_path=args.plot or "bench-explore.png",
+                          on_progress=on_progress)
         args.section = [s for s in args.section if s != "explore"]
         if not args.section:
             return
