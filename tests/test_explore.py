@@ -22,6 +22,7 @@ from mpcu.bench.explore import (
     report,
     report_equal_time,
     scenarios_to_reach,
+    time_scale,
     uniform_ratio,
 )
 from mpcu.bench.explore import main as bench_main
@@ -178,14 +179,22 @@ def test_equal_time_reads_the_long_baseline_after_as_many_seconds_of_learning() 
     assert all(math.isnan(x) for x in at_seconds(cheap, 51.0, "aimed_one_step_pose"))  # past the long run's end
     runs = Runs(env="arm2d", curves={"mpcu": {0: slow, 1: _timed([1.0, 0.5], [100, 200], [10.0, 60.0])}})
     long = Runs(env="arm2d", curves={"random": {0: cheap, 1: cheap}})
-    ratios, scenarios = equal_time(runs, long, "mpcu", "random", "aimed_one_step_pose")
-    assert ratios[0] == pytest.approx(0.5 / 0.55) and scenarios[0] == pytest.approx(400)
+    ratios, scenarios, scales = equal_time(runs, long, "mpcu", "random", "aimed_one_step_pose")
+    assert ratios[0] == pytest.approx(0.5 / 0.55) and scenarios[0] == pytest.approx(400) and scales == [1.0, 1.0]
     assert math.isnan(ratios[1]) and math.isnan(scenarios[1])  # 70 s: more than the long run's 50
     lines: list[str] = []
     figures = report_equal_time(runs, long, lines.append)
     assert figures["mpcu"]["random"]["seeds_past_the_long_run"] == 1
     assert figures["mpcu"]["random"]["aimed_ratio"][0] == pytest.approx(0.5 / 0.55)  # the seed within its run
     assert any(line.lstrip().startswith("at equal wall time on arm2d") for line in lines)
+    # A short run of the baseline beside the strategy took twice the long run's seconds for the same two rounds:
+    # the long run's seconds count double, so by mpcu's 40 s the baseline had done two rounds, not four.
+    short = _timed([1.0, 0.8], [100, 200], [20.0, 20.0])
+    assert time_scale(short, cheap) == pytest.approx(2.0)
+    runs.curves["random"] = {0: short}
+    ratios, scenarios, scales = equal_time(runs, long, "mpcu", "random", "aimed_one_step_pose")
+    assert ratios[0] == pytest.approx(0.5 / 0.8) and scenarios[0] == pytest.approx(200) and scales[0] == 2.0
+    assert time_scale(_timed([1.0, 0.7], [100, 200], [20.0, 20.0]), cheap) == 1.0  # not the same rounds
 
 
 def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
@@ -200,7 +209,7 @@ def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
     assert _science(long[:2]) == _science(short)  # the long run's first rounds are the short run's
     assert not (tmp_path / LONG / "tower2d" / "haber-s0").exists()  # only baselines run longer
     table = lines.index(next(line for line in lines if line.lstrip().startswith("at equal wall time on tower2d")))
-    assert [line.split()[:2] for line in lines[table + 3:table + 5]] == [["random", "random"], ["haber", "random"]]
+    assert [line.split()[:2] for line in lines[table + 3:-2]] == [["haber", "random"]]  # not random against itself
     assert (tmp_path / "curves-wall.png").stat().st_size > 10_000
     # The kept JSON holds the long runs under their own key and rebuilds the same tables without the directories.
     kept = tmp_path / "kept.json"

@@ -21,8 +21,9 @@ The figures, each a mean over seeds with its 95% interval:
   the short runs' rounds): each strategy's final error over a baseline's error after as many seconds of learning
   (:func:`learning_seconds`: choosing, simulating and training; the test sets' scoring is the bench's, not the
   loop's), read off the baseline's long curve. A cheap baseline spends the time a strategy spends choosing on
-  more data. Wall times are only comparable between runs made under like loads (the bench runs both grids with
-  the same ``--workers``).
+  more data. Wall times are only comparable between runs made under like loads: the long run's seconds are put on
+  the short grid's load by :func:`time_scale` (its first rounds are the short run's, so what the short run took
+  over what they took is the ratio of the two loads).
 """
 
 from __future__ import annotations
@@ -189,19 +190,34 @@ def at_seconds(rows: list[dict[str, Any]], seconds: float, metric: str) -> tuple
     return float(np.interp(seconds, xs, ys)), float(np.interp(seconds, xs, ns))
 
 
-def equal_time(runs: Runs, long: Runs, strategy: str, baseline: str, metric: str) -> tuple[list[float], list[float]]:
+def time_scale(short: list[dict[str, Any]] | None, long: list[dict[str, Any]]) -> float:
+    """How much longer the rounds of ``short`` took than the same rounds of ``long`` (a baseline's short and long run
+    of a seed: the same layouts, actions and models, round for round), so that ``long``'s seconds times this are
+    seconds under the load the short grid ran beside the other strategies; 1 without a short run, or when the two
+    do not share their first rounds."""
+    if short is None or len(short) > len(long):
+        return 1.0
+    if any(a["scenarios"] != b["scenarios"] or a[PRIMARY] != b[PRIMARY] for a, b in zip(short, long, strict=False)):
+        return 1.0
+    return learning_seconds(short)[-1] / learning_seconds(long)[len(short) - 1]
+
+
+def equal_time(runs: Runs, long: Runs, strategy: str, baseline: str,
+               metric: str) -> tuple[list[float], list[float], list[float]]:
     """Per seed with a long run of ``baseline``: ``strategy``'s final ``metric`` over the baseline's after as many
-    seconds of learning, and the scenarios the baseline had collected by then (NaN where its long run ended
-    sooner)."""
-    ratios, scenarios = [], []
+    seconds of learning, the scenarios the baseline had collected by then (both NaN where its long run ended
+    sooner), and the :func:`time_scale` the long run's seconds were put on the short grid's load with."""
+    ratios, scenarios, scales = [], [], []
     for seed, rows in runs.curves.get(strategy, {}).items():
         base = long.curves.get(baseline, {}).get(seed)
         if base is None:
             continue
-        value, n = at_seconds(base, learning_seconds(rows)[-1], metric)
+        scale = time_scale(runs.curves.get(baseline, {}).get(seed), base)
+        value, n = at_seconds(base, learning_seconds(rows)[-1] / scale, metric)
         ratios.append(float(rows[-1][metric]) / value)
         scenarios.append(n)
-    return ratios, scenarios
+        scales.append(scale)
+    return ratios, scenarios, scales
 
 
 def report_equal_time(runs: Runs, long: Runs, out: Printer) -> dict[str, Any]:
@@ -214,25 +230,28 @@ def report_equal_time(runs: Runs, long: Runs, out: Printer) -> dict[str, Any]:
     lengths = {b: max(len(rows) - 1 for rows in long.curves[b].values()) for b in bases}
     out(f"\nat equal wall time on {runs.env}: each strategy's error at its end over a baseline's after as many "
         "seconds of learning (choose + simulate + train), read off the baseline's longer run ("
-        + ", ".join(f"{b}: {n} rounds, {len(long.curves[b])} seeds" for b, n in lengths.items()) + ")")
+        + ", ".join(f"{b}: {n} rounds, {len(long.curves[b])} seeds" for b, n in lengths.items())
+        + "), its seconds put on this grid's load by its time scale (what the baseline's short run took over what "
+        "the same rounds of its long run took)")
     figures: dict[str, Any] = {}
     rows = []
     for s in strategies:
         seconds = mean_ci([learning_seconds(r)[-1] for r in runs.curves[s].values()])
-        for b in bases:
-            aimed, n = equal_time(runs, long, s, b, PRIMARY)
-            uniform, _ = equal_time(runs, long, s, b, "uniform_one_step_pose")
+        for b in (b for b in bases if b != s):  # a baseline against its own long run is 1 by construction
+            aimed, n, scales = equal_time(runs, long, s, b, PRIMARY)
+            uniform, _, _ = equal_time(runs, long, s, b, "uniform_one_step_pose")
             if not aimed:
                 continue
             short = sum(math.isnan(x) for x in aimed)
             figures.setdefault(s, {})[b] = {"seconds": seconds, "baseline_scenarios": mean_ci(n),
                                             "aimed_ratio": mean_ci(aimed), "uniform_ratio": mean_ci(uniform),
-                                            "seeds": len(aimed), "seeds_past_the_long_run": short}
+                                            "time_scale": mean_ci(scales), "seeds": len(aimed),
+                                            "seeds_past_the_long_run": short}
             f = figures[s][b]
             rows.append([s, b, fmt_ci(seconds, 0), fmt_ci(f["baseline_scenarios"], 0), fmt_ci(f["aimed_ratio"]),
-                         fmt_ci(f["uniform_ratio"]), f"{len(aimed) - short}/{len(aimed)}"])
+                         fmt_ci(f["uniform_ratio"]), fmt_ci(f["time_scale"], 2), f"{len(aimed) - short}/{len(aimed)}"])
     _table(out, ["strategy", "against", "learning s", "its scenarios then", "aimed one-step / its",
-                 "uniform one-step / its", "seeds within its run"], rows)
+                 "uniform one-step / its", "its time scale", "seeds within its run"], rows)
     return figures
 
 
