@@ -13,7 +13,16 @@ from typing import Any, NoReturn
 
 from tqdm import tqdm
 
-from mpcu.learn.model_config import ACTION_TO, ATTENTIONS, INPUT_SCALES, MASSES, MODEL_KINDS, POSITIONS, VELOCITIES
+from mpcu.learn.model_config import (
+    ACTION_TO,
+    ATTENTIONS,
+    CURIOSITY_TARGETS,
+    INPUT_SCALES,
+    MASSES,
+    MODEL_KINDS,
+    POSITIONS,
+    VELOCITIES,
+)
 from mpcu.plan.names import PLANNER_NAMES
 from mpcu.progress import Progress
 
@@ -182,6 +191,8 @@ def explore_options() -> list[Option]:
         Option("--initial", f"random scenarios of round 0 (default {e.initial})", positive),
         Option("--steps", f"dynamics optimiser steps per round (default {e.steps})", positive),
         Option("--curiosity-steps", f"curiosity optimiser steps per round (default {e.curiosity_steps})", positive),
+        Option("--curiosity-target", "what the curiosity predicts: the dynamics model's one-step error, or its error "
+               f"along its own rollout (default {e.curiosity_target})", choices=CURIOSITY_TARGETS),
         Option("--budget", "model transitions per decision (default 256 candidates' worth)", positive),
         Option("--model", f"dynamics model kind (default {e.model})", choices=MODEL_KINDS),
         Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
@@ -197,6 +208,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
     return [
         Option("--steps", f"dynamics optimiser steps (default {t.steps})", positive),
         Option("--curiosity-steps", f"curiosity optimiser steps (default {t.curiosity_steps})", positive),
+        Option("--curiosity-target", "what the curiosity predicts: the dynamics model's one-step error, or its error "
+               f"along its own rollout (default {t.curiosity_target})", choices=CURIOSITY_TARGETS),
         Option("--batch-size", f"scenarios per optimiser step (default {t.batch_size})", positive),
         Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {t.hidden})",
                positive),

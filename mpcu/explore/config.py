@@ -7,7 +7,7 @@ import math
 
 from mpcu.checks import LR_LIMIT, check_seed
 from mpcu.envs import check_env_name
-from mpcu.learn.model_config import MODEL_KINDS
+from mpcu.learn.model_config import CURIOSITY_TARGETS, MODEL_KINDS
 
 STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local",
                                    "privileged")
@@ -42,6 +42,10 @@ class ExploreConfig:
     (the closing note of issue 12 has the figures)."""
     curiosity_steps: int = 600
     """Curiosity optimiser steps per round."""
+    curiosity_target: str = "one-step"
+    """What every round's curiosity model predicts (:data:`mpcu.learn.model_config.CURIOSITY_TARGETS`): the dynamics
+    model's ``one-step`` error, or its ``rollout`` error along its own open-loop prediction over the scenario, which
+    the strategies then seek (and the calibration figures measure)."""
     batch_size: int = 256
     """Transitions (dynamics) or scenarios (curiosity) per optimiser step."""
     hidden: int = 128
@@ -75,6 +79,9 @@ class ExploreConfig:
         check_env_name(self.env)
         if self.strategy not in STRATEGY_NAMES:
             raise ValueError(f"strategy must be one of {', '.join(STRATEGY_NAMES)}, got {self.strategy!r}")
+        if self.curiosity_target not in CURIOSITY_TARGETS:
+            raise ValueError(f"curiosity_target must be one of {', '.join(CURIOSITY_TARGETS)}, "
+                             f"got {self.curiosity_target!r}")
         if self.model not in MODEL_KINDS:
             raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
         for name in ("rounds", "per_round", "initial", "steps", "curiosity_steps", "batch_size", "hidden",

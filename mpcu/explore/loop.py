@@ -36,7 +36,7 @@ from mpcu.explore.strategies import Context, choose
 from mpcu.learn.ensemble import train_ensemble
 from mpcu.learn.errors import SimulatedCases, score_errors, simulate_cases
 from mpcu.learn.models import CuriosityModel, Dynamics, TrainedModels, make_dynamics, to_model_state
-from mpcu.learn.targets import calibration, scenario_errors, transitions
+from mpcu.learn.targets import calibration, curiosity_errors, transitions
 from mpcu.learn.testsets import TESTSET_KINDS, fixed_cases
 from mpcu.learn.train import TrainConfig, model_config_for, train
 from mpcu.plan.objectives import predicted_log_error
@@ -81,6 +81,7 @@ def _dataset(env: Env, state: RunState) -> Dataset:
 
 def _train_round(config: ExploreConfig, env: Env, state: RunState, r: int, init: TrainedModels | None) -> TrainedModels:
     cfg = TrainConfig(steps=config.steps, curiosity_steps=config.curiosity_steps,
+                      curiosity_target=config.curiosity_target,
                       batch_size=config.batch_size, hidden=config.hidden,
                       lr=config.lr if init is None else config.warm_lr,
                       seed=derived_seed(config.seed, r, 10), eval_every=config.steps,
@@ -101,7 +102,8 @@ def _train_members(config: ExploreConfig, env: Env, state: RunState, r: int,
     batch size, schedule) and the draws :func:`mpcu.learn.train.train` would make with each member's seed.
     Dynamics only: their curiosity models are untrained placeholders the strategies never read."""
     space = env.action_space
-    model_cfg = model_config_for(env, TrainConfig(hidden=config.hidden, model=config.model))
+    model_cfg = model_config_for(env, TrainConfig(hidden=config.hidden, model=config.model,
+                                                  curiosity_target=config.curiosity_target))
     states = to_model_state(torch.from_numpy(np.asarray(state.states, dtype=np.float32)))
     per_step = space.per_step(torch.from_numpy(np.asarray(state.action, dtype=np.float32)))
     train_idx = torch.from_numpy(np.flatnonzero(state.split == 0))
@@ -133,7 +135,7 @@ def _test_metrics(models: TrainedModels, env: Env, tests: Mapping[str, Simulated
         out.update({f"{kind}_{k}": v for k, v in summary.items()})
         with torch.no_grad():
             predicted.append(predicted_log_error(models, env.action_space, cases.true[:, 0], cases.action))
-            actual.append(torch.log(scenario_errors(models.dynamics, env.action_space, cases.true, cases.action)))
+            actual.append(torch.log(curiosity_errors(models, env.action_space, cases.true, cases.action)))
         hits.append(torch.from_numpy(cases.hit))
     out.update(calibration(torch.cat(predicted), torch.cat(actual), torch.cat(hits)))
     return out

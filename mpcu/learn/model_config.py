@@ -26,6 +26,8 @@ MASS_FEATURES = {"category": -1, "wx": 12}
 """Each :data:`MASSES` choice's :attr:`ModelConfig.mass_feature` (``wx``: the model state's angular velocity's x)."""
 INPUT_SCALES = ("linear", "asinh")
 """How the transformer scales its normalised inputs (:attr:`ModelConfig.input_scale`)."""
+CURIOSITY_TARGETS = ("one-step", "rollout")
+"""What the curiosity model predicts of the dynamics model's error (:attr:`ModelConfig.curiosity_target`)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -52,6 +54,12 @@ class ModelConfig:
     """Width of the curiosity model's hidden layers."""
     curiosity_layers: int = 3
     """Hidden layers of the curiosity model."""
+    curiosity_target: str = "one-step"
+    """The error the curiosity model learns to predict for each action step's window (:data:`CURIOSITY_TARGETS`;
+    :func:`mpcu.learn.targets.window_errors`): ``one-step`` (checkpoints older than the field), the dynamics model's
+    mean one-step pose error there, each step predicted from MuJoCo's true state; or ``rollout``, its mean error
+    there along its own open-loop rollout from the scenario's first state, what a multi-step prediction gets
+    wrong (errors that compound as well as errors made). MPCu then ascends the predicted rollout error."""
     categories: tuple[int, ...] = ()
     """``[N]`` each row's category id (:class:`mpcu.state.Category`): the transformer's encoder per row; ``()`` for
     the MLP, which tells rows apart by their place in its input vector."""
@@ -117,6 +125,9 @@ class ModelConfig:
             raise ValueError(f"kind must be one of {', '.join(MODEL_KINDS)}, got {self.kind!r}")
         if self.attention not in ATTENTIONS:
             raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        if self.curiosity_target not in CURIOSITY_TARGETS:
+            raise ValueError(f"curiosity_target must be one of {', '.join(CURIOSITY_TARGETS)}, "
+                             f"got {self.curiosity_target!r}")
         if self.input_scale not in INPUT_SCALES:
             raise ValueError(f"input_scale must be one of {', '.join(INPUT_SCALES)}, got {self.input_scale!r}")
         if not (math.isfinite(self.height_lookahead) and self.height_lookahead >= 0):

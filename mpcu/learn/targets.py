@@ -16,6 +16,7 @@ import torch
 
 from mpcu.envs.actions import ActionSpace
 from mpcu.envs.base import Env, displacement_outcome
+from mpcu.learn.model_config import CURIOSITY_TARGETS
 from mpcu.learn.models import Dynamics, TrainedModels, pose_error, row_scales
 from mpcu.plan.objectives import predicted_log_error
 
@@ -39,36 +40,54 @@ def transitions(model_states: torch.Tensor, per_step: torch.Tensor) -> Transitio
 
 def window_errors(
     dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
-    chunk: int = 4096,
+    target: str = "one-step", chunk: int = 4096,
 ) -> torch.Tensor:
-    """The dynamics model's mean one-step pose error over each action step's window, ``[S, H]``.
+    """The dynamics model's mean pose error over each action step's window, ``[S, H]``.
 
     Args:
-        model_states: ``[S, T + 1, N, 15]`` true states (each step predicted from the true one before).
+        model_states: ``[S, T + 1, N, 15]`` true states.
         action: ``[S, H, A]``.
+        target: ``one-step``: each step predicted from the true one before; ``rollout``: each step of the model's
+            own open-loop rollout from the scenario's first state
+            (:attr:`mpcu.learn.model_config.ModelConfig.curiosity_target`).
 
     Returns:
-        ``[S, H]``: the curiosity model's targets (before the log).
+        ``[S, H]``: a curiosity model's targets (before the log) when ``target`` is its ``curiosity_target``.
     """
+    if target not in CURIOSITY_TARGETS:
+        raise ValueError(f"target must be one of {', '.join(CURIOSITY_TARGETS)}, got {target!r}")
     out = []
     scales = row_scales(dynamics.config)
     windows = space.windows()
     with torch.no_grad():  # targets only; the planners' path never comes through here
         for lo in range(0, model_states.shape[0], chunk):
             states = model_states[lo : lo + chunk]
-            tr = transitions(states, space.per_step(action[lo : lo + chunk]))
-            pred = dynamics.step(tr.state, tr.action)
-            err = pose_error(pred, tr.next_state, length_scale=scales).mean(-1).reshape(states.shape[0], -1)
+            per_step = space.per_step(action[lo : lo + chunk])
+            if target == "rollout":
+                pred = dynamics.rollout(states[:, 0], per_step)[:, 1:]
+                err = pose_error(pred, states[:, 1:], length_scale=scales).mean(-1)
+            else:
+                tr = transitions(states, per_step)
+                pred = dynamics.step(tr.state, tr.action)
+                err = pose_error(pred, tr.next_state, length_scale=scales).mean(-1).reshape(states.shape[0], -1)
             out.append(torch.stack([err[:, a:b].mean(-1) for a, b in windows], dim=-1))
     return torch.cat(out)
 
 
 def scenario_errors(
-    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor
+    dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, action: torch.Tensor, *,
+    target: str = "one-step",
 ) -> torch.Tensor:
-    """Mean one-step pose error of ``dynamics`` over each whole scenario, ``[S]``."""
+    """Mean pose error of ``dynamics`` over each whole scenario, ``[S]`` (``target``: as :func:`window_errors`)."""
     weights = torch.tensor([(b - a) / space.steps for a, b in space.windows()])
-    return (window_errors(dynamics, space, model_states, action) * weights).sum(-1)
+    return (window_errors(dynamics, space, model_states, action, target=target) * weights).sum(-1)
+
+
+def curiosity_errors(models: TrainedModels, space: ActionSpace, model_states: torch.Tensor,
+                     action: torch.Tensor) -> torch.Tensor:
+    """``[S]`` what the curiosity model of ``models`` predicts, measured: :func:`scenario_errors` of its dynamics
+    model with its ``curiosity_target``. What every calibration compares the curiosity against."""
+    return scenario_errors(models.dynamics, space, model_states, action, target=models.config.curiosity_target)
 
 
 def planning_inputs(dynamics: Dynamics, space: ActionSpace, model_states: torch.Tensor, per_step: torch.Tensor,
@@ -120,7 +139,7 @@ class HeldoutPairs:
     predicted: torch.Tensor
     """``[S]`` what MPCu ascends: the curiosity over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`)."""
     actual: torch.Tensor
-    """``[S]`` ``log`` of the dynamics model's mean one-step pose error on MuJoCo's trajectory."""
+    """``[S]`` ``log`` of what the curiosity predicts, measured on MuJoCo's trajectory (:func:`curiosity_errors`)."""
     hit: torch.Tensor
     """``[S]`` bool: an object moved."""
 
@@ -131,14 +150,14 @@ def heldout_pairs(models: TrainedModels, env: Env, model_states: torch.Tensor, a
     """What MPCu ascends beside what it should have, per scenario neither model trained on.
 
     Predicted: the objective over the horizon (:func:`mpcu.plan.objectives.predicted_log_error`, along the
-    dynamics model's own rollout); actual: ``log`` of the dynamics model's mean one-step error on
+    dynamics model's own rollout); actual: ``log`` of the error it predicts (:func:`curiosity_errors`) on
     MuJoCo's trajectory; hits: an object moved (``object_states [S, T + 1, N, F]``).
     """
     with torch.no_grad():
         predicted = torch.cat([predicted_log_error(models, env.action_space, model_states[lo : lo + 1024, 0],
                                                    action[lo : lo + 1024])
                                for lo in range(0, len(action), 1024)])
-        actual = torch.log(scenario_errors(models.dynamics, env.action_space, model_states, action))
+        actual = torch.log(curiosity_errors(models, env.action_space, model_states, action))
     hit = torch.from_numpy(displacement_outcome(env.rows, env.targets, np.asarray(object_states), {}).interacted)
     return HeldoutPairs(predicted=predicted, actual=actual, hit=hit)
 

@@ -4,8 +4,9 @@ For one layout, a grid of actions (:func:`action_grid`, the slice the scene's ac
 for) is simulated in MuJoCo in one batch, and every action gets two numbers of the same kind: what the curiosity
 model predicts the dynamics model's loss to be (the objective MPCu ascends,
 :func:`mpcu.plan.objectives.predicted_log_error`) and that loss measured against MuJoCo's trajectory, exactly as
-the curiosity model's training target is defined (:func:`mpcu.learn.targets.scenario_errors`: the mean one-step
-pose error over the scenario, each step predicted from the true state before it). Both are ``log`` errors, so the
+the curiosity model's training target is defined (:func:`mpcu.learn.targets.curiosity_errors`: the mean one-step
+pose error over the scenario, each step predicted from the true state before it, or along the model's own rollout
+for a curiosity trained on that). Both are ``log`` errors, so the
 two maps share units, and their Spearman says how well curiosity ranks the slice (paper, Fig. 4's calibration,
 here over one layout's actions instead of held-out scenarios).
 
@@ -34,7 +35,7 @@ import torch
 from mpcu.checks import NonFiniteError
 from mpcu.envs.base import Env, Layout, displacement_outcome
 from mpcu.learn.models import CuriosityModel, Dynamics, TrainedModels, to_model_state
-from mpcu.learn.targets import scenario_errors, spearman
+from mpcu.learn.targets import curiosity_errors, spearman
 from mpcu.plan.objectives import predicted_log_error
 from mpcu.sim import Simulator
 from mpcu.state import FloatArray
@@ -231,7 +232,7 @@ def error_map(env: Env, dynamics: Dynamics, curiosity: CuriosityModel, layout: L
 
     Every action of :func:`action_grid` is simulated in one batch (:meth:`mpcu.sim.Simulator.run`, MuJoCo's
     rollout on every core), scored by the dynamics model against MuJoCo's trajectory as the curiosity model's
-    target is (:func:`mpcu.learn.targets.scenario_errors`), and by the curiosity objective MPCu ascends.
+    target is (:func:`mpcu.learn.targets.curiosity_errors`), and by the curiosity objective MPCu ascends.
 
     Args:
         env: the scene the models were trained on.
@@ -266,7 +267,7 @@ def error_map(env: Env, dynamics: Dynamics, curiosity: CuriosityModel, layout: L
     true_model = to_model_state(torch.from_numpy(rollouts.states).float())  # [B, T + 1, N, 15]
     models = TrainedModels(dynamics=dynamics, curiosity=curiosity, env=env.name, meta={})
     with torch.no_grad():
-        actual = torch.log(scenario_errors(dynamics, space, true_model, action))
+        actual = torch.log(curiosity_errors(models, space, true_model, action))
         predicted = predicted_log_error(models, space, true_model[:, 0], action)
     if not bool(torch.isfinite(actual).all()):
         raise NonFiniteError("the dynamics model returned a non-finite state")

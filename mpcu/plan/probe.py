@@ -21,7 +21,7 @@ from mpcu.checks import NonFiniteError as NonFiniteError  # re-exported: the sce
 from mpcu.envs import Layout, make_env
 from mpcu.envs.base import Env, Outcome
 from mpcu.learn.models import M_POS, M_ROT, TrainedModels, to_model_state
-from mpcu.learn.targets import scenario_errors
+from mpcu.learn.targets import curiosity_errors
 from mpcu.plan.errormap import ErrorMap, error_map
 from mpcu.plan.objectives import curiosity_objective, predicted_log_error
 from mpcu.plan.planners import PLANNERS, CEMPlanner, GradientPlanner, Plan, Planner, gradient_budget, make_planner
@@ -84,9 +84,10 @@ class Trial:
     predicted_states: FloatArray
     """``[T + 1, N, 13]`` the dynamics model's free-running prediction from the same start."""
     predicted_log_error: float
-    """The curiosity objective's value: predicted ``log`` mean one-step pose error over the scenario."""
+    """The curiosity objective's value: predicted ``log`` mean pose error over the scenario (one-step, or along the
+    rollout: the models' ``curiosity_target``)."""
     actual_log_error: float
-    """``log`` of the dynamics model's actual mean one-step pose error on MuJoCo's trajectory."""
+    """``log`` of that error measured on MuJoCo's trajectory (:func:`mpcu.learn.targets.curiosity_errors`)."""
     outcome: Outcome
     """What the scene measured: which objects moved, its events (batch of one)."""
 
@@ -226,7 +227,7 @@ class Probe:
         action = torch.from_numpy(actions).float()
         true_model = to_model_state(torch.from_numpy(rollouts.states).float())  # [B, T+1, N, 15]
         with torch.no_grad():
-            actual = torch.log(scenario_errors(self.models.dynamics, space, true_model, action))
+            actual = torch.log(curiosity_errors(self.models, space, true_model, action))
         predicted_states = self.predict(actions)
         curiosity = self.curiosity(actions)
         if not bool(torch.isfinite(actual).all()):

@@ -15,6 +15,7 @@ from mpcu.envs.base import Env
 from mpcu.learn.model_config import (
     ACTION_TO,
     ATTENTIONS,
+    CURIOSITY_TARGETS,
     INPUT_SCALES,
     MASS_FEATURES,
     MASSES,
@@ -59,6 +60,11 @@ class TrainConfig:
     """Fraction of scenarios held out from both models, for evaluation and calibration."""
     curiosity_fraction: float = 0.2
     """Fraction of scenarios kept from the dynamics model, on whose errors the curiosity model trains."""
+    curiosity_target: str = "one-step"
+    """What the curiosity model predicts of the dynamics model's error in each action step's window
+    (:data:`mpcu.learn.model_config.CURIOSITY_TARGETS`): its ``one-step`` error from MuJoCo's states, or its
+    ``rollout`` error along its own open-loop prediction
+    (:attr:`mpcu.learn.model_config.ModelConfig.curiosity_target`)."""
     seed: int = 0
     """Seed of the split, initialisation and batches."""
     hidden: int = 256
@@ -127,6 +133,9 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 1 <= self.passes <= MAX_PASSES:
             raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
+        if self.curiosity_target not in CURIOSITY_TARGETS:
+            raise ValueError(f"curiosity_target must be one of {', '.join(CURIOSITY_TARGETS)}, "
+                             f"got {self.curiosity_target!r}")
         if self.action_to not in ACTION_TO:
             raise ValueError(f"action_to must be one of {', '.join(ACTION_TO)}, got {self.action_to!r}")
         if self.model not in MODEL_KINDS:
@@ -275,5 +284,6 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         if transformer and config.action_to == "actuated" else (),
         pair_forces=transformer and config.velocities == "forces",
         mass_feature=MASS_FEATURES[config.masses] if transformer else -1,
+        curiosity_target=config.curiosity_target,
     )
 

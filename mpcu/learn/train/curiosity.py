@@ -1,5 +1,6 @@
-"""The curiosity phase: regress log(mean one-step pose error per action step) of the trained dynamics model, on
-scenarios it never saw; its inputs are the states planning will give it (:func:`mpcu.learn.targets.planning_inputs`).
+"""The curiosity phase: regress log(mean pose error per action step) of the trained dynamics model, one-step or
+along its rollout (:attr:`mpcu.learn.model_config.ModelConfig.curiosity_target`), on scenarios it never saw; its
+inputs are the states planning will give it (:func:`mpcu.learn.targets.planning_inputs`).
 
 A tenth of the curiosity scenarios picks the step to keep: with 20 action steps of a 100-number torque sequence
 the regression overfits long before its last step (arm3d's held-out loss rose from 0.58 at step 500 to 0.71 at
@@ -52,7 +53,7 @@ def fit_curiosity(dyn: Dynamics, space: ActionSpace, states: torch.Tensor, actio
         InterruptedError: ``should_stop`` said so.
     """
     dyn.eval()
-    log_err = torch.log(window_errors(dyn, space, states, action))  # [S, H]
+    log_err = torch.log(window_errors(dyn, space, states, action, target=model_config.curiosity_target))  # [S, H]
     if not bool(torch.isfinite(log_err).all()):
         raise NonFiniteError("the trained dynamics model's errors are not finite: it cannot train a curiosity model")
     s_k = planning_inputs(dyn, space, states, per_step)  # [S, H, N, 15]
