@@ -367,7 +367,8 @@ def plot(runs: Runs, path: str | Path) -> None:
 
 def plot_wall(runs: Runs, long: Runs, path: str | Path) -> None:
     """The one-step errors against seconds of learning (:func:`learning_seconds`): every strategy's curve and the
-    baselines' long ones (dashed), each the mean over seeds of the rounds' times and errors."""
+    baselines' long ones (dashed, their seconds put on the short grid's load by :func:`time_scale`), each the mean
+    over seeds of the rounds' times and errors."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -379,7 +380,11 @@ def plot_wall(runs: Runs, long: Runs, path: str | Path) -> None:
             for s in (s for s in STRATEGY_NAMES if s in source.curves):
                 per_seed = list(source.curves[s].values())
                 rounds = min(len(rows) for rows in per_seed)
-                xs = np.mean([learning_seconds(rows)[:rounds] for rows in per_seed], axis=0)
+                # A long run's seconds on the short grid's load, as the table reads them (time_scale).
+                scales = [time_scale(runs.curves.get(s, {}).get(seed), rows) if source is long else 1.0
+                          for seed, rows in source.curves[s].items()]
+                xs = np.mean([np.asarray(learning_seconds(rows)[:rounds]) * scale
+                              for rows, scale in zip(per_seed, scales, strict=True)], axis=0)
                 ys = np.mean([[float(r[metric]) for r in rows[:rounds]] for rows in per_seed], axis=0)
                 label = f"{s} ({rounds - 1} rounds)" if source is long else s
                 ax.plot(xs, ys, style, marker="o", ms=3, label=label, color=f"C{STRATEGY_NAMES.index(s)}")
