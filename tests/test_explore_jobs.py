@@ -168,6 +168,7 @@ def test_groups_of_other_settings_are_named_by_what_differs(lab: tuple[TestClien
     ({"initial": 5}, "initial"),
     ({"seed": -1}, "seed"),
     ({"temperature": 0.0}, "temperature"),
+    ({"curiosity_target": "dream"}, "curiosity_target"),
     ({"bogus": 1}, "bogus"),
     ({"rounds": 101}, "rounds"),  # server limits
     ({"per_round": 4000}, "per_round"),
