@@ -162,7 +162,6 @@ def test_sample_efficiency_interpolates_the_curve_and_caps_a_curve_that_never_ge
     assert final == [pytest.approx(0.7 / 0.4)] and worst == [pytest.approx(0.7 / 0.4)]
 
 
-@pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])
 def _timed(errors: list[float], scenarios: list[int], seconds: list[float]) -> list[dict[str, Any]]:
     """Rows whose rounds took ``seconds`` each, split over choosing, simulating and training as a run splits them."""
     return [{**row, "choose_s": t / 2, "simulate_s": t / 4, "train_s": t / 4, "metrics_s": 99.0}
@@ -228,6 +227,7 @@ def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
         bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["haber"], seeds=1, long_rounds=9)
 
 
+@pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])
 def test_the_privileged_strategy_aims_the_progress_strategys_curious_share(env_name: str) -> None:
     """The same layouts get random actions as under ``progress``; the others get the aimed test set's kind of
     action (:func:`varied_aims`), which hit far more often than random ones."""

@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     # Each command's help is its one line in `mpcu --help` (app/cli.py adds `serve`); its description, its page.
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser, metavar="COMMAND", title="commands")
 
-    e = sub.add_parser("env", help="list scenes, export one for plain MuJoCo, or measure random actions",
+    e = sub.add_parser("env", help="list, export or measure the scenes",
                        description="List the scenes, export one scene's MJCF and every constant a plain-MuJoCo "
                        "replay needs, or measure what random actions do in a scene.")
     esub = e.add_subparsers(dest="env_command", required=True, parser_class=Parser, metavar="ACTION",
