@@ -173,8 +173,8 @@ def test_equal_time_reads_the_long_baseline_after_as_many_seconds_of_learning() 
     slow = _timed([1.0, 0.5], [100, 200], [10.0, 30.0])
     assert learning_seconds(slow) == [10.0, 40.0]
     cheap = _timed([1.0, 0.8, 0.6, 0.55, 0.5], [100, 200, 300, 400, 500], [10.0, 10.0, 10.0, 10.0, 10.0])
-    assert at_seconds(cheap, 40.0, "aimed_one_step_pose") == (pytest.approx(0.55), pytest.approx(400))
-    assert at_seconds(cheap, 35.0, "aimed_one_step_pose") == (pytest.approx(0.575), pytest.approx(350))
+    assert at_seconds(cheap, 40.0, "aimed_one_step_pose") == pytest.approx((0.55, 400))
+    assert at_seconds(cheap, 35.0, "aimed_one_step_pose") == pytest.approx((0.575, 350))
     assert all(math.isnan(x) for x in at_seconds(cheap, 51.0, "aimed_one_step_pose"))  # past the long run's end
     runs = Runs(env="arm2d", curves={"mpcu": {0: slow, 1: _timed([1.0, 0.5], [100, 200], [10.0, 60.0])}})
     long = Runs(env="arm2d", curves={"random": {0: cheap, 1: cheap}})
@@ -198,7 +198,7 @@ def test_equal_time_reads_the_long_baseline_after_as_many_seconds_of_learning() 
 
 def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    small = {k: v for k, v in TINY.items() if k != "rounds"}
+    small: dict[str, Any] = {k: v for k, v in TINY.items() if k != "rounds"}
     lines: list[str] = []
     bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["random", "haber"], seeds=1, workers=1,
                   rounds=1, long_rounds=3, plot_path=str(tmp_path / "curves.png"), **small)
