@@ -163,12 +163,13 @@ def test_shipped_default_model_loads_and_matches_code(env_name: str) -> None:
     models = load_run(run_dir)  # must exist: the lab starts without training
     config = json.loads((run_dir / "config.json").read_text())
     current = json.loads(json.dumps(dataclasses.asdict(models.config)))
-    # Fields added since the presets were made (the model kind and the transformer's) may be absent: defaults.
+    # Fields added since the presets were made (the model kind, the transformer's, what the curiosity predicts)
+    # may be absent: their defaults are what the presets were trained with.
     added = {f.name: json.loads(json.dumps(f.default)) for f in dataclasses.fields(models.config)
              if f.name not in config["model_config"]}
     assert set(added) <= {"kind", "categories", "height_cap", "attention", "neighbour_radius", "lookahead",
                           "kinematic_dt", "height_lookahead", "input_scale", "passes", "action_categories",
-                          "pair_forces", "mass_feature"}
+                          "pair_forces", "mass_feature", "curiosity_target"}
     assert {**config["model_config"], **added} == current
     assert config["env"] == models.env == env_name
     cfg = models.config
