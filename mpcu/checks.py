@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 SEED_LIMIT = 2**32
 """Seeds are in ``[0, 2**32)``: what numpy, torch and MuJoCo all take without wrapping or failing."""
@@ -24,6 +26,14 @@ def check_positive(value: int, field: str) -> None:
     """Raise ``ValueError`` naming ``field`` unless ``value > 0``."""
     if value <= 0:
         raise ValueError(f"{field} must be positive, got {value}")
+
+
+def check_choices(config: Any, choices: Mapping[str, Sequence[str]]) -> None:
+    """Raise ``ValueError`` naming the first field of ``config`` whose value is not among its ``choices``."""
+    for field, allowed in choices.items():
+        value = getattr(config, field)
+        if value not in allowed:
+            raise ValueError(f"{field} must be one of {', '.join(allowed)}, got {value!r}")
 
 
 def check_finite(value: float, where: str) -> float:

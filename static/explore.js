@@ -7,8 +7,9 @@ const ACTIVE = new Set(["queued", "running"]);
 const LIVE_MS = 1500; // while an explore job is queued or running
 const IDLE_MS = 8000;
 const HIDDEN_KEY = "mpcu.explore.hidden"; // the runs the user unchecked (new runs appear checked)
-const FORM_FIELDS = ["env", "strategy", "seed", "rounds", "per_round", "initial", "steps", "curiosity_steps", "test_n"];
-const NUMBER_FIELDS = FORM_FIELDS.slice(2);
+const CHOICE_FIELDS = ["strategy", "model", "curiosity_target"]; // selects of the core config's allowed values
+const NUMBER_FIELDS = ["seed", "rounds", "per_round", "initial", "steps", "curiosity_steps", "test_n"];
+const FORM_FIELDS = ["env", ...CHOICE_FIELDS, ...NUMBER_FIELDS];
 // Scenario counts are integers: ticks at whole numbers only.
 const X_INCREMENTS = [1, 2, 5, 10, 20, 25, 50, 100, 200, 250, 500, 1000, 2000, 2500, 5000, 10000, 20000, 50000, 100000];
 const PALETTE = ["#2f6fec", "#e07b39", "#1e9e5a", "#9b51e0", "#d64545", "#00a3a3", "#8a6d1f", "#d6409f"];
@@ -109,7 +110,7 @@ function applyOptions(options) {
   const form = document.getElementById("explore-form");
   const d = options.defaults;
   fillOptions(form.env, options.envs, d.env);
-  fillOptions(form.strategy, options.strategies, d.strategy);
+  for (const name of CHOICE_FIELDS) fillOptions(form[name], options.choices[name] || [d[name]], d[name]);
   for (const name of NUMBER_FIELDS) {
     form[name].value = String(d[name]);
     form[name].placeholder = String(d[name]);

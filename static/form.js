@@ -100,7 +100,8 @@ function renderMoreFields(kind) {
 function moreField(key, prop, saved) {
   const { type, nullable } = schemaType(prop);
   const fallback = prop.default === null || prop.default === undefined ? "" : String(prop.default);
-  const choices = key === "model" && state.info ? state.info.dynamics_models : null;
+  // A text field the core allows a few values of: its schema lists them (`enum`).
+  const choices = Array.isArray(prop.enum) ? prop.enum : null;
   let input;
   if (Array.isArray(choices) && choices.length) {
     input = el("select", { name: key, id: `f-${key}` }, choices.map((c) => el("option", { value: c }, c)));

@@ -55,6 +55,7 @@ def test_info_serves_every_config_field_with_its_default_and_doc(client: TestCli
 
     from mpcu.data import GenerateConfig
     from mpcu.evaluate import EvalJobConfig
+    from mpcu.explore.config import ExploreConfig
     from mpcu.learn.model_config import MODEL_KINDS
     from mpcu.learn.train import TrainJobConfig
 
@@ -69,6 +70,11 @@ def test_info_serves_every_config_field_with_its_default_and_doc(client: TestCli
     assert info["configs"]["train"]["properties"]["curiosity_fraction"]["description"].startswith("Fraction of")
     assert "``" not in json.dumps(info["configs"])  # plain text, not reST
     assert info["dynamics_models"] == list(MODEL_KINDS) and info["train_evaluation_episodes"] == 50
+    # The text fields the core allows a few values of carry them as enum (the forms' selects), and only those.
+    for kind, choices in (("train", TrainJobConfig.CHOICES), ("explore", ExploreConfig.CHOICES)):
+        enums = {k: p["enum"] for k, p in info["configs"][kind]["properties"].items() if "enum" in p}
+        assert enums == {k: list(v) for k, v in choices.items()}, kind
+    assert enums["curiosity_target"] == ["one-step", "rollout"]
     preset = json.loads((Path("mpcu/presets/tower2d/config.json")).read_text())
     assert info["scenes"]["tower2d"]["shipped_model_scenarios"] == preset["meta"]["dataset"]["n"] > 0
 

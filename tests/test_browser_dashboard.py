@@ -147,6 +147,13 @@ def test_train_job_from_the_form_draws_curves_that_survive_a_reload_and_its_cali
         schema = lab.client.get("/api/info").json()["configs"]["train"]["properties"][key]
         expect(page.locator(f"#f-{key}")).to_have_value(str(schema["default"]))
         page.fill(f"#f-{key}", str(TINY[key]))
+    # A text field the core allows a few values of is a select of them (the schema's enum), its default chosen.
+    properties = lab.client.get("/api/info").json()["configs"]["train"]["properties"]
+    for key in ("model", "curiosity_target", "attention"):
+        select = page.locator(f"select#f-{key}")
+        assert select.locator("option").evaluate_all("os => os.map((o) => o.value)") == properties[key]["enum"]
+        expect(select).to_have_value(properties[key]["default"])
+    page.select_option("#f-curiosity_target", "rollout")
     expect(page.locator("#f-estimate")).to_contain_text(re.compile(r"≈ \d+s \(rough: dynamics"))
     with page.expect_response(lambda r: urlsplit(r.url).path == "/api/jobs" and r.request.method == "POST") as posted:
         page.click("#f-submit")
@@ -154,6 +161,7 @@ def test_train_job_from_the_form_draws_curves_that_survive_a_reload_and_its_cali
     job_id = posted.value.json()["id"]
     config = posted.value.json()["config"]
     assert config["data"] == gen["id"] and all(config[k] == v for k, v in TINY.items()), config
+    assert config["curiosity_target"] == "rollout" and config["model"] == "mlp", config
 
     row = page.locator(f"tr[data-job-id='{job_id}']")
     expect(row).to_have_attribute("data-status", "succeeded", timeout=240_000)

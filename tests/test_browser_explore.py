@@ -71,17 +71,23 @@ def status_of(page: Page, url: str, job_id: str) -> str:
     return str(page.request.get(f"{url}/api/jobs/{job_id}").json()["status"])
 
 
-def submit(page: Page, strategy: str, seed: int) -> str:
+def submit(page: Page, strategy: str, seed: int, curiosity_target: str = "one-step") -> str:
     page.select_option("#x-strategy", strategy)
     if not page.locator("#explore-form details").evaluate("d => d.open"):
-        page.click("#explore-form summary")  # curiosity steps and test cases are under "More settings"
+        page.click("#explore-form summary")  # the model, curiosity and test settings are under "More settings"
+    page.select_option("#x-curiosity-target", curiosity_target)
     for name, value in {**JOB, "seed": seed}.items():
         page.fill(f"#explore-form [name={name}]", str(value))
     with page.expect_response(lambda r: urlsplit(r.url).path == "/api/explore/jobs"
                               and r.request.method == "POST") as posted:
         page.click("#explore-submit")
     assert posted.value.status == 201, posted.value.text()
-    return str(posted.value.json()["id"])
+    sent = (posted.value.request.post_data_json or {})["config"]
+    assert sent["strategy"] == strategy and sent["curiosity_target"] == curiosity_target
+    assert sent["model"] == page.locator("#x-model").input_value()
+    job = posted.value.json()
+    assert job["config"]["curiosity_target"] == curiosity_target
+    return str(job["id"])
 
 
 def wait_until_drawn(page: Page, url: str, ids: list[str], *, groups: int,
@@ -117,10 +123,14 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     expect(page.locator("#x-env option")).to_have_count(len(options["envs"]))
     expect(page.locator("#x-rounds")).to_have_value(str(options["defaults"]["rounds"]))
     expect(page.locator("#x-steps")).to_have_value(str(options["defaults"]["steps"]))
-    expect(page.locator("#x-strategy")).to_have_value(options["defaults"]["strategy"])
+    for name in ("strategy", "model", "curiosity_target"):  # the core config's allowed values, its default chosen
+        select = page.locator(f"#explore-form select[name={name}]")
+        assert select.locator("option").evaluate_all("os => os.map((o) => o.value)") == options["choices"][name]
+        expect(select).to_have_value(options["defaults"][name])
 
-    # Two strategies, and a second seed of mpcu (its band), run at once.
-    first, second, third = submit(page, "random", 0), submit(page, "mpcu", 0), submit(page, "mpcu", 1)
+    # Two strategies (mpcu curious about its rollout error), and a second seed of mpcu (its band), run at once.
+    first = submit(page, "random", 0)
+    second, third = submit(page, "mpcu", 0, "rollout"), submit(page, "mpcu", 1, "rollout")
     ids = [first, second, third]
     picker = page.locator("#explore-runs")
     expect(picker.locator("li")).to_have_count(3)
@@ -136,6 +146,7 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     # ... with exactly the API's means and bands, while one of the two still runs.
     live = wait_until_drawn(page, lab_url, ids, groups=2, running=ids[:2])
     assert sorted(g["strategy"] for g in live["groups"]) == ["mpcu", "random"]
+    assert "curiosity_target=rollout" in next(g["label"] for g in live["groups"] if g["strategy"] == "mpcu")
 
     # Finished: the final curves, every round of both.
     deadline = time.monotonic() + DEADLINE_S

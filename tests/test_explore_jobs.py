@@ -23,6 +23,7 @@ from app.main import create_app
 from app.recording import verify_rrd
 from app.settings import Settings
 from app.viewer import rerun_cli
+from mpcu.explore.config import ExploreConfig
 from mpcu.explore.store import read_curves
 from tests.servers import free_port, server, stop, wait, worker_of
 
@@ -156,6 +157,14 @@ def test_groups_of_other_settings_are_named_by_what_differs(lab: tuple[TestClien
     ids = ",".join([done["mpcu0"]["id"], other["id"]])
     labels = sorted(g["label"] for g in client.get("/api/explore/curves", params={"jobs": ids}).json()["groups"])
     assert labels == ["mpcu · steps=20", "mpcu · steps=30"]
+
+
+def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestClient, Path, Any]) -> None:
+    client, _, _ = lab
+    options = client.get("/api/explore/options").json()
+    assert options["choices"] == {k: list(v) for k, v in ExploreConfig.CHOICES.items()}
+    assert options["choices"]["strategy"] == options["strategies"] and options["choices"]["model"] == options["models"]
+    assert all(options["defaults"][k] in v for k, v in options["choices"].items())
 
 
 @pytest.mark.parametrize(("config", "field"), [

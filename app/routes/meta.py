@@ -96,15 +96,20 @@ def _plain(doc: str) -> str:
 @functools.cache
 def config_schemas() -> dict[str, Any]:
     """Each job kind's config as JSON Schema (the strict schema ``POST /api/jobs`` validates with: names, types,
-    defaults), each property with its field's docstring as ``description``. Bounds are not in it: the core checks
-    them, and a 422 names the field."""
+    defaults), each property with its field's docstring as ``description`` and, for a text field the core allows a
+    few values of (the config's ``CHOICES``), those as ``enum``. Bounds are not in it: the core checks them, and a
+    422 names the field."""
     out: dict[str, Any] = {}
     for kind, adapter in KINDS.items():
         schema = adapter.json_schema()
-        docs = field_docs(adapter.core_schema["cls"]) if adapter.core_schema.get("type") == "dataclass" else {}
+        cls = adapter.core_schema["cls"] if adapter.core_schema.get("type") == "dataclass" else None
+        docs = field_docs(cls) if cls is not None else {}
+        choices = getattr(cls, "CHOICES", {})
         for name, prop in schema.get("properties", {}).items():
             if name in docs:
                 prop["description"] = docs[name]
+            if name in choices:
+                prop["enum"] = list(choices[name])
         out[kind] = schema
     return out
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
-from mpcu.checks import LR_LIMIT, check_seed
+from mpcu.checks import LR_LIMIT, check_choices, check_seed
 from mpcu.envs import check_env_name
 from mpcu.learn.model_config import CURIOSITY_TARGETS, MODEL_KINDS
 
@@ -18,6 +19,11 @@ STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "d
 class ExploreConfig:
     """One exploration run. The defaults are the tower2d benchmark's settings (``mpcu bench --section explore``):
     about 2-4 minutes a run on one core."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "strategy": STRATEGY_NAMES, "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS}
+    """Each text field's allowed values but the scene's (checked on construction; the lab's schemas list them as
+    ``enum``)."""
 
     env: str = "tower2d"
     """Scene name (a main scene or a research variant such as ``tower2d-noise``)."""
@@ -77,13 +83,7 @@ class ExploreConfig:
 
     def __post_init__(self) -> None:
         check_env_name(self.env)
-        if self.strategy not in STRATEGY_NAMES:
-            raise ValueError(f"strategy must be one of {', '.join(STRATEGY_NAMES)}, got {self.strategy!r}")
-        if self.curiosity_target not in CURIOSITY_TARGETS:
-            raise ValueError(f"curiosity_target must be one of {', '.join(CURIOSITY_TARGETS)}, "
-                             f"got {self.curiosity_target!r}")
-        if self.model not in MODEL_KINDS:
-            raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
+        check_choices(self, self.CHOICES)
         for name in ("rounds", "per_round", "initial", "steps", "curiosity_steps", "batch_size", "hidden",
                      "test_n"):
             if getattr(self, name) <= 0:

@@ -7,9 +7,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
-from mpcu.checks import LR_LIMIT, check_seed
+from mpcu.checks import LR_LIMIT, check_choices, check_seed
 from mpcu.envs import check_env_name
 from mpcu.envs.base import Env
 from mpcu.learn.model_config import (
@@ -40,6 +40,11 @@ HEIGHT_CAP_SIZES = 1.5
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """What ``mpcu train`` does; the defaults are the shipped ``default`` preset."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS, "action_to": ACTION_TO, "attention": ATTENTIONS,
+        "inputs": INPUT_SCALES, "positions": POSITIONS, "velocities": VELOCITIES, "masses": MASSES}
+    """Each text field's allowed values (checked on construction; the lab's schemas list them as ``enum``)."""
 
     steps: int = 12000
     """Optimiser steps of the dynamics model."""
@@ -133,32 +138,16 @@ class TrainConfig:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 1 <= self.passes <= MAX_PASSES:
             raise ValueError(f"passes must be in [1, {MAX_PASSES}], got {self.passes}")
-        if self.curiosity_target not in CURIOSITY_TARGETS:
-            raise ValueError(f"curiosity_target must be one of {', '.join(CURIOSITY_TARGETS)}, "
-                             f"got {self.curiosity_target!r}")
-        if self.action_to not in ACTION_TO:
-            raise ValueError(f"action_to must be one of {', '.join(ACTION_TO)}, got {self.action_to!r}")
-        if self.model not in MODEL_KINDS:
-            raise ValueError(f"model must be one of {', '.join(MODEL_KINDS)}, got {self.model!r}")
-        if self.attention not in ATTENTIONS:
-            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
+        check_choices(self, self.CHOICES)
         if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):
             raise ValueError(f"neighbour_radius must be >= 0 (body sizes), got {self.neighbour_radius}")
         if not (math.isfinite(self.height_cap) and self.height_cap >= 0):
             raise ValueError(f"height_cap must be >= 0 (body sizes), got {self.height_cap}")
         if not (math.isfinite(self.height_lookahead) and 0 <= self.height_lookahead <= 10):
             raise ValueError(f"height_lookahead must be in [0, 10] control steps, got {self.height_lookahead}")
-        if self.inputs not in INPUT_SCALES:
-            raise ValueError(f"inputs must be one of {', '.join(INPUT_SCALES)}, got {self.inputs!r}")
-        if self.positions not in POSITIONS:
-            raise ValueError(f"positions must be one of {', '.join(POSITIONS)}, got {self.positions!r}")
-        if self.velocities not in VELOCITIES:
-            raise ValueError(f"velocities must be one of {', '.join(VELOCITIES)}, got {self.velocities!r}")
         if self.velocities == "forces" and self.positions != "integrated":
             raise ValueError("velocities must be decoded unless positions=integrated (forces need positions that "
                              "follow the velocities)")
-        if self.masses not in MASSES:
-            raise ValueError(f"masses must be one of {', '.join(MASSES)}, got {self.masses!r}")
         if self.masses == "wx" and self.velocities != "forces":
             raise ValueError("masses must be category unless velocities=forces (wx masses divide the pair forces)")
         if self.model == "transformer" and self.hidden % 4:
