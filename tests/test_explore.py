@@ -10,22 +10,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mpcu.bench.explore import (
-    LONG,
-    Runs,
-    at_seconds,
-    bench_explore,
-    efficiency,
-    equal_time,
-    learning_seconds,
-    load_runs,
-    report,
-    report_equal_time,
-    scenarios_to_reach,
-    time_scale,
-    uniform_ratio,
-)
+from mpcu.bench.explore import bench_explore, efficiency, report, scenarios_to_reach, uniform_ratio
 from mpcu.bench.explore import main as bench_main
+from mpcu.bench.explore_runs import LONG, Runs, load_runs
+from mpcu.bench.explore_wall import at_seconds, equal_time, learning_seconds, report_equal_time, time_scale
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
@@ -225,6 +213,19 @@ def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
                       long_rounds=3)
     with pytest.raises(ValueError, match="needs a baseline"):
         bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["haber"], seeds=1, long_rounds=9)
+    with pytest.raises(ValueError, match="long_steps needs long_rounds"):
+        bench_explore(["tower2d"], lines.append, root=tmp_path, strategies=["random"], seeds=1, long_steps=9)
+
+
+def test_the_long_runs_may_train_more_steps_a_round(tmp_path: Path) -> None:
+    small: dict[str, Any] = {k: v for k, v in TINY.items() if k != "rounds"}
+    bench_explore(["tower2d"], lambda _: None, root=tmp_path, strategies=["random"], seeds=1, workers=1, rounds=1,
+                  long_rounds=2, long_steps=2 * small["steps"], plot_path=None, **small)
+    short = read_curves(tmp_path / "tower2d" / "random-s0")
+    long = read_curves(tmp_path / LONG / "tower2d" / "random-s0")
+    assert (short["config"]["steps"], long["config"]["steps"]) == (small["steps"], 2 * small["steps"])
+    assert _science(long["rows"][:1]) != _science(short["rows"][:1])  # other training from round 0 on ...
+    assert time_scale(short["rows"], long["rows"]) == 1.0  # ... so its seconds count as they ran
 
 
 @pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])

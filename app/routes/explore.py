@@ -2,7 +2,7 @@
 
 A group is the runs of one setting but for the seed (scene, strategy and every other field alike); its curve is the
 mean over seeds per scenario count with the 95% interval of ``mpcu bench --section explore``
-(:func:`mpcu.bench.explore.mean_ci`), so the board and the benchmark's tables are one arithmetic.
+(:func:`mpcu.bench.explore_runs.mean_ci`), so the board and the benchmark's tables are one arithmetic.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from app.db import Status, allowed_actions, finite
 from app.jobs.kinds import KINDS, ExploreSchema
 from app.lab import JOB_ID, Lab, LabDep
 from app.routes.jobs import MAX_ROUNDS, JobRequest, create_job
-from mpcu.bench.explore import CURVE_METRICS, mean_ci
+from mpcu.bench.explore_runs import CURVE_METRICS, mean_ci
 from mpcu.envs import SCENE_NAMES
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.store import read_curves

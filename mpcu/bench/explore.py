@@ -16,49 +16,42 @@ The figures, each a mean over seeds with its 95% interval:
 * **distractor** (a scene with a white-noise distractor): the share of chosen actions that touched it (and
   that were aimed at it: half of random pushes by symmetry). Target: the shipped strategy's touch share within
   2x ``random``'s.
-* **equal wall time**, where the baselines also ran longer (``--long-rounds N``: ``random`` and ``privileged``
-  for ``N`` rounds under ``RUNS/long``, the same layouts and draws as their short runs, so their first rounds are
-  the short runs' rounds): each strategy's final error over a baseline's error after as many seconds of learning
-  (:func:`learning_seconds`: choosing, simulating and training; the test sets' scoring is the bench's, not the
-  loop's), read off the baseline's long curve. A cheap baseline spends the time a strategy spends choosing on
-  more data. Wall times are only comparable between runs made under like loads: the long run's seconds are put on
-  the short grid's load by :func:`time_scale` (its first rounds are the short run's, so what the short run took
-  over what they took is the ratio of the two loads).
+* **equal wall time**, where the baselines also ran longer (``--long-rounds N``): each strategy's final error over
+  a baseline's after as many seconds of learning (:mod:`mpcu.bench.explore_wall`).
+
+Where the runs live and the mean with its interval: :mod:`mpcu.bench.explore_runs`.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import math
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from mpcu.bench.explore_runs import (
+    BASELINES,
+    CURVE_METRICS,
+    LONG,
+    PRIMARY,
+    Printer,
+    Runs,
+    fmt_ci,
+    load_runs,
+    mean_ci,
+    table,
+)
+from mpcu.bench.explore_wall import plot_wall, report_equal_time
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
-from mpcu.explore.store import read_curves
 from mpcu.progress import ProgressFn
 
-Printer = Callable[[str], None]
 SEEDS = 5
-PRIMARY = "aimed_one_step_pose"
-"""The error sample efficiency is measured on: the one-step pose error (the loss curiosity predicts)."""
-CURVE_METRICS = ("aimed_one_step_pose", "aimed_rollout_position", "uniform_one_step_pose", "uniform_rollout_position",
-                 "collected_interaction_rate", "curiosity_spearman")
 SHIPPED = "progress"
 """The strategy this lab ships as its answer (the distractor target is held to it)."""
-LONG = "long"
-"""The folder under the bench's run root (and the key of the kept JSON) holding the baselines' longer runs."""
-BASELINES = ("random", "privileged")
-"""Strategies that are not curiosity: the targets' "best curiosity strategy" is chosen among the others, and each
-curiosity strategy is also set against ``privileged`` (what knowing the objects' places buys)."""
-
-
-def run_dir(root: str | Path, env: str, strategy: str, seed: int) -> Path:
-    return Path(root) / env / f"{strategy}-s{seed}"
 
 
 def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *, workers: int = 1,
@@ -84,49 +77,6 @@ def run_all(root: str | Path, env: str, strategies: Sequence[str], seeds: int, *
 
     run_grid(specs, LocalExecutor(workers), on_change=ended, on_progress=on_progress)
 
-
-@dataclasses.dataclass(frozen=True, kw_only=True)
-class Runs:
-    """The finished runs of one scene: ``curves[strategy][seed]`` is the list of round rows."""
-
-    env: str
-    curves: dict[str, dict[int, list[dict[str, Any]]]]
-
-
-def load_runs(root: str | Path, env: str, kept: dict[str, Any] | None = None) -> Runs:
-    """Every finished run of ``env`` under ``root``, over the runs ``kept`` holds (``{strategy: {seed: rows}}``, as
-    ``--json`` writes them for one scene): a run directory replaces the kept run of its strategy and seed."""
-    curves: dict[str, dict[int, list[dict[str, Any]]]] = {
-        strategy: {int(seed): rows for seed, rows in seeds.items()} for strategy, seeds in (kept or {}).items()}
-    for path in sorted((Path(root) / env).glob("*-s*")):
-        try:
-            blob = read_curves(path)
-        except ValueError:
-            continue
-        config = blob.get("config")
-        if not (isinstance(config, dict) and isinstance(config.get("rounds"), int)
-                and isinstance(config.get("strategy"), str) and isinstance(config.get("seed"), int)):
-            continue  # not a run this code wrote (a hand-edited or foreign file): left out of the tables
-        if len(blob["rows"]) != config["rounds"] + 1:
-            continue
-        curves.setdefault(config["strategy"], {})[config["seed"]] = blob["rows"]
-    return Runs(env=env, curves=curves)
-
-
-def mean_ci(values: Sequence[float]) -> tuple[float, float]:
-    """Mean and 95% half-width (normal approximation; NaN half-width for one value)."""
-    v = np.asarray([x for x in values if x is not None and math.isfinite(x)], dtype=float)
-    if len(v) == 0:
-        return math.nan, math.nan
-    half = 1.96 * float(v.std(ddof=1)) / math.sqrt(len(v)) if len(v) > 1 else math.nan
-    return float(v.mean()), half
-
-
-def fmt_ci(pair: tuple[float, float], digits: int = 3) -> str:
-    mean, half = pair
-    if math.isnan(mean):
-        return "-"
-    return f"{mean:.{digits}f}" if math.isnan(half) else f"{mean:.{digits}f} ± {half:.{digits}f}"
 
 
 def scenarios_to_reach(rows: list[dict[str, Any]], target: float, metric: str = PRIMARY) -> float:
@@ -173,87 +123,6 @@ def uniform_ratio(runs: Runs, strategy: str, metric: str = "uniform_one_step_pos
     return final, worst
 
 
-def learning_seconds(rows: list[dict[str, Any]]) -> list[float]:
-    """Cumulative seconds of learning after each round: choosing, simulating and training (not the test sets'
-    scoring, which only the bench does)."""
-    return [float(x) for x in np.cumsum([r["choose_s"] + r["simulate_s"] + r["train_s"] for r in rows])]
-
-
-def at_seconds(rows: list[dict[str, Any]], seconds: float, metric: str) -> tuple[float, float]:
-    """``(metric, scenarios)`` of a curve after ``seconds`` of learning, linear between rounds; NaN past its end
-    (and, before its first round ends, its first round's figures: nothing is learned sooner)."""
-    xs = learning_seconds(rows)
-    if seconds > xs[-1]:
-        return math.nan, math.nan
-    ys = [float(r[metric]) for r in rows]
-    ns = [float(r["scenarios"]) for r in rows]
-    return float(np.interp(seconds, xs, ys)), float(np.interp(seconds, xs, ns))
-
-
-def time_scale(short: list[dict[str, Any]] | None, long: list[dict[str, Any]]) -> float:
-    """How much longer the rounds of ``short`` took than the same rounds of ``long`` (a baseline's short and long run
-    of a seed: the same layouts, actions and models, round for round), so that ``long``'s seconds times this are
-    seconds under the load the short grid ran beside the other strategies; 1 without a short run, or when the two
-    do not share their first rounds."""
-    if short is None or len(short) > len(long):
-        return 1.0
-    if any(a["scenarios"] != b["scenarios"] or a[PRIMARY] != b[PRIMARY] for a, b in zip(short, long, strict=False)):
-        return 1.0
-    return learning_seconds(short)[-1] / learning_seconds(long)[len(short) - 1]
-
-
-def equal_time(runs: Runs, long: Runs, strategy: str, baseline: str,
-               metric: str) -> tuple[list[float], list[float], list[float]]:
-    """Per seed with a long run of ``baseline``: ``strategy``'s final ``metric`` over the baseline's after as many
-    seconds of learning, the scenarios the baseline had collected by then (both NaN where its long run ended
-    sooner), and the :func:`time_scale` the long run's seconds were put on the short grid's load with."""
-    ratios, scenarios, scales = [], [], []
-    for seed, rows in runs.curves.get(strategy, {}).items():
-        base = long.curves.get(baseline, {}).get(seed)
-        if base is None:
-            continue
-        scale = time_scale(runs.curves.get(baseline, {}).get(seed), base)
-        value, n = at_seconds(base, learning_seconds(rows)[-1] / scale, metric)
-        ratios.append(float(rows[-1][metric]) / value)
-        scenarios.append(n)
-        scales.append(scale)
-    return ratios, scenarios, scales
-
-
-def report_equal_time(runs: Runs, long: Runs, out: Printer) -> dict[str, Any]:
-    """The table of every strategy against each long baseline at equal seconds of learning; returns its figures
-    (``{strategy: {baseline: {...}}}``)."""
-    bases = [b for b in BASELINES if b in long.curves]
-    strategies = [s for s in STRATEGY_NAMES if s in runs.curves]
-    if not bases or not strategies:
-        return {}
-    lengths = {b: max(len(rows) - 1 for rows in long.curves[b].values()) for b in bases}
-    out(f"\nat equal wall time on {runs.env}: each strategy's error at its end over a baseline's after as many "
-        "seconds of learning (choose + simulate + train), read off the baseline's longer run ("
-        + ", ".join(f"{b}: {n} rounds, {len(long.curves[b])} seeds" for b, n in lengths.items())
-        + "), its seconds put on this grid's load by its time scale (what the baseline's short run took over what "
-        "the same rounds of its long run took)")
-    figures: dict[str, Any] = {}
-    rows = []
-    for s in strategies:
-        seconds = mean_ci([learning_seconds(r)[-1] for r in runs.curves[s].values()])
-        for b in (b for b in bases if b != s):  # a baseline against its own long run is 1 by construction
-            aimed, n, scales = equal_time(runs, long, s, b, PRIMARY)
-            uniform, _, _ = equal_time(runs, long, s, b, "uniform_one_step_pose")
-            if not aimed:
-                continue
-            short = sum(math.isnan(x) for x in aimed)
-            figures.setdefault(s, {})[b] = {"seconds": seconds, "baseline_scenarios": mean_ci(n),
-                                            "aimed_ratio": mean_ci(aimed), "uniform_ratio": mean_ci(uniform),
-                                            "time_scale": mean_ci(scales), "seeds": len(aimed),
-                                            "seeds_past_the_long_run": short}
-            f = figures[s][b]
-            rows.append([s, b, fmt_ci(seconds, 0), fmt_ci(f["baseline_scenarios"], 0), fmt_ci(f["aimed_ratio"]),
-                         fmt_ci(f["uniform_ratio"]), fmt_ci(f["time_scale"], 2), f"{len(aimed) - short}/{len(aimed)}"])
-    _table(out, ["strategy", "against", "learning s", "its scenarios then", "aimed one-step / its",
-                 "uniform one-step / its", "its time scale", "seeds within its run"], rows)
-    return figures
-
 
 def report(runs: Runs, out: Printer, long: Runs | None = None) -> dict[str, Any]:
     """Print the tables of one scene's runs (and, given the baselines' ``long`` runs, the equal-wall-time table:
@@ -287,7 +156,7 @@ def report(runs: Runs, out: Printer, long: Runs | None = None) -> dict[str, Any]
                      fmt_ci(f["uniform_one_step_pose"], 4), fmt_ci(f["uniform_rollout_position"]),
                      fmt_ci(f["efficiency"], 2), fmt_ci(f["uniform_final"]), fmt_ci(f["uniform_worst"]),
                      fmt_ci(f["min_spearman"]), fmt_ci(f["collected_interaction"], 2), fmt_ci(f["wall_s"], 0)])
-    _table(out, header, rows)
+    table(out, header, rows)
     curious = [s for s in strategies if s not in BASELINES]
     if curious and "random" in figures:
         best = max(curious, key=lambda s: figures[s]["efficiency"][0])
@@ -330,11 +199,6 @@ def _pass(ok: bool) -> str:
     return "PASS" if ok else "FAIL"
 
 
-def _table(out: Printer, header: Sequence[str], rows: Sequence[Sequence[Any]]) -> None:
-    from mpcu.bench import _table as table
-
-    table(out, header, rows)
-
 
 def plot(runs: Runs, path: str | Path) -> None:
     """Learning curves of every strategy, mean over seeds with a 95% band, one panel per metric."""
@@ -365,39 +229,6 @@ def plot(runs: Runs, path: str | Path) -> None:
     plt.close(fig)
 
 
-def plot_wall(runs: Runs, long: Runs, path: str | Path) -> None:
-    """The one-step errors against seconds of learning (:func:`learning_seconds`): every strategy's curve and the
-    baselines' long ones (dashed, their seconds put on the short grid's load by :func:`time_scale`), each the mean
-    over seeds of the rounds' times and errors."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
-    for ax, metric in zip(axes, (PRIMARY, "uniform_one_step_pose"), strict=True):
-        for source, style in ((runs, "-"), (long, "--")):
-            for s in (s for s in STRATEGY_NAMES if s in source.curves):
-                per_seed = list(source.curves[s].values())
-                rounds = min(len(rows) for rows in per_seed)
-                # A long run's seconds on the short grid's load, as the table reads them (time_scale).
-                scales = [time_scale(runs.curves.get(s, {}).get(seed), rows) if source is long else 1.0
-                          for seed, rows in source.curves[s].items()]
-                xs = np.mean([np.asarray(learning_seconds(rows)[:rounds]) * scale
-                              for rows, scale in zip(per_seed, scales, strict=True)], axis=0)
-                ys = np.mean([[float(r[metric]) for r in rows[:rounds]] for rows in per_seed], axis=0)
-                label = f"{s} ({rounds - 1} rounds)" if source is long else s
-                ax.plot(xs, ys, style, marker="o", ms=3, label=label, color=f"C{STRATEGY_NAMES.index(s)}")
-        ax.set_title(metric.replace("_", " "))
-        ax.set_xlabel("seconds of learning (choose + simulate + train)")
-        ax.set_yscale("log")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"explore on {runs.env} at equal wall time: mean over seeds")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
 
 def _plots(runs: Runs, long: Runs | None, path: Path, out: Printer) -> None:
     plot(runs, path)
@@ -411,13 +242,17 @@ def _plots(runs: Runs, long: Runs | None, path: Path, out: Printer) -> None:
 def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "bench-explore",
                   strategies: Sequence[str] = STRATEGY_NAMES, seeds: int = SEEDS, workers: int = 2,
                   plot_path: str | None = "bench-explore.png", rounds: int | None = None,
-                  long_rounds: int | None = None, on_progress: ProgressFn | None = None, **config: Any) -> None:
+                  long_rounds: int | None = None, long_steps: int | None = None,
+                  on_progress: ProgressFn | None = None, **config: Any) -> None:
     """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given; ``config``: other
     fields of every run's :class:`~mpcu.explore.config.ExploreConfig`; progress of each scene's grid to
     ``on_progress``), and with ``long_rounds`` the baselines among them for that many rounds under ``ROOT/long``
-    (the equal-wall-time comparison), then print and plot them."""
+    (the equal-wall-time comparison; ``long_steps``: their dynamics steps a round, if not the runs' own, so a
+    baseline may spend its seconds on training as well as on data), then print and plot them."""
     overrides = {**config, **({} if rounds is None else {"rounds": rounds})}
     baselines = [s for s in strategies if s in BASELINES]
+    if long_steps is not None and long_rounds is None:
+        raise ValueError("long_steps needs long_rounds (they are the long runs' steps)")
     if long_rounds is not None:
         if not baselines:
             raise ValueError(f"long_rounds needs a baseline among the strategies ({', '.join(BASELINES)})")
@@ -429,7 +264,7 @@ def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "benc
         long = None
         if long_rounds is not None:
             run_all(Path(root) / LONG, env, baselines, seeds, workers=workers, out=out, on_progress=on_progress,
-                    **{**overrides, "rounds": long_rounds})
+                    **{**overrides, "rounds": long_rounds, **({} if long_steps is None else {"steps": long_steps})})
             long = load_runs(Path(root) / LONG, env)
         runs = load_runs(root, env)
         report(runs, out, long)

@@ -122,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--long-rounds", type=positive, help="explore: also run the baselines among the strategies "
                    "(random, privileged) for this many rounds under RUNS/long, and set every strategy against them "
                    "at equal wall time")
+    b.add_argument("--long-steps", type=positive, help="explore: the long runs' dynamics steps a round (default: "
+                   f"the runs' own, {explored.steps}), so a baseline may spend its seconds on training too")
     b.add_argument("--episodes", type=positive, default=500, help="cases per figure")
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")
     b.add_argument("--plot", help="PNG the dimension section writes, and PNG.json with every cell (default "

@@ -223,7 +223,8 @@ def bench_cmd(args: argparse.Namespace) -> None:
         with progress_bar("bench explore", unit="run") as on_progress:  # lines go through tqdm: the bar stays whole
             bench_explore(args.env or ["tower2d"], tqdm.write, root=args.runs,
                           strategies=args.strategy or STRATEGY_NAMES, seeds=args.seeds, workers=args.workers,
-                          rounds=args.rounds, long_rounds=args.long_rounds, plot_path=args.plot or "bench-explore.png",
+                          rounds=args.rounds, long_rounds=args.long_rounds, long_steps=args.long_steps,
+                          plot_path=args.plot or "bench-explore.png",
                           on_progress=on_progress)
         args.section = [s for s in args.section if s != "explore"]
         if not args.section:

@@ -1,8 +1,8 @@
 """``mpcu sweep``: a grid of explore, train or evaluate runs (scenes x strategies, model kinds or planners x seeds)
 in local processes or as Ray tasks.
 
-Every run is one :class:`~mpcu.cluster.tasks.Task` into ``ROOT/ENV/NAME-sSEED``: an explore run where
-``mpcu explore`` and ``mpcu bench --section explore`` put it (:func:`mpcu.bench.explore.run_dir`), so their tables
+Every run is one :class:`~mpcu.cluster.tasks.Task` into ``ROOT/ENV/NAME-sSEED``: an explore run where ``mpcu bench
+--section explore`` puts it (the same grid; :func:`mpcu.bench.explore_runs.load_runs` reads it), so their tables
 read a sweep's runs and each resumes the others'; a train run as a run directory ``mpcu evaluate --run`` takes; an
 evaluation's summary. A run already finished there is not run again; a partial explore run resumes from its last
 finished round; a directory holding another config's run fails that run (it is refused, not overwritten). One root

@@ -34,7 +34,8 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from mpcu.bench import _table as table
-from mpcu.bench.explore import fmt_ci, load_runs, mean_ci, report
+from mpcu.bench.explore import report
+from mpcu.bench.explore_runs import fmt_ci, load_runs, mean_ci
 from mpcu.cluster.axes import AXIS_NAMES
 from mpcu.evaluate import EvalJobConfig
 from mpcu.explore.config import ExploreConfig
