@@ -3,7 +3,6 @@ the mean of several."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 import sys
@@ -14,17 +13,14 @@ import pytest
 
 from mpcu.learn.errors import simulate_cases
 from mpcu.learn.testsets import fixed_cases
+from tests.scripts import SCRIPTS, load_script
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "transformer_vs_mlp.py"
+SCRIPT = SCRIPTS / "transformer_vs_mlp.py"
 
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("transformer_vs_mlp", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("transformer_vs_mlp")
 
 
 def test_an_unperturbed_rerun_is_exact_and_one_draw_is_its_own_mean(script: ModuleType) -> None:

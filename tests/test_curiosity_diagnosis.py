@@ -3,7 +3,6 @@ simple features, on the shipped arm2d model and a few test cases."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 import subprocess
@@ -15,17 +14,14 @@ import pytest
 import torch
 
 from mpcu.storage import default_run_dir
+from tests.scripts import SCRIPTS, load_script
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "curiosity_diagnosis.py"
+SCRIPT = SCRIPTS / "curiosity_diagnosis.py"
 
 
 @pytest.fixture(scope="module")
 def script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("curiosity_diagnosis", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("curiosity_diagnosis")
 
 
 def test_a_binary_features_spearman_ranks_its_ties_alike(script: ModuleType) -> None:
