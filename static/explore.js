@@ -7,7 +7,7 @@ const ACTIVE = new Set(["queued", "running"]);
 const LIVE_MS = 1500; // while an explore job is queued or running
 const IDLE_MS = 8000;
 const HIDDEN_KEY = "mpcu.explore.hidden"; // the runs the user unchecked (new runs appear checked)
-const CHOICE_FIELDS = ["strategy", "model", "curiosity_target"]; // selects of the core config's allowed values
+const CHOICE_FIELDS = ["strategy", "model", "curiosity_target", "curiosity_inputs"]; // selects of the core config's allowed values
 const NUMBER_FIELDS = ["seed", "rounds", "per_round", "initial", "steps", "curiosity_steps", "test_n"];
 const FORM_FIELDS = ["env", ...CHOICE_FIELDS, ...NUMBER_FIELDS];
 // Scenario counts are integers: ticks at whole numbers only.

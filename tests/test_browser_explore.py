@@ -123,7 +123,7 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     expect(page.locator("#x-env option")).to_have_count(len(options["envs"]))
     expect(page.locator("#x-rounds")).to_have_value(str(options["defaults"]["rounds"]))
     expect(page.locator("#x-steps")).to_have_value(str(options["defaults"]["steps"]))
-    for name in ("strategy", "model", "curiosity_target"):  # the core config's allowed values, its default chosen
+    for name in ("strategy", "model", "curiosity_target", "curiosity_inputs"):  # the core config's values, its default
         select = page.locator(f"#explore-form select[name={name}]")
         assert select.locator("option").evaluate_all("os => os.map((o) => o.value)") == options["choices"][name]
         expect(select).to_have_value(options["defaults"][name])

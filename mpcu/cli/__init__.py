@@ -119,11 +119,13 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", type=positive, default=5, help="explore: seeds per strategy")
     b.add_argument("--workers", type=positive, default=2, help="explore: runs at once")
     b.add_argument("--rounds", type=positive, help=f"explore: rounds per run (default {explored.rounds})")
+    b.add_argument("--steps", type=positive, help=f"explore: every run's dynamics steps a round (default "
+                   f"{explored.steps})")
     b.add_argument("--long-rounds", type=positive, help="explore: also run the baselines among the strategies "
                    "(random, privileged) for this many rounds under RUNS/long, and set every strategy against them "
                    "at equal wall time")
     b.add_argument("--long-steps", type=positive, help="explore: the long runs' dynamics steps a round (default: "
-                   f"the runs' own, {explored.steps}), so a baseline may spend its seconds on training too")
+                   "the runs' own), so a baseline may spend its seconds on training too")
     b.add_argument("--episodes", type=positive, default=500, help="cases per figure")
     b.add_argument("--data", help="dataset directory for the train section (default: generate)")
     b.add_argument("--plot", help="PNG the dimension section writes, and PNG.json with every cell (default "

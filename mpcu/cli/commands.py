@@ -225,7 +225,7 @@ def bench_cmd(args: argparse.Namespace) -> None:
                           strategies=args.strategy or STRATEGY_NAMES, seeds=args.seeds, workers=args.workers,
                           rounds=args.rounds, long_rounds=args.long_rounds, long_steps=args.long_steps,
                           plot_path=args.plot or "bench-explore.png",
-                          on_progress=on_progress)
+                          on_progress=on_progress, **({} if args.steps is None else {"steps": args.steps}))
         args.section = [s for s in args.section if s != "explore"]
         if not args.section:
             return

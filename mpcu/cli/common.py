@@ -16,6 +16,7 @@ from tqdm import tqdm
 from mpcu.learn.model_config import (
     ACTION_TO,
     ATTENTIONS,
+    CURIOSITY_INPUTS,
     CURIOSITY_TARGETS,
     INPUT_SCALES,
     MASSES,
@@ -193,6 +194,8 @@ def explore_options() -> list[Option]:
         Option("--curiosity-steps", f"curiosity optimiser steps per round (default {e.curiosity_steps})", positive),
         Option("--curiosity-target", "what the curiosity predicts: the dynamics model's one-step error, or its error "
                f"along its own rollout (default {e.curiosity_target})", choices=CURIOSITY_TARGETS),
+        Option("--curiosity-inputs", "what the curiosity sees besides the action: the state, or on an arm that and "
+               f"the links' offsets from the objects (default {e.curiosity_inputs})", choices=CURIOSITY_INPUTS),
         Option("--budget", "model transitions per decision (default 256 candidates' worth)", positive),
         Option("--model", f"dynamics model kind (default {e.model})", choices=MODEL_KINDS),
         Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
@@ -210,6 +213,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
         Option("--curiosity-steps", f"curiosity optimiser steps (default {t.curiosity_steps})", positive),
         Option("--curiosity-target", "what the curiosity predicts: the dynamics model's one-step error, or its error "
                f"along its own rollout (default {t.curiosity_target})", choices=CURIOSITY_TARGETS),
+        Option("--curiosity-inputs", "what the curiosity sees besides the action: the state, or on an arm that and "
+               f"the links' offsets from the objects (default {t.curiosity_inputs})", choices=CURIOSITY_INPUTS),
         Option("--batch-size", f"scenarios per optimiser step (default {t.batch_size})", positive),
         Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {t.hidden})",
                positive),

@@ -290,6 +290,39 @@ class ArmEnv(SceneFacts):
             tip[i] = data.xpos[self._tip_body] + data.xmat[self._tip_body].reshape(3, 3) @ self._tip_point
         return pos.reshape(*lead, links, 3), quat.reshape(*lead, links, 4), tip.reshape(*lead, 3)
 
+    def kinematic_chain(self) -> tuple[float, ...]:
+        """The arm's chain as :mod:`mpcu.learn.kinematics` takes it (its docstring): one link per joint row, in row
+        order, then the end effector's point; a link whose parent is not a joint's body is placed by that parent's
+        world pose at rest (a fixed mount)."""
+        m = self.model
+        data = self._kinematics_data()
+        data.qpos[:] = self._rest
+        mujoco.mj_kinematics(m, data)
+        ids = [int(i) for i in self._link_ids]
+        chain: list[float] = []
+        for row, body in enumerate(ids):
+            parent = int(m.body_parentid[body])
+            offset, quat = np.array(m.body_pos[body], dtype=float), np.array(m.body_quat[body], dtype=float)
+            if parent in ids[:row]:
+                link_parent = ids.index(parent)
+            elif parent in ids:
+                raise ValueError(f"{self.name}: joint row {row}'s body comes before its parent's")
+            else:  # fixed to the world: fold the parent's pose at rest into the offset
+                link_parent = -1
+                rot = data.xmat[parent].reshape(3, 3)
+                offset = data.xpos[parent] + rot @ offset
+                composed = np.zeros(4)
+                mujoco.mju_mulQuat(composed, data.xquat[parent], quat)
+                quat = composed
+            j = int(m.body_jntadr[body])
+            if int(m.body_jntnum[body]) != 1 or int(m.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_HINGE):
+                raise ValueError(f"{self.name}: body {m.body(body).name!r} must have one hinge joint")
+            chain += [link_parent, row, float(m.qpos0[m.jnt_qposadr[j]]), *offset, *quat, *m.jnt_pos[j],
+                      *m.jnt_axis[j]]
+        chain += [ids.index(self._tip_body), -1, 0.0, *self._tip_point, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                  0.0, 0.0, 1.0]
+        return tuple(float(v) for v in chain)
+
     def _kinematics_data(self) -> mujoco.MjData:
         """This thread's scratch ``MjData`` (making one costs ~0.5 ms on ``arm3d``, more than the kinematics)."""
         data: mujoco.MjData | None = getattr(self._scratch, "data", None)

@@ -8,7 +8,7 @@ from typing import ClassVar
 
 from mpcu.checks import LR_LIMIT, check_choices, check_seed
 from mpcu.envs import check_env_name
-from mpcu.learn.model_config import CURIOSITY_TARGETS, MODEL_KINDS
+from mpcu.learn.model_config import CURIOSITY_INPUTS, CURIOSITY_TARGETS, MODEL_KINDS
 
 STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local",
                                    "privileged")
@@ -21,7 +21,8 @@ class ExploreConfig:
     about 2-4 minutes a run on one core."""
 
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
-        "strategy": STRATEGY_NAMES, "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS}
+        "strategy": STRATEGY_NAMES, "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS,
+        "curiosity_inputs": CURIOSITY_INPUTS}
     """Each text field's allowed values but the scene's (checked on construction; the lab's schemas list them as
     ``enum``)."""
 
@@ -52,6 +53,10 @@ class ExploreConfig:
     """What every round's curiosity model predicts (:data:`mpcu.learn.model_config.CURIOSITY_TARGETS`): the dynamics
     model's ``one-step`` error, or its ``rollout`` error along its own open-loop prediction over the scenario, which
     the strategies then seek (and the calibration figures measure)."""
+    curiosity_inputs: str = "state"
+    """What every round's curiosity model sees besides the action
+    (:attr:`mpcu.learn.train.TrainConfig.curiosity_inputs`): the ``state``, or on an arm that and its ``kinematics``'
+    contact features."""
     batch_size: int = 256
     """Transitions (dynamics) or scenarios (curiosity) per optimiser step."""
     hidden: int = 128
@@ -84,6 +89,11 @@ class ExploreConfig:
     def __post_init__(self) -> None:
         check_env_name(self.env)
         check_choices(self, self.CHOICES)
+        if self.curiosity_inputs != "state":
+            from mpcu.envs import make_env
+            from mpcu.learn.train.config import curiosity_chain
+
+            curiosity_chain(make_env(self.env), self.curiosity_inputs)  # what the scene refuses, refused now
         for name in ("rounds", "per_round", "initial", "steps", "curiosity_steps", "batch_size", "hidden",
                      "test_n"):
             if getattr(self, name) <= 0:

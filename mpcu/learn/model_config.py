@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
+
+from mpcu.checks import check_choices
 
 MODEL_FEATURES = 15
 MAX_PASSES = 8
@@ -28,11 +31,19 @@ INPUT_SCALES = ("linear", "asinh")
 """How the transformer scales its normalised inputs (:attr:`ModelConfig.input_scale`)."""
 CURIOSITY_TARGETS = ("one-step", "rollout")
 """What the curiosity model predicts of the dynamics model's error (:attr:`ModelConfig.curiosity_target`)."""
+CURIOSITY_INPUTS = ("state", "kinematics")
+"""What the curiosity model sees besides the action (``TrainConfig.curiosity_inputs``): the model state, or that and
+an arm's contact features (:attr:`ModelConfig.curiosity_kinematics`)."""
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ModelConfig:
     """Sizes of both networks; stored with every checkpoint."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "kind": MODEL_KINDS, "attention": ATTENTIONS, "curiosity_target": CURIOSITY_TARGETS,
+        "input_scale": INPUT_SCALES}
+    """Each text field's allowed values (checked on construction)."""
 
     kind: str = "mlp"
     """The dynamics model's architecture, one of :data:`MODEL_KINDS` (checkpoints older than the field: ``mlp``)."""
@@ -60,6 +71,11 @@ class ModelConfig:
     mean one-step pose error there, each step predicted from MuJoCo's true state; or ``rollout``, its mean error
     there along its own open-loop rollout from the scenario's first state, what a multi-step prediction gets
     wrong (errors that compound as well as errors made). MPCu then ascends the predicted rollout error."""
+    curiosity_kinematics: tuple[float, ...] = ()
+    """An arm's kinematic chain (:mod:`mpcu.learn.kinematics`), whose contact features the curiosity model sees
+    beside the state: where each link and the end effector are from each object, from the joint angles (along the
+    dynamics model's rollout when planning), so it need not learn forward kinematics to foresee a touch. ``()``
+    (checkpoints older than the field): the state alone."""
     categories: tuple[int, ...] = ()
     """``[N]`` each row's category id (:class:`mpcu.state.Category`): the transformer's encoder per row; ``()`` for
     the MLP, which tells rows apart by their place in its input vector."""
@@ -121,15 +137,7 @@ class ModelConfig:
     mass per category."""
 
     def __post_init__(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise ValueError(f"kind must be one of {', '.join(MODEL_KINDS)}, got {self.kind!r}")
-        if self.attention not in ATTENTIONS:
-            raise ValueError(f"attention must be one of {', '.join(ATTENTIONS)}, got {self.attention!r}")
-        if self.curiosity_target not in CURIOSITY_TARGETS:
-            raise ValueError(f"curiosity_target must be one of {', '.join(CURIOSITY_TARGETS)}, "
-                             f"got {self.curiosity_target!r}")
-        if self.input_scale not in INPUT_SCALES:
-            raise ValueError(f"input_scale must be one of {', '.join(INPUT_SCALES)}, got {self.input_scale!r}")
+        check_choices(self, self.CHOICES)
         if not (math.isfinite(self.height_lookahead) and self.height_lookahead >= 0):
             raise ValueError(f"height_lookahead must be >= 0 seconds, got {self.height_lookahead}")
         if not (math.isfinite(self.neighbour_radius) and self.neighbour_radius >= 0):

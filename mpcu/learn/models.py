@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 import torch
 from torch import nn
 
+from mpcu.learn.kinematics import contact_feature_count, contact_features
 from mpcu.learn.model_config import MODEL_FEATURES, ModelConfig
 from mpcu.state import ANGVEL, LINVEL, POS, RPY, rpy_to_rot6d
 
@@ -212,18 +213,29 @@ class CuriosityModel(nn.Module):
     def __init__(self, config: ModelConfig) -> None:
         super().__init__()
         self.config = config
-        n_state = config.n_objects * MODEL_FEATURES
-        self.inputs = Normaliser(n_state)
+        n_in = config.n_objects * MODEL_FEATURES
+        if config.curiosity_kinematics:
+            n_in += contact_feature_count(config.curiosity_kinematics, config.n_objects)
+        self.inputs = Normaliser(n_in)
         self.target = Normaliser(1)
-        self.net = _mlp(n_state + config.action_dim, 1, config.curiosity_hidden, config.curiosity_layers)
+        self.net = _mlp(n_in + config.action_dim, 1, config.curiosity_hidden, config.curiosity_layers)
         self.register_buffer("action_scale", torch.tensor(config.action_scale, dtype=torch.float32))
 
     action_scale: torch.Tensor
 
+    def features(self, model_state: torch.Tensor) -> torch.Tensor:
+        """``[B, F]`` what it sees of a state ``[B, N, 15]`` before normalising: the flattened state, and with
+        :attr:`ModelConfig.curiosity_kinematics` an arm's contact features
+        (:func:`mpcu.learn.kinematics.contact_features`)."""
+        check_fixed_rows(self.config.n_objects, model_state.shape[-2], "the curiosity model")
+        x = relative_inputs(model_state, self.config.translation_dims)
+        if not self.config.curiosity_kinematics:
+            return x
+        return torch.cat([x, contact_features(self.config.curiosity_kinematics, model_state)], dim=-1)
+
     def forward(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Normalised prediction ``[B]``."""
-        check_fixed_rows(self.config.n_objects, model_state.shape[-2], "the curiosity model")
-        x = self.inputs(relative_inputs(model_state, self.config.translation_dims))
+        x = self.inputs(self.features(model_state))
         return self.net(torch.cat([x, action / self.action_scale], dim=-1)).squeeze(-1)  # type: ignore[no-any-return]
 
     def log_loss(self, model_state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:

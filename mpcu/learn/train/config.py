@@ -11,10 +11,12 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 from mpcu.checks import LR_LIMIT, check_choices, check_seed
 from mpcu.envs import check_env_name
+from mpcu.envs.arm import ArmEnv
 from mpcu.envs.base import Env
 from mpcu.learn.model_config import (
     ACTION_TO,
     ATTENTIONS,
+    CURIOSITY_INPUTS,
     CURIOSITY_TARGETS,
     INPUT_SCALES,
     MASS_FEATURES,
@@ -42,8 +44,9 @@ class TrainConfig:
     """What ``mpcu train`` does; the defaults are the shipped ``default`` preset."""
 
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
-        "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS, "action_to": ACTION_TO, "attention": ATTENTIONS,
-        "inputs": INPUT_SCALES, "positions": POSITIONS, "velocities": VELOCITIES, "masses": MASSES}
+        "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS, "curiosity_inputs": CURIOSITY_INPUTS,
+        "action_to": ACTION_TO, "attention": ATTENTIONS, "inputs": INPUT_SCALES, "positions": POSITIONS,
+        "velocities": VELOCITIES, "masses": MASSES}
     """Each text field's allowed values (checked on construction; the lab's schemas list them as ``enum``)."""
 
     steps: int = 12000
@@ -70,6 +73,10 @@ class TrainConfig:
     (:data:`mpcu.learn.model_config.CURIOSITY_TARGETS`): its ``one-step`` error from MuJoCo's states, or its
     ``rollout`` error along its own open-loop prediction
     (:attr:`mpcu.learn.model_config.ModelConfig.curiosity_target`)."""
+    curiosity_inputs: str = "state"
+    """What the curiosity model sees besides the action (:data:`mpcu.learn.model_config.CURIOSITY_INPUTS`): the
+    ``state``, or on an arm that and its ``kinematics``' contact features, where each link is from each object
+    (:attr:`mpcu.learn.model_config.ModelConfig.curiosity_kinematics`)."""
     seed: int = 0
     """Seed of the split, initialisation and batches."""
     hidden: int = 256
@@ -192,7 +199,8 @@ class TrainJobConfig(TrainConfig):
         check_env_name(self.env)
         if self.n <= 0:
             raise ValueError(f"n must be positive, got {self.n}")
-        if self.model == "transformer" and (self.velocities != "decoded" or self.masses != "category"):
+        if self.curiosity_inputs != "state" or (self.model == "transformer" and (
+                self.velocities != "decoded" or self.masses != "category")):
             from mpcu.envs import make_env
 
             model_config_for(make_env(self.env), self)  # the options the scene refuses, refused with the request
@@ -274,5 +282,20 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         pair_forces=transformer and config.velocities == "forces",
         mass_feature=MASS_FEATURES[config.masses] if transformer else -1,
         curiosity_target=config.curiosity_target,
+        curiosity_kinematics=curiosity_chain(env, config.curiosity_inputs),
     )
+
+
+def curiosity_chain(env: Env, curiosity_inputs: str) -> tuple[float, ...]:
+    """The kinematic chain a curiosity model of ``curiosity_inputs`` sees in ``env``
+    (:attr:`ModelConfig.curiosity_kinematics`; ``()``: the state alone).
+
+    Raises:
+        ValueError: ``kinematics`` in a scene without an arm.
+    """
+    if curiosity_inputs != "kinematics":
+        return ()
+    if not isinstance(env, ArmEnv):
+        raise ValueError(f"curiosity_inputs must be state for {env.name}: kinematics needs an arm's joints")
+    return env.kinematic_chain()
 

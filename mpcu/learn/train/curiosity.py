@@ -18,7 +18,7 @@ import torch
 from mpcu.checks import NonFiniteError
 from mpcu.envs.actions import ActionSpace
 from mpcu.learn.model_config import ModelConfig
-from mpcu.learn.models import CuriosityModel, Dynamics, relative_inputs
+from mpcu.learn.models import CuriosityModel, Dynamics
 from mpcu.learn.targets import planning_inputs, window_errors
 from mpcu.learn.train.config import TrainConfig
 from mpcu.learn.train.schedule import Reports, check_loss, lr_at, report_every
@@ -59,7 +59,7 @@ def fit_curiosity(dyn: Dynamics, space: ActionSpace, states: torch.Tensor, actio
     s_k = planning_inputs(dyn, space, states, per_step)  # [S, H, N, 15]
     if init is None:
         cur = CuriosityModel(model_config)
-        cur.inputs.fit(relative_inputs(s_k[cur_idx].flatten(0, 1), model_config.translation_dims))
+        cur.inputs.fit(cur.features(s_k[cur_idx].flatten(0, 1)))
         cur.target.fit(log_err[cur_idx].reshape(-1, 1))
     else:
         cur = init

@@ -1,0 +1,103 @@
+"""An arm's forward kinematics in torch (:mod:`mpcu.learn.kinematics`) against MuJoCo's, and a curiosity model that
+sees the arm's contact features (``curiosity_inputs="kinematics"``): training, checkpoint, gradients, the loop, and the
+scenes that refuse it."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from mpcu.envs import make_env
+from mpcu.explore.config import ExploreConfig
+from mpcu.explore.loop import explore
+from mpcu.learn.kinematics import LINK_FIELDS, contact_feature_count, contact_features, link_positions, links
+from mpcu.learn.models import to_model_state
+from mpcu.learn.train import TrainConfig, TrainJobConfig, train
+from mpcu.plan.objectives import predicted_log_error
+from mpcu.storage import load_dataset, load_run, save_run
+from tests.support import TinyRuns, run_cli
+
+QUICK = TrainConfig(steps=30, curiosity_steps=20, eval_every=10, hidden=32, batch_size=256, seed=0,
+                    curiosity_inputs="kinematics")
+
+
+@pytest.mark.parametrize("env_name", ["arm2d", "arm3d"])
+def test_the_torch_kinematics_are_mujocos(env_name: str) -> None:
+    env = make_env(env_name)
+    chain = env.kinematic_chain()  # type: ignore[attr-defined]
+    rng = np.random.default_rng(3)
+    layout = env.sample_layouts(12, generator=rng)
+    states = env.object_states(*env.initial_qpos_qvel(layout))
+    joints = len(env.actuated)
+    states[:, :joints, 0] += rng.uniform(-1.5, 1.5, (12, joints))  # far from the resting pose
+    positions, _, tips = env.forward_kinematics(states)  # type: ignore[attr-defined]
+    points = link_positions(chain, to_model_state(torch.from_numpy(states).float())).double().numpy()
+    assert len(links(chain)) == joints + 1  # a link per joint, then the end effector
+    np.testing.assert_allclose(points[:, :joints], positions, atol=1e-6)
+    np.testing.assert_allclose(points[:, -1], tips, atol=1e-6)
+
+
+def test_contact_features_are_offsets_from_the_objects_and_differentiable_in_the_angles() -> None:
+    env = make_env("arm3d")
+    chain = env.kinematic_chain()  # type: ignore[attr-defined]
+    layout = env.sample_layouts(4, generator=np.random.default_rng(0))
+    state = to_model_state(torch.from_numpy(env.object_states(*env.initial_qpos_qvel(layout))).float())
+    state.requires_grad_(True)
+    features = contact_features(chain, state)
+    n_links, n_objects = len(links(chain)), env.n_objects - len(env.actuated)
+    assert features.shape == (4, contact_feature_count(chain, env.n_objects)) == (4, n_links * n_objects * 4)
+    grouped = features.reshape(4, n_links, n_objects, 4)
+    tip_to_sphere = link_positions(chain, state)[:, -1] - state[:, len(env.actuated), :3]
+    torch.testing.assert_close(grouped[:, -1, 0, :3], tip_to_sphere)
+    torch.testing.assert_close(grouped[..., 3], grouped[..., :3].norm(dim=-1))
+    grouped[:, -1, :, 3].sum().backward()  # type: ignore[no-untyped-call]
+    assert state.grad is not None and bool((state.grad[:, : len(env.actuated), 0].abs() > 0).any())
+    with pytest.raises(ValueError, match=f"{LINK_FIELDS} floats a link"):
+        links(chain[:-1])
+
+
+def test_a_kinematic_curiosity_trains_loads_and_steers_mpcu(tiny: TinyRuns, tmp_path: Path) -> None:
+    env = make_env("arm2d")
+    data = load_dataset(tiny.dataset_path("arm2d"))
+    plain = train(data, dataclasses.replace(QUICK, curiosity_inputs="state"))
+    kin = train(data, QUICK)
+    assert kin.models.config.curiosity_kinematics == env.kinematic_chain()  # type: ignore[attr-defined]
+    assert plain.models.config.curiosity_kinematics == ()
+    # It sees more: its inputs are the state's and the contact features.
+    n_state = env.n_objects * 15
+    assert kin.models.curiosity.inputs.mean.shape == (n_state + contact_feature_count(
+        kin.models.config.curiosity_kinematics, env.n_objects),)
+    assert math.isfinite(kin.summary["heldout_curiosity_spearman"])
+    save_run(tmp_path / "run", kin.models, history=kin.history, summary=kin.summary)
+    loaded = load_run(tmp_path / "run")
+    states = to_model_state(torch.from_numpy(np.asarray(data.states[:8], dtype=np.float32)))
+    action = torch.from_numpy(np.asarray(data.action[:8], dtype=np.float32)).requires_grad_(True)
+    value = predicted_log_error(loaded, env.action_space, states[:, 0], action)
+    torch.testing.assert_close(value, predicted_log_error(kin.models, env.action_space, states[:, 0], action))
+    # MPCu's ascent reaches the torques through the kinematics too.
+    value.sum().backward()  # type: ignore[no-untyped-call]
+    assert action.grad is not None and bool((action.grad.abs() > 0).any())
+
+
+def test_the_loop_explores_with_a_kinematic_curiosity_and_towers_refuse_it(tmp_path: Path) -> None:
+    config = ExploreConfig(env="arm2d", strategy="mpcu", rounds=1, per_round=6, initial=24, steps=20,
+                           curiosity_steps=10, batch_size=64, hidden=32, test_n=10, budget=400,
+                           curiosity_inputs="kinematics")
+    result = explore(config, tmp_path / "run")
+    assert result.models.config.curiosity_kinematics
+    assert all(math.isfinite(r["curiosity_spearman"]) for r in result.rows)
+    for make in (lambda: dataclasses.replace(config, env="tower2d"),
+                 lambda: TrainJobConfig(env="tower2d", curiosity_inputs="kinematics")):
+        with pytest.raises(ValueError, match=r"^curiosity_inputs must be state for tower2d: kinematics needs"):
+            make()
+    with pytest.raises(ValueError, match=r"^curiosity_inputs must be one of state, kinematics, got 'eyes'"):
+        TrainConfig(curiosity_inputs="eyes")
+    bad = run_cli("explore", "--env", "tower2d", "--strategy", "mpcu", "--curiosity-inputs", "kinematics", "--out",
+                  tmp_path / "bad")
+    assert bad.returncode != 0 and "curiosity_inputs must be state for tower2d" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
