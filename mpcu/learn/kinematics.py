@@ -15,6 +15,8 @@ through the anchor by ``angle - ref``. The end effector is a last link with no h
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 from mpcu.state import POS
@@ -33,10 +35,13 @@ def quat_to_matrix(quat: torch.Tensor) -> torch.Tensor:
     ], -2)
 
 
-def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
-    """Rotations ``[..., 3, 3]`` by ``angle [...]`` about the unit ``axis [3]`` (Rodrigues)."""
-    k = axis / axis.norm()
-    cross = torch.tensor([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]], dtype=angle.dtype)
+def _cross_matrix(axis: torch.Tensor) -> torch.Tensor:
+    """``[3, 3]`` the cross-product matrix of the unit vector along ``axis``."""
+    kx, ky, kz = (axis / axis.norm()).tolist()
+    return torch.tensor([[0.0, -kz, ky], [kz, 0.0, -kx], [-ky, kx, 0.0]])
+
+
+def _rodrigues(cross: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
     return torch.eye(3, dtype=angle.dtype) + s * cross + (1 - c) * (cross @ cross)
 
@@ -68,23 +73,30 @@ def link_positions(chain: tuple[float, ...], model_state: torch.Tensor) -> torch
     rotations: list[torch.Tensor] = []
     positions: list[torch.Tensor] = []
     lead = model_state.shape[:-2]
-    for link in links(chain):
-        parent, row, ref = int(link[0]), int(link[1]), link[2]
-        offset, quat = torch.tensor(link[3:6]), torch.tensor(link[6:10])
-        anchor, axis = torch.tensor(link[10:13]), torch.tensor(link[13:16])
+    for parent, row, ref, offset, fixed, anchor, cross in _constants(chain):
         if parent < 0:
             rot, pos = torch.eye(3).expand(*lead, 3, 3), torch.zeros(*lead, 3)
         else:
             rot, pos = rotations[parent], positions[parent]
         pos = pos + (rot @ offset[:, None]).squeeze(-1)
-        rot = rot @ quat_to_matrix(quat)
+        rot = rot @ fixed
         if row >= 0:
-            turn = axis_angle_matrix(axis, model_state[..., row, 0] - ref)
+            turn = _rodrigues(cross, model_state[..., row, 0] - ref)
             pos = pos + (rot @ (anchor - (turn @ anchor[:, None]).squeeze(-1))[..., None]).squeeze(-1)
             rot = rot @ turn
         rotations.append(rot)
         positions.append(pos)
     return torch.stack(positions, dim=-2)
+
+
+@functools.lru_cache(maxsize=16)
+def _constants(chain: tuple[float, ...]) -> list[tuple[int, int, float, torch.Tensor, torch.Tensor, torch.Tensor,
+                                                        torch.Tensor]]:
+    """Per link, its tensors made once: parent, joint row, ref, offset, fixed rotation, anchor, the axis' cross
+    matrix (a chain is evaluated in every step of MPCu's ascent)."""
+    return [(int(link[0]), int(link[1]), link[2], torch.tensor(link[3:6]), quat_to_matrix(torch.tensor(link[6:10])),
+             torch.tensor(link[10:13]), _cross_matrix(torch.tensor(link[13:16])) if int(link[1]) >= 0 else
+             torch.zeros(3, 3)) for link in links(chain)]
 
 
 def contact_features(chain: tuple[float, ...], model_state: torch.Tensor) -> torch.Tensor:
