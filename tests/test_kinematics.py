@@ -40,6 +40,10 @@ def test_the_torch_kinematics_are_mujocos(env_name: str) -> None:
     assert len(links(chain)) == joints + 1  # a link per joint, then the end effector
     np.testing.assert_allclose(points[:, :joints], positions, atol=1e-6)
     np.testing.assert_allclose(points[:, -1], tips, atol=1e-6)
+    # It computes on the state's own dtype (and device: CUDA is optional, never assumed).
+    wide = link_positions(chain, to_model_state(torch.from_numpy(states)))
+    assert wide.dtype == torch.float64
+    np.testing.assert_allclose(wide[:, -1].numpy(), tips, atol=1e-7)
 
 
 def test_contact_features_are_offsets_from_the_objects_and_differentiable_in_the_angles() -> None:

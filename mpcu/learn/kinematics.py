@@ -43,7 +43,7 @@ def _cross_matrix(axis: torch.Tensor) -> torch.Tensor:
 
 def _rodrigues(cross: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
     s, c = torch.sin(angle)[..., None, None], torch.cos(angle)[..., None, None]
-    return torch.eye(3, dtype=angle.dtype) + s * cross + (1 - c) * (cross @ cross)
+    return torch.eye(3, dtype=angle.dtype, device=angle.device) + s * cross + (1 - c) * (cross @ cross)
 
 
 def links(chain: tuple[float, ...]) -> list[tuple[float, ...]]:
@@ -73,9 +73,10 @@ def link_positions(chain: tuple[float, ...], model_state: torch.Tensor) -> torch
     rotations: list[torch.Tensor] = []
     positions: list[torch.Tensor] = []
     lead = model_state.shape[:-2]
-    for parent, row, ref, offset, fixed, anchor, cross in _constants(chain):
+    for parent, row, ref, offset, fixed, anchor, cross in _constants(chain, model_state.device, model_state.dtype):
         if parent < 0:
-            rot, pos = torch.eye(3).expand(*lead, 3, 3), torch.zeros(*lead, 3)
+            rot = torch.eye(3, dtype=model_state.dtype, device=model_state.device).expand(*lead, 3, 3)
+            pos = model_state.new_zeros(*lead, 3)
         else:
             rot, pos = rotations[parent], positions[parent]
         pos = pos + (rot @ offset[:, None]).squeeze(-1)
@@ -90,13 +91,17 @@ def link_positions(chain: tuple[float, ...], model_state: torch.Tensor) -> torch
 
 
 @functools.lru_cache(maxsize=16)
-def _constants(chain: tuple[float, ...]) -> list[tuple[int, int, float, torch.Tensor, torch.Tensor, torch.Tensor,
-                                                        torch.Tensor]]:
-    """Per link, its tensors made once: parent, joint row, ref, offset, fixed rotation, anchor, the axis' cross
-    matrix (a chain is evaluated in every step of MPCu's ascent)."""
-    return [(int(link[0]), int(link[1]), link[2], torch.tensor(link[3:6]), quat_to_matrix(torch.tensor(link[6:10])),
-             torch.tensor(link[10:13]), _cross_matrix(torch.tensor(link[13:16])) if int(link[1]) >= 0 else
-             torch.zeros(3, 3)) for link in links(chain)]
+def _constants(chain: tuple[float, ...], device: torch.device, dtype: torch.dtype) -> list[
+        tuple[int, int, float, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """Per link, its tensors made once per device and dtype: parent, joint row, ref, offset, fixed rotation, anchor,
+    the axis' cross matrix (a chain is evaluated in every step of MPCu's ascent)."""
+    def put(t: torch.Tensor) -> torch.Tensor:
+        return t.to(device=device, dtype=dtype)
+
+    return [(int(link[0]), int(link[1]), link[2], put(torch.tensor(link[3:6])),
+             put(quat_to_matrix(torch.tensor(link[6:10]))), put(torch.tensor(link[10:13])),
+             put(_cross_matrix(torch.tensor(link[13:16])) if int(link[1]) >= 0 else torch.zeros(3, 3)))
+            for link in links(chain)]
 
 
 def contact_features(chain: tuple[float, ...], model_state: torch.Tensor) -> torch.Tensor:
