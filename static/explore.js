@@ -117,7 +117,17 @@ function applyOptions(options) {
   }
   form.rounds.max = String(options.limits.max_rounds);
   form.steps.max = String(options.limits.max_steps);
+  followSceneSteps();
   updateEstimate();
+}
+
+/** Steps a round follow the chosen scene's default (the server's ``scene_steps``) until the user sets them. */
+function followSceneSteps() {
+  const form = document.getElementById("explore-form");
+  const steps = board.options && board.options.scene_steps && board.options.scene_steps[form.env.value];
+  if (steps === undefined || form.steps.dataset.set === "1") return;
+  form.steps.value = String(steps);
+  form.steps.placeholder = String(steps);
 }
 
 function updateEstimate() {
@@ -347,6 +357,8 @@ async function start() {
   if (!form) return;
   form.addEventListener("submit", submit);
   form.addEventListener("input", updateEstimate);
+  form.steps.addEventListener("input", () => { form.steps.dataset.set = form.steps.value.trim() === "" ? "" : "1"; });
+  form.env.addEventListener("change", () => { followSceneSteps(); updateEstimate(); });
   window.addEventListener("resize", () => {
     for (const entry of board.plots.values()) {
       if (entry.plot) entry.plot.setSize({ width: Math.max(280, entry.node.clientWidth), height: 260 });

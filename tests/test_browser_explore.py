@@ -123,6 +123,12 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     expect(page.locator("#x-env option")).to_have_count(len(options["envs"]))
     expect(page.locator("#x-rounds")).to_have_value(str(options["defaults"]["rounds"]))
     expect(page.locator("#x-steps")).to_have_value(str(options["defaults"]["steps"]))
+    # Steps a round follow the chosen scene's default (arm2d trains more) until the user sets them.
+    assert options["scene_steps"]["arm2d"] != options["scene_steps"]["tower2d"] == options["defaults"]["steps"]
+    page.select_option("#x-env", "arm2d")
+    expect(page.locator("#x-steps")).to_have_value(str(options["scene_steps"]["arm2d"]))
+    page.select_option("#x-env", "tower2d")
+    expect(page.locator("#x-steps")).to_have_value(str(options["scene_steps"]["tower2d"]))
     for name in ("strategy", "model", "curiosity_target", "curiosity_inputs"):  # the core config's values, its default
         select = page.locator(f"#explore-form select[name={name}]")
         assert select.locator("option").evaluate_all("os => os.map((o) => o.value)") == options["choices"][name]
@@ -131,6 +137,9 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     # Two strategies (mpcu curious about its rollout error), and a second seed of mpcu (its band), run at once.
     first = submit(page, "random", 0)
     second, third = submit(page, "mpcu", 0, "rollout"), submit(page, "mpcu", 1, "rollout")
+    page.select_option("#x-env", "arm2d")  # steps the user set stay set
+    expect(page.locator("#x-steps")).to_have_value(str(JOB["steps"]))
+    page.select_option("#x-env", "tower2d")
     ids = [first, second, third]
     picker = page.locator("#explore-runs")
     expect(picker.locator("li")).to_have_count(3)

@@ -14,7 +14,7 @@ from mpcu.bench.explore import bench_explore, efficiency, report, scenarios_to_r
 from mpcu.bench.explore import main as bench_main
 from mpcu.bench.explore_runs import LONG, Runs, load_runs
 from mpcu.bench.explore_wall import at_seconds, equal_time, learning_seconds, report_equal_time, time_scale
-from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig
+from mpcu.explore.config import DEFAULT_STEPS, SCENE_STEPS, STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
 from mpcu.learn.model_config import MODEL_KINDS
@@ -98,6 +98,13 @@ def test_a_run_directory_of_another_config_is_refused(tmp_path: Path) -> None:
     explore(_tiny(strategy="random", rounds=1), tmp_path / "run")
     with pytest.raises(ValueError, match=r"another config.*strategy"):
         explore(_tiny(strategy="mpcu", rounds=1), tmp_path / "run")
+
+
+def test_each_scene_trains_its_own_steps_a_round_unless_the_run_sets_them() -> None:
+    assert ExploreConfig().steps == ExploreConfig(env="arm3d").round_steps == DEFAULT_STEPS == 3000
+    assert ExploreConfig(env="arm2d").steps == SCENE_STEPS["arm2d"] == 6000  # undertrained at 3000
+    assert ExploreConfig(env="arm2d", steps=100).round_steps == 100
+    assert ExploreConfig(env="arm2d") == ExploreConfig(env="arm2d", steps=6000)  # one run, one group, one resume
 
 
 @pytest.mark.parametrize(("field", "value"), [("strategy", "telepathy"), ("per_round", 0), ("model", "rnn"),

@@ -23,7 +23,7 @@ from app.main import create_app
 from app.recording import verify_rrd
 from app.settings import Settings
 from app.viewer import rerun_cli
-from mpcu.explore.config import ExploreConfig
+from mpcu.explore.config import ExploreConfig, default_steps
 from mpcu.explore.store import read_curves
 from tests.servers import free_port, server, stop, wait, worker_of
 
@@ -165,6 +165,8 @@ def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestCl
     assert options["choices"] == {k: list(v) for k, v in ExploreConfig.CHOICES.items()}
     assert options["choices"]["strategy"] == options["strategies"] and options["choices"]["model"] == options["models"]
     assert all(options["defaults"][k] in v for k, v in options["choices"].items())
+    assert options["scene_steps"] == {env: default_steps(env) for env in options["envs"]}
+    assert options["defaults"]["steps"] == options["scene_steps"][options["defaults"]["env"]]
 
 
 @pytest.mark.parametrize(("config", "field"), [
@@ -184,6 +186,7 @@ def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestCl
     ({"rounds": 101}, "rounds"),  # server limits
     ({"per_round": 4000}, "per_round"),
     ({"steps": 10_000}, "steps"),
+    ({"env": "arm2d", "steps": None}, "steps"),  # the scene's own 6000 steps, over this lab's 5000
     ({"test_n": 100_000}, "test_n"),
 ])
 def test_bad_fields_get_422_naming_the_field(lab: tuple[TestClient, Path, Any], config: dict[str, Any],

@@ -24,6 +24,7 @@ from mpcu.cli.common import (
     positive,
     progress_bar,
     resources,
+    scene_steps,
     train_options,
 )
 from mpcu.cli.sweep import add_parser as sweep_parser
@@ -119,8 +120,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seeds", type=positive, default=5, help="explore: seeds per strategy")
     b.add_argument("--workers", type=positive, default=2, help="explore: runs at once")
     b.add_argument("--rounds", type=positive, help=f"explore: rounds per run (default {explored.rounds})")
-    b.add_argument("--steps", type=positive, help=f"explore: every run's dynamics steps a round (default "
-                   f"{explored.steps})")
+    b.add_argument("--steps", type=positive, help=f"explore: every run's dynamics steps a round (default: the "
+                   f"scene's, {scene_steps()})")
     b.add_argument("--long-rounds", type=positive, help="explore: also run the baselines among the strategies "
                    "(random, privileged) for this many rounds under RUNS/long, and set every strategy against them "
                    "at equal wall time")

@@ -181,6 +181,13 @@ def given(args: argparse.Namespace, options: Sequence[Option]) -> dict[str, Any]
     return {o.dest: getattr(args, o.dest) for o in options if getattr(args, o.dest, None) is not None}
 
 
+def scene_steps() -> str:
+    """The explore dynamics steps a round, for a help text: the default and each scene that differs."""
+    from mpcu.explore.config import DEFAULT_STEPS, SCENE_STEPS
+
+    return ", ".join([str(DEFAULT_STEPS), *(f"{env} {n}" for env, n in SCENE_STEPS.items())])
+
+
 def explore_options() -> list[Option]:
     """What ``mpcu explore`` (and an explore sweep) may change of :class:`~mpcu.explore.config.ExploreConfig`."""
     from mpcu.explore.config import ExploreConfig
@@ -190,7 +197,7 @@ def explore_options() -> list[Option]:
         Option("--rounds", f"rounds after the initial random data (default {e.rounds})", positive),
         Option("--per-round", f"scenarios added per round (default {e.per_round})", positive),
         Option("--initial", f"random scenarios of round 0 (default {e.initial})", positive),
-        Option("--steps", f"dynamics optimiser steps per round (default {e.steps})", positive),
+        Option("--steps", f"dynamics optimiser steps per round (default: the scene's, {scene_steps()})", positive),
         Option("--curiosity-steps", f"curiosity optimiser steps per round (default {e.curiosity_steps})", positive),
         Option("--curiosity-target", "what the curiosity predicts: the dynamics model's one-step error, or its error "
                f"along its own rollout (default {e.curiosity_target})", choices=CURIOSITY_TARGETS),

@@ -14,6 +14,19 @@ STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "d
                                    "privileged")
 """Registered exploration strategies (:mod:`mpcu.explore.strategies` documents each)."""
 
+DEFAULT_STEPS = 3000
+"""Dynamics optimiser steps a round on a scene :data:`SCENE_STEPS` does not name."""
+SCENE_STEPS: dict[str, int] = {"arm2d": 6000}
+"""Scenes whose rounds need another training budget than :data:`DEFAULT_STEPS` (measured on seed 0's 500 random
+scenarios, round 0's aimed one-step error after 3000 / 6000 / 12000 steps): arm2d is undertrained at 3000 (0.1085 /
+0.0336 / 0.0343), and conclusions drawn there flip at 6000; tower2d gains 10-21% at 6000 and keeps its order;
+arm3d overfits beyond 3000 (0.0928 / 0.1034 / 0.1155). The README's explore section has the tables."""
+
+
+def default_steps(env: str) -> int:
+    """The dynamics steps a round of scene ``env`` trains when a run does not set them."""
+    return SCENE_STEPS.get(env, DEFAULT_STEPS)
+
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ExploreConfig:
@@ -40,8 +53,10 @@ class ExploreConfig:
     """Seed of the initial data, every round's layouts, the planners and training."""
     model: str = "mlp"
     """Dynamics model kind (``mlp`` or ``transformer``)."""
-    steps: int = 3000
-    """Dynamics optimiser steps of every round's training."""
+    steps: int | None = None
+    """Dynamics optimiser steps of every round's training; ``None`` (the default): the scene's,
+    :func:`default_steps` (set on construction, so a made config always holds a number: read it as
+    :attr:`round_steps`)."""
     warm_start: bool = False
     """Continue each round from the last round's models instead of training afresh. Off by default: a warm
     start keeps the round-0 normalisers, fitted on random data, so data that a strategy shifts (more contact)
@@ -89,6 +104,8 @@ class ExploreConfig:
     def __post_init__(self) -> None:
         check_env_name(self.env)
         check_choices(self, self.CHOICES)
+        if self.steps is None:
+            object.__setattr__(self, "steps", default_steps(self.env))
         if self.curiosity_inputs != "state":
             from mpcu.envs import make_env
             from mpcu.learn.train.config import curiosity_chain
@@ -115,6 +132,12 @@ class ExploreConfig:
             if not (math.isfinite(getattr(self, name)) and 0 < getattr(self, name) <= LR_LIMIT):
                 raise ValueError(f"{name} must be in (0, {LR_LIMIT:g}], got {getattr(self, name)}")
         check_seed(self.seed)
+
+    @property
+    def round_steps(self) -> int:
+        """Dynamics optimiser steps of every round's training (:attr:`steps`, the scene's default filled in)."""
+        assert self.steps is not None  # set in __post_init__
+        return self.steps
 
     @property
     def total(self) -> int:

@@ -80,11 +80,11 @@ def _dataset(env: Env, state: RunState) -> Dataset:
 
 
 def _train_round(config: ExploreConfig, env: Env, state: RunState, r: int, init: TrainedModels | None) -> TrainedModels:
-    cfg = TrainConfig(steps=config.steps, curiosity_steps=config.curiosity_steps,
+    cfg = TrainConfig(steps=config.round_steps, curiosity_steps=config.curiosity_steps,
                       curiosity_target=config.curiosity_target, curiosity_inputs=config.curiosity_inputs,
                       batch_size=config.batch_size, hidden=config.hidden,
                       lr=config.lr if init is None else config.warm_lr,
-                      seed=derived_seed(config.seed, r, 10), eval_every=config.steps,
+                      seed=derived_seed(config.seed, r, 10), eval_every=config.round_steps,
                       model=config.model)
     index = np.arange(len(state.split))
     split = (torch.from_numpy(index[state.split == 2]), torch.from_numpy(index[state.split == 1]),
@@ -122,7 +122,7 @@ def _train_members(config: ExploreConfig, env: Env, state: RunState, r: int,
         member = make_dynamics(model_cfg)
         member.fit_normalisers(data.state, data.next_state)
         members.append(member)
-    trained = train_ensemble(members, data, generators=generators, steps=max(1, config.steps // 4),
+    trained = train_ensemble(members, data, generators=generators, steps=max(1, config.round_steps // 4),
                              batch_size=config.batch_size, lr=config.warm_lr if init else config.lr)
     return tuple(TrainedModels(dynamics=m, curiosity=CuriosityModel(model_cfg), env=env.name,
                                meta={"ensemble_member": i + 1, "round": r}) for i, m in enumerate(trained))
