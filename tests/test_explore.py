@@ -13,7 +13,14 @@ import pytest
 from mpcu.bench.explore import bench_explore, efficiency, report, scenarios_to_reach, uniform_ratio
 from mpcu.bench.explore import main as bench_main
 from mpcu.bench.explore_runs import LONG, Runs, load_runs
-from mpcu.bench.explore_wall import at_seconds, equal_time, learning_seconds, report_equal_time, time_scale
+from mpcu.bench.explore_wall import (
+    at_seconds,
+    equal_time,
+    learning_seconds,
+    other_steps_note,
+    report_equal_time,
+    time_scale,
+)
 from mpcu.explore.config import DEFAULT_STEPS, SCENE_STEPS, STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
@@ -233,6 +240,10 @@ def test_the_long_runs_may_train_more_steps_a_round(tmp_path: Path) -> None:
     assert (short["config"]["steps"], long["config"]["steps"]) == (small["steps"], 2 * small["steps"])
     assert _science(long["rows"][:1]) != _science(short["rows"][:1])  # other training from round 0 on ...
     assert time_scale(short["rows"], long["rows"]) == 1.0  # ... so its seconds count as they ran
+    runs, longs = load_runs(tmp_path, "tower2d"), load_runs(tmp_path / LONG, "tower2d")
+    assert (runs.steps, longs.steps) == ({"random": {0: small["steps"]}}, {"random": {0: 2 * small["steps"]}})
+    assert other_steps_note(runs, longs, "random") == f", {2 * small['steps']} steps a round"  # the plot's legend
+    assert other_steps_note(runs, runs, "random") == ""
 
 
 @pytest.mark.parametrize("env_name", ["tower2d", "arm2d"])

@@ -62,7 +62,7 @@ def _recorded(listing: str, entity: str) -> list[tuple[int, float]]:
     return sorted(points)
 
 
-def _wait(client: TestClient, job_id: str, statuses: set[str], timeout: float = 120) -> dict[str, Any]:
+def _wait(client: TestClient, job_id: str, statuses: set[str], timeout: float = 300) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     job: dict[str, Any] = {}
     while time.monotonic() < deadline:

@@ -33,6 +33,9 @@ class Runs:
 
     env: str
     curves: dict[str, dict[int, list[dict[str, Any]]]]
+    steps: dict[str, dict[int, int]] = dataclasses.field(default_factory=dict)
+    """``steps[strategy][seed]``: the run's dynamics steps a round, for the runs read from their directories (a kept
+    run's JSON rows do not say)."""
 
 
 def load_runs(root: str | Path, env: str, kept: dict[str, Any] | None = None) -> Runs:
@@ -40,6 +43,7 @@ def load_runs(root: str | Path, env: str, kept: dict[str, Any] | None = None) ->
     ``--json`` writes them for one scene): a run directory replaces the kept run of its strategy and seed."""
     curves: dict[str, dict[int, list[dict[str, Any]]]] = {
         strategy: {int(seed): rows for seed, rows in seeds.items()} for strategy, seeds in (kept or {}).items()}
+    steps: dict[str, dict[int, int]] = {}
     for path in sorted((Path(root) / env).glob("*-s*")):
         try:
             blob = read_curves(path)
@@ -52,7 +56,11 @@ def load_runs(root: str | Path, env: str, kept: dict[str, Any] | None = None) ->
         if len(blob["rows"]) != config["rounds"] + 1:
             continue
         curves.setdefault(config["strategy"], {})[config["seed"]] = blob["rows"]
-    return Runs(env=env, curves=curves)
+        if isinstance(config.get("steps"), int):
+            steps.setdefault(config["strategy"], {})[config["seed"]] = config["steps"]
+        else:
+            steps.get(config["strategy"], {}).pop(config["seed"], None)  # not the kept run's, if it had a number
+    return Runs(env=env, curves=curves, steps=steps)
 
 
 def mean_ci(values: Sequence[float]) -> tuple[float, float]:

@@ -104,10 +104,21 @@ def report_equal_time(runs: Runs, long: Runs, out: Printer) -> dict[str, Any]:
     return figures
 
 
+def other_steps_note(runs: Runs, long: Runs, strategy: str) -> str:
+    """``", N steps a round"`` when the long runs of ``strategy`` trained other steps a round than the short grid's
+    runs (``--long-steps``), so the legend says what the seconds bought; ``""`` otherwise or when unknown."""
+    theirs = set(long.steps.get(strategy, {}).values())
+    short = {n for seeds in runs.steps.values() for n in seeds.values()}
+    if not theirs or theirs == short:
+        return ""
+    return f", {'/'.join(str(n) for n in sorted(theirs))} steps a round"
+
+
 def plot_wall(runs: Runs, long: Runs, path: str | Path) -> None:
     """The one-step errors against seconds of learning (:func:`learning_seconds`): every strategy's curve and the
-    baselines' long ones (dashed, their seconds put on the short grid's load by :func:`time_scale`), each the mean
-    over seeds of the rounds' times and errors."""
+    baselines' long ones (dashed, their seconds put on the short grid's load by :func:`time_scale`; the legend names
+    their rounds, and their steps a round where they differ from the grid's), each the mean over seeds of the rounds'
+    times and errors."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -125,7 +136,7 @@ def plot_wall(runs: Runs, long: Runs, path: str | Path) -> None:
                 xs = np.mean([np.asarray(learning_seconds(rows)[:rounds]) * scale
                               for rows, scale in zip(per_seed, scales, strict=True)], axis=0)
                 ys = np.mean([[float(r[metric]) for r in rows[:rounds]] for rows in per_seed], axis=0)
-                label = f"{s} ({rounds - 1} rounds)" if source is long else s
+                label = f"{s} ({rounds - 1} rounds{other_steps_note(runs, long, s)})" if source is long else s
                 ax.plot(xs, ys, style, marker="o", ms=3, label=label, color=f"C{STRATEGY_NAMES.index(s)}")
         ax.set_title(metric.replace("_", " "))
         ax.set_xlabel("seconds of learning (choose + simulate + train)")
