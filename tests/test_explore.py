@@ -25,6 +25,7 @@ from mpcu.explore.config import DEFAULT_STEPS, SCENE_STEPS, STRATEGY_NAMES, Expl
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
 from mpcu.learn.model_config import MODEL_KINDS
+from mpcu.progress import Progress
 from tests.support import run_cli
 
 TINY = {"rounds": 2, "per_round": 8, "initial": 30, "steps": 20, "curiosity_steps": 10, "batch_size": 64,
@@ -233,8 +234,12 @@ def test_the_bench_runs_the_baselines_longer_and_rebuilds_the_equal_time_table(
 
 def test_the_long_runs_may_train_more_steps_a_round(tmp_path: Path) -> None:
     small: dict[str, Any] = {k: v for k, v in TINY.items() if k != "rounds"}
+    reports: list[Progress] = []
     bench_explore(["tower2d"], lambda _: None, root=tmp_path, strategies=["random"], seeds=1, workers=1, rounds=1,
-                  long_rounds=2, long_steps=2 * small["steps"], plot_path=None, **small)
+                  long_rounds=2, long_steps=2 * small["steps"], plot_path=None, on_progress=reports.append, **small)
+    # One bar over both grids: the short run, then the long one, out of 2.
+    assert {p.total for p in reports} == {2} and [p.step for p in reports if not p.note][-1] == 2
+    assert [p.step for p in reports] == sorted(p.step for p in reports)
     short = read_curves(tmp_path / "tower2d" / "random-s0")
     long = read_curves(tmp_path / LONG / "tower2d" / "random-s0")
     assert (short["config"]["steps"], long["config"]["steps"]) == (small["steps"], 2 * small["steps"])

@@ -25,6 +25,7 @@ Where the runs live and the mean with its interval: :mod:`mpcu.bench.explore_run
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from collections.abc import Sequence
@@ -245,10 +246,10 @@ def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "benc
                   long_rounds: int | None = None, long_steps: int | None = None,
                   on_progress: ProgressFn | None = None, **config: Any) -> None:
     """Run or resume every strategy x seed of each scene (``rounds``: the config's unless given; ``config``: other
-    fields of every run's :class:`~mpcu.explore.config.ExploreConfig`; progress of each scene's grid to
-    ``on_progress``), and with ``long_rounds`` the baselines among them for that many rounds under ``ROOT/long``
-    (the equal-wall-time comparison; ``long_steps``: their dynamics steps a round, if not the runs' own, so a
-    baseline may spend its seconds on training as well as on data), then print and plot them."""
+    fields of every run's :class:`~mpcu.explore.config.ExploreConfig`), and with ``long_rounds`` the baselines among
+    them for that many rounds under ``ROOT/long`` (the equal-wall-time comparison; ``long_steps``: their dynamics
+    steps a round, if not the runs' own, so a baseline may spend its seconds on training as well as on data), then
+    print and plot them. ``on_progress`` gets the finished runs of every grid of the call out of one total."""
     overrides = {**config, **({} if rounds is None else {"rounds": rounds})}
     baselines = [s for s in strategies if s in BASELINES]
     if long_steps is not None and long_rounds is None:
@@ -259,11 +260,23 @@ def bench_explore(envs: Sequence[str], out: Printer, *, root: str | Path = "benc
         short = ExploreConfig().rounds if rounds is None else rounds
         if long_rounds <= short:
             raise ValueError(f"long_rounds must be more than the runs' {short} rounds, got {long_rounds}")
+    per_env = len(strategies) * seeds + (len(baselines) * seeds if long_rounds is not None else 0)
+    offset = [0]  # runs of the grids before this one: one bar over the bench's every grid
+
+    def grid_progress(runs_in_grid: int) -> ProgressFn | None:
+        if on_progress is None:
+            return None
+        report_to, before = on_progress, offset[0]
+        offset[0] += runs_in_grid
+        return lambda p: report_to(dataclasses.replace(p, step=before + p.step, total=len(envs) * per_env))
+
     for env in envs:
-        run_all(root, env, strategies, seeds, workers=workers, out=out, on_progress=on_progress, **overrides)
+        run_all(root, env, strategies, seeds, workers=workers, out=out,
+                on_progress=grid_progress(len(strategies) * seeds), **overrides)
         long = None
         if long_rounds is not None:
-            run_all(Path(root) / LONG, env, baselines, seeds, workers=workers, out=out, on_progress=on_progress,
+            run_all(Path(root) / LONG, env, baselines, seeds, workers=workers, out=out,
+                    on_progress=grid_progress(len(baselines) * seeds),
                     **{**overrides, "rounds": long_rounds, **({} if long_steps is None else {"steps": long_steps})})
             long = load_runs(Path(root) / LONG, env)
         runs = load_runs(root, env)
