@@ -205,6 +205,9 @@ def explore_options() -> list[Option]:
                f"the links' offsets from the objects (default {e.curiosity_inputs})", choices=CURIOSITY_INPUTS),
         Option("--budget", "model transitions per decision (default 256 candidates' worth)", positive),
         Option("--model", f"dynamics model kind (default {e.model})", choices=MODEL_KINDS),
+        Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {e.hidden})",
+               positive),
+        Option("--batch-size", f"transitions or scenarios per optimiser step (default {e.batch_size})", positive),
         Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
     ]
 
