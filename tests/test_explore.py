@@ -126,13 +126,14 @@ def test_cli_explores_resumes_and_refuses_bad_input(tmp_path: Path) -> None:
     out = tmp_path / "run"
     args: list[str | Path] = ["explore", "--env", "tower2d", "--strategy", "haber", "--out", out, "--rounds", "1",
                               "--per-round", "6", "--initial", "24", "--steps", "10", "--curiosity-steps", "5",
-                              "--test-n", "10", "--budget", "32", "--hidden", "24", "--batch-size", "48"]
+                              "--test-n", "10", "--budget", "32", "--hidden", "24", "--batch-size", "48",
+                              "--layers", "2"]
     proc = run_cli(*args)
     assert proc.returncode == 0, proc.stderr
     assert "aimed   test set" in proc.stdout and f"wrote {out}/curves.json" in proc.stdout
     assert len(read_curves(out)["rows"]) == 2
-    assert {k: read_curves(out)["config"][k] for k in ("hidden", "batch_size", "steps")} == {
-        "hidden": 24, "batch_size": 48, "steps": 10}
+    assert {k: read_curves(out)["config"][k] for k in ("hidden", "batch_size", "layers", "steps")} == {
+        "hidden": 24, "batch_size": 48, "layers": 2, "steps": 10}
     for bad, message in ((["--strategy", "telepathy"], "invalid choice"), (["--per-round", "0"], "positive integer"),
                          (["--rounds", "2"], "another config")):
         changed: list[str | Path] = list(args)

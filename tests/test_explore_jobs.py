@@ -21,6 +21,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.recording import verify_rrd
+from app.routes.explore import _describe
 from app.settings import Settings
 from app.viewer import rerun_cli
 from mpcu.explore.config import ExploreConfig, default_steps
@@ -157,6 +158,15 @@ def test_groups_of_other_settings_are_named_by_what_differs(lab: tuple[TestClien
     ids = ",".join([done["mpcu0"]["id"], other["id"]])
     labels = sorted(g["label"] for g in client.get("/api/explore/curves", params={"jobs": ids}).json()["groups"])
     assert labels == ["mpcu · steps=20", "mpcu · steps=30"]
+
+
+def test_a_job_stored_before_a_config_field_existed_groups_with_its_default(lab: tuple[TestClient, Path, Any]) -> None:
+    _, _, done = lab
+    job = done["mpcu0"]
+    older = {**job, "config": {k: v for k, v in job["config"].items() if k != "layers"}}  # written before `layers`
+    assert "layers" in job["config"] and _describe(older)["group"] == _describe(job)["group"]
+    assert _describe(older)["config"] == _describe(job)["config"]
+    assert _describe({**job, "config": {**job["config"], "layers": 2}})["group"] != _describe(job)["group"]
 
 
 def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestClient, Path, Any]) -> None:

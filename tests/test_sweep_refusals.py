@@ -54,7 +54,7 @@ def test_a_ray_sweep_nothing_can_run_is_refused_at_once(ray_cluster: Any, tmp_pa
 @pytest.mark.parametrize(("args", "message"), [
     (["train", "--strategies", "random"], "--strategies is for explore sweeps, not train (`mpcu sweep explore ...`)"),
     (["evaluate", "--rounds", "2"], "--rounds is for explore sweeps, not evaluate (`mpcu sweep explore ...`)"),
-    (["explore", "--layers", "2"], "--layers is for train sweeps, not explore (`mpcu sweep train ...`)"),
+    (["explore", "--passes", "2"], "--passes is for train sweeps, not explore (`mpcu sweep train ...`)"),
     (["evaluate", "--run", "/no/such/run"], "--run /no/such/run is not a run directory (no config.json)"),
     (["train", "--data", "/no/such.npz"], "--data /no/such.npz is not a file"),
     (["explore", "--score-envs", "tower2d-boxes4"], "--score-envs is for train sweeps, not explore "

@@ -25,6 +25,7 @@ from mpcu.envs import SCENE_NAMES
 from mpcu.explore.config import STRATEGY_NAMES, ExploreConfig, default_steps
 from mpcu.explore.store import read_curves
 from mpcu.learn.model_config import MODEL_KINDS
+from mpcu.storage import config_json_defaults
 
 BOARD_METRICS = ("aimed_one_step_pose", "uniform_one_step_pose")
 """The board's two panels: one-step pose error on the interaction-rich (``aimed``) and the ``uniform`` test set."""
@@ -106,8 +107,13 @@ def curves(
     return body
 
 
+_FIELD_DEFAULTS = {k: v for k, v in config_json_defaults(ExploreConfig).items() if v is not None}
+"""Each explore config field's default: a job stored before the field existed ran as it (the core's rule,
+:func:`mpcu.storage.config_differences`), so it is described, and grouped, with it filled in."""
+
+
 def _describe(job: dict[str, Any]) -> dict[str, Any]:
-    config = job["config"]
+    config = {**_FIELD_DEFAULTS, **job["config"]}
     progress = job["progress"] or {}
     return {"id": job["id"], "status": job["status"], "actions": allowed_actions(Status(job["status"])),
             "env": config.get("env"), "strategy": config.get("strategy"), "seed": config.get("seed"),

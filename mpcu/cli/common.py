@@ -208,6 +208,8 @@ def explore_options() -> list[Option]:
         Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {e.hidden})",
                positive),
         Option("--batch-size", f"transitions or scenarios per optimiser step (default {e.batch_size})", positive),
+        Option("--layers", f"the MLP's hidden layers, the transformer's attention blocks (default {e.layers})",
+               positive),
         Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
     ]
 

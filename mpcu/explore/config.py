@@ -75,7 +75,9 @@ class ExploreConfig:
     batch_size: int = 256
     """Transitions (dynamics) or scenarios (curiosity) per optimiser step."""
     hidden: int = 128
-    """Hidden width of the dynamics model."""
+    """Hidden width of the dynamics model (a transformer's token width: 64 trains it in minutes)."""
+    layers: int = 3
+    """Hidden layers of the MLP, attention blocks of a transformer (2 is the train section's transformer)."""
     lr: float = 2e-3
     """Peak learning rate of a training from scratch."""
     warm_lr: float = 5e-4
@@ -112,7 +114,7 @@ class ExploreConfig:
 
             curiosity_chain(make_env(self.env), self.curiosity_inputs)  # what the scene refuses, refused now
         for name in ("rounds", "per_round", "initial", "steps", "curiosity_steps", "batch_size", "hidden",
-                     "test_n"):
+                     "layers", "test_n"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.initial < 20:
