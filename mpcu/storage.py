@@ -129,10 +129,13 @@ def same_config(stored: Any, config: Any, mine: dict[str, Any] | None = None) ->
 
 
 def config_json_defaults(cls: type) -> dict[str, Any]:
-    """The JSON of each field of dataclass ``cls`` that has a default."""
+    """The JSON of each field of dataclass ``cls`` that has a default: what a config stored before the field existed
+    ran as. A field whose default is resolved on construction (``None``: a scene's or a model kind's) ran as the
+    value the class's ``FORMER`` mapping gives it, when it has one."""
     fields = dataclasses.fields(cls)
     defaults = {f.name: f.default for f in fields if f.default is not dataclasses.MISSING}
     defaults |= {f.name: f.default_factory() for f in fields if f.default_factory is not dataclasses.MISSING}
+    defaults |= getattr(cls, "FORMER", {})
     return json.loads(json.dumps(defaults))  # type: ignore[no-any-return]
 
 

@@ -8,7 +8,8 @@ const LIVE_MS = 1500; // while an explore job is queued or running
 const IDLE_MS = 8000;
 const HIDDEN_KEY = "mpcu.explore.hidden"; // the runs the user unchecked (new runs appear checked)
 const CHOICE_FIELDS = ["strategy", "model", "curiosity_target", "curiosity_inputs"]; // selects of the core config's allowed values
-const NUMBER_FIELDS = ["seed", "rounds", "per_round", "initial", "steps", "curiosity_steps", "test_n"];
+const NUMBER_FIELDS = ["seed", "rounds", "per_round", "initial", "steps", "hidden", "layers", "curiosity_steps", "test_n"];
+const FOLLOWING = ["steps", "hidden", "layers"]; // defaults that follow the chosen scene or model until set
 const FORM_FIELDS = ["env", ...CHOICE_FIELDS, ...NUMBER_FIELDS];
 // Scenario counts are integers: ticks at whole numbers only.
 const X_INCREMENTS = [1, 2, 5, 10, 20, 25, 50, 100, 200, 250, 500, 1000, 2000, 2500, 5000, 10000, 20000, 50000, 100000];
@@ -117,17 +118,22 @@ function applyOptions(options) {
   }
   form.rounds.max = String(options.limits.max_rounds);
   form.steps.max = String(options.limits.max_steps);
-  followSceneSteps();
+  followDefaults();
   updateEstimate();
 }
 
-/** Steps a round follow the chosen scene's default (the server's ``scene_steps``) until the user sets them. */
-function followSceneSteps() {
+/** Steps a round follow the chosen scene's default (the server's ``scene_steps``), the model's width and layers the
+ * chosen model kind's (``model_sizes``), each until the user sets it. */
+function followDefaults() {
   const form = document.getElementById("explore-form");
-  const steps = board.options && board.options.scene_steps && board.options.scene_steps[form.env.value];
-  if (steps === undefined || form.steps.dataset.set === "1") return;
-  form.steps.value = String(steps);
-  form.steps.placeholder = String(steps);
+  const options = board.options || {};
+  const sizes = (options.model_sizes || {})[form.model.value] || {};
+  const values = { steps: (options.scene_steps || {})[form.env.value], hidden: sizes.hidden, layers: sizes.layers };
+  for (const name of FOLLOWING) {
+    if (values[name] === undefined || form[name].dataset.set === "1") continue;
+    form[name].value = String(values[name]);
+    form[name].placeholder = String(values[name]);
+  }
 }
 
 function updateEstimate() {
@@ -357,8 +363,10 @@ async function start() {
   if (!form) return;
   form.addEventListener("submit", submit);
   form.addEventListener("input", updateEstimate);
-  form.steps.addEventListener("input", () => { form.steps.dataset.set = form.steps.value.trim() === "" ? "" : "1"; });
-  form.env.addEventListener("change", () => { followSceneSteps(); updateEstimate(); });
+  for (const name of FOLLOWING) {
+    form[name].addEventListener("input", () => { form[name].dataset.set = form[name].value.trim() === "" ? "" : "1"; });
+  }
+  for (const name of ["env", "model"]) form[name].addEventListener("change", () => { followDefaults(); updateEstimate(); });
   window.addEventListener("resize", () => {
     for (const entry of board.plots.values()) {
       if (entry.plot) entry.plot.setSize({ width: Math.max(280, entry.node.clientWidth), height: 260 });

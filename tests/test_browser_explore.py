@@ -129,6 +129,14 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     expect(page.locator("#x-steps")).to_have_value(str(options["scene_steps"]["arm2d"]))
     page.select_option("#x-env", "tower2d")
     expect(page.locator("#x-steps")).to_have_value(str(options["scene_steps"]["tower2d"]))
+    # The model's width and layers follow the chosen model kind (a transformer is narrower) in the same way.
+    page.click("#explore-form summary")  # under "More settings"
+    page.select_option("#x-model", "transformer")
+    for name in ("hidden", "layers"):
+        expect(page.locator(f"#x-{name}")).to_have_value(str(options["model_sizes"]["transformer"][name]))
+    page.select_option("#x-model", options["defaults"]["model"])
+    for name in ("hidden", "layers"):
+        expect(page.locator(f"#x-{name}")).to_have_value(str(options["defaults"][name]))
     for name in ("strategy", "model", "curiosity_target", "curiosity_inputs"):  # the core config's values, its default
         select = page.locator(f"#explore-form select[name={name}]")
         assert select.locator("option").evaluate_all("os => os.map((o) => o.value)") == options["choices"][name]

@@ -21,7 +21,7 @@ from mpcu.bench.explore_wall import (
     report_equal_time,
     time_scale,
 )
-from mpcu.explore.config import DEFAULT_STEPS, SCENE_STEPS, STRATEGY_NAMES, ExploreConfig
+from mpcu.explore.config import DEFAULT_STEPS, MODEL_SIZES, SCENE_STEPS, STRATEGY_NAMES, ExploreConfig
 from mpcu.explore.loop import explore
 from mpcu.explore.store import read_curves
 from mpcu.learn.model_config import MODEL_KINDS
@@ -106,6 +106,31 @@ def test_a_run_directory_of_another_config_is_refused(tmp_path: Path) -> None:
     explore(_tiny(strategy="random", rounds=1), tmp_path / "run")
     with pytest.raises(ValueError, match=r"another config.*strategy"):
         explore(_tiny(strategy="mpcu", rounds=1), tmp_path / "run")
+
+
+def test_each_model_kind_has_its_own_size_unless_the_run_sets_it() -> None:
+    assert (ExploreConfig().hidden, ExploreConfig().layers) == (128, 3)
+    transformer = ExploreConfig(model="transformer")
+    assert (transformer.dynamics_hidden, transformer.dynamics_layers) == tuple(MODEL_SIZES["transformer"].values()) \
+        == (64, 2)
+    assert ExploreConfig(model="transformer", hidden=32, layers=1).dynamics_layers == 1
+
+
+@pytest.mark.parametrize(("model", "resumes"), [("mlp", True), ("transformer", False)])
+def test_a_run_stored_before_layers_existed_resumes_only_as_it_ran(model: str, resumes: bool, tmp_path: Path) -> None:
+    """Such a run trained 3 layers whatever its model: the MLP's default still, no longer the transformer's."""
+    out = tmp_path / "run"
+    explore(_tiny(strategy="random", rounds=1, model=model), out)
+    blob = json.loads((out / "curves.json").read_text())
+    del blob["config"]["layers"]
+    (out / "curves.json").write_text(json.dumps(blob))
+    if resumes:
+        explore(_tiny(strategy="random", rounds=1, model=model), out)  # finished: nothing to run
+    else:
+        with pytest.raises(ValueError, match=r"another config \(layers differ\)"):
+            explore(_tiny(strategy="random", rounds=1, model=model), out)
+        explore(_tiny(strategy="random", rounds=1, model=model, layers=3), out)
+    assert len(read_curves(out)["rows"]) == 2
 
 
 def test_each_scene_trains_its_own_steps_a_round_unless_the_run_sets_them() -> None:

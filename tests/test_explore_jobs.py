@@ -24,7 +24,7 @@ from app.recording import verify_rrd
 from app.routes.explore import _describe
 from app.settings import Settings
 from app.viewer import rerun_cli
-from mpcu.explore.config import ExploreConfig, default_steps
+from mpcu.explore.config import MODEL_SIZES, ExploreConfig, default_steps
 from mpcu.explore.store import read_curves
 from tests.servers import free_port, server, stop, wait, worker_of
 
@@ -177,6 +177,8 @@ def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestCl
     assert all(options["defaults"][k] in v for k, v in options["choices"].items())
     assert options["scene_steps"] == {env: default_steps(env) for env in options["envs"]}
     assert options["defaults"]["steps"] == options["scene_steps"][options["defaults"]["env"]]
+    assert options["model_sizes"] == MODEL_SIZES and set(options["model_sizes"]) == set(options["models"])
+    assert all(options["defaults"][k] == v for k, v in options["model_sizes"][options["defaults"]["model"]].items())
 
 
 @pytest.mark.parametrize(("config", "field"), [

@@ -188,6 +188,13 @@ def scene_steps() -> str:
     return ", ".join([str(DEFAULT_STEPS), *(f"{env} {n}" for env, n in SCENE_STEPS.items())])
 
 
+def model_sizes(field: str) -> str:
+    """Each model kind's explore default of ``field`` (``hidden``, ``layers``), for a help text."""
+    from mpcu.explore.config import MODEL_SIZES
+
+    return ", ".join(f"{kind} {sizes[field]}" for kind, sizes in MODEL_SIZES.items())
+
+
 def explore_options() -> list[Option]:
     """What ``mpcu explore`` (and an explore sweep) may change of :class:`~mpcu.explore.config.ExploreConfig`."""
     from mpcu.explore.config import ExploreConfig
@@ -205,11 +212,11 @@ def explore_options() -> list[Option]:
                f"the links' offsets from the objects (default {e.curiosity_inputs})", choices=CURIOSITY_INPUTS),
         Option("--budget", "model transitions per decision (default 256 candidates' worth)", positive),
         Option("--model", f"dynamics model kind (default {e.model})", choices=MODEL_KINDS),
-        Option("--hidden", f"dynamics hidden width (the transformer's token width: try 64; default {e.hidden})",
-               positive),
+        Option("--hidden", f"dynamics hidden width, the transformer's token width (default: the model kind's, "
+               f"{model_sizes('hidden')})", positive),
         Option("--batch-size", f"transitions or scenarios per optimiser step (default {e.batch_size})", positive),
-        Option("--layers", f"the MLP's hidden layers, the transformer's attention blocks (default {e.layers})",
-               positive),
+        Option("--layers", "the MLP's hidden layers, the transformer's attention blocks (default: the model kind's, "
+               f"{model_sizes('layers')})", positive),
         Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
     ]
 

@@ -28,6 +28,13 @@ def default_steps(env: str) -> int:
     return SCENE_STEPS.get(env, DEFAULT_STEPS)
 
 
+MODEL_SIZES: dict[str, dict[str, int]] = {"mlp": {"hidden": 128, "layers": 3},
+                                          "transformer": {"hidden": 64, "layers": 2}}
+"""The hidden width and layers of each dynamics model kind when a run does not set them: the transformer's are its
+tokens' width and its attention blocks, as the train section measures it (at the MLP's 128 and 3 a transformer step
+on arm3d's 10 objects takes about 0.4 s, so a round of 3000 steps about 20 minutes; at 64 and 2, about 5)."""
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class ExploreConfig:
     """One exploration run. The defaults are the tower2d benchmark's settings (``mpcu bench --section explore``):
@@ -38,6 +45,9 @@ class ExploreConfig:
         "curiosity_inputs": CURIOSITY_INPUTS}
     """Each text field's allowed values but the scene's (checked on construction; the lab's schemas list them as
     ``enum``)."""
+    FORMER: ClassVar[dict[str, int]] = {"layers": 3}
+    """What a run stored before a field existed ran with (:func:`mpcu.storage.config_json_defaults`): 3 layers,
+    whatever the model kind."""
 
     env: str = "tower2d"
     """Scene name (a main scene or a research variant such as ``tower2d-noise``)."""
@@ -74,10 +84,12 @@ class ExploreConfig:
     contact features."""
     batch_size: int = 256
     """Transitions (dynamics) or scenarios (curiosity) per optimiser step."""
-    hidden: int = 128
-    """Hidden width of the dynamics model (a transformer's token width: 64 trains it in minutes)."""
-    layers: int = 3
-    """Hidden layers of the MLP, attention blocks of a transformer (2 is the train section's transformer)."""
+    hidden: int | None = None
+    """Hidden width of the dynamics model (a transformer's token width); ``None`` (the default): the model kind's,
+    :data:`MODEL_SIZES` (set on construction: read it as :attr:`dynamics_hidden`)."""
+    layers: int | None = None
+    """Hidden layers of the MLP, attention blocks of a transformer; ``None`` (the default): the model kind's,
+    :data:`MODEL_SIZES` (set on construction: read it as :attr:`dynamics_layers`)."""
     lr: float = 2e-3
     """Peak learning rate of a training from scratch."""
     warm_lr: float = 5e-4
@@ -108,6 +120,9 @@ class ExploreConfig:
         check_choices(self, self.CHOICES)
         if self.steps is None:
             object.__setattr__(self, "steps", default_steps(self.env))
+        for name, value in MODEL_SIZES[self.model].items():
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
         if self.curiosity_inputs != "state":
             from mpcu.envs import make_env
             from mpcu.learn.train.config import curiosity_chain
@@ -140,6 +155,18 @@ class ExploreConfig:
         """Dynamics optimiser steps of every round's training (:attr:`steps`, the scene's default filled in)."""
         assert self.steps is not None  # set in __post_init__
         return self.steps
+
+    @property
+    def dynamics_hidden(self) -> int:
+        """The dynamics model's hidden width (:attr:`hidden`, the model kind's default filled in)."""
+        assert self.hidden is not None  # set in __post_init__
+        return self.hidden
+
+    @property
+    def dynamics_layers(self) -> int:
+        """The dynamics model's layers (:attr:`layers`, the model kind's default filled in)."""
+        assert self.layers is not None  # set in __post_init__
+        return self.layers
 
     @property
     def total(self) -> int:
