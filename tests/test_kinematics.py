@@ -15,7 +15,15 @@ import torch
 from mpcu.envs import make_env
 from mpcu.explore.config import ExploreConfig
 from mpcu.explore.loop import explore
-from mpcu.learn.kinematics import LINK_FIELDS, contact_feature_count, contact_features, link_positions, links
+from mpcu.learn.kinematics import (
+    LINK_FIELDS,
+    contact_feature_count,
+    contact_features,
+    joint_places,
+    link_middles,
+    link_positions,
+    links,
+)
 from mpcu.learn.models import to_model_state
 from mpcu.learn.train import TrainConfig, TrainJobConfig, train
 from mpcu.plan.objectives import predicted_log_error
@@ -104,4 +112,57 @@ def test_the_loop_explores_with_a_kinematic_curiosity_and_towers_refuse_it(tmp_p
     bad = run_cli("explore", "--env", "tower2d", "--strategy", "mpcu", "--curiosity-inputs", "kinematics", "--out",
                   tmp_path / "bad")
     assert bad.returncode != 0 and "curiosity_inputs must be state for tower2d" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_joint_places_put_each_joint_token_at_its_links_middle_moving_with_it() -> None:
+    env = make_env("arm3d")
+    chain = env.kinematic_chain()  # type: ignore[attr-defined]
+    layout = env.sample_layouts(5, generator=np.random.default_rng(1))
+    state = to_model_state(torch.from_numpy(env.object_states(*env.initial_qpos_qvel(layout)))).double()
+    joints = list(range(len(env.actuated)))
+    state[:, joints, 3] = torch.linspace(-1.0, 1.0, len(joints), dtype=torch.float64)  # the joints turning
+    pos, vel = joint_places(chain, state)
+    points = link_positions(chain, state)  # [B, joints + 1 (the end effector), 3]
+    torch.testing.assert_close(pos[:, joints], 0.5 * (points[:, :-1] + points[:, 1:]))
+    torch.testing.assert_close(pos[:, len(joints):], state[:, len(joints):, 0:3])  # the objects' own
+    torch.testing.assert_close(vel[:, len(joints):], state[:, len(joints):, 3:6])
+    # A middle's velocity: its derivative along the joint speeds (forward mode), to the finite step's order.
+    def middles(angles: torch.Tensor) -> torch.Tensor:
+        turned = state.clone()
+        turned[:, joints, 0] = angles
+        return link_middles(chain, turned)
+
+    exact = torch.func.jvp(middles, (state[:, joints, 0],), (state[:, joints, 3],))[1]
+    torch.testing.assert_close(vel[:, joints], exact, atol=5e-3, rtol=0)
+    assert float((vel[:, joints] - exact).abs().max()) > 0  # a finite step, not the derivative itself
+
+
+def test_a_transformer_with_its_joints_at_their_links_trains_loads_and_towers_refuse_it(tiny: TinyRuns,
+                                                                                      tmp_path: Path) -> None:
+    env = make_env("arm2d")
+    data = load_dataset(tiny.dataset_path("arm2d"))
+    config = dataclasses.replace(QUICK, curiosity_inputs="state", model="transformer", joint_places="links")
+    result = train(data, config)
+    assert result.models.config.joint_kinematics == env.kinematic_chain()  # type: ignore[attr-defined]
+    assert train(data, dataclasses.replace(config, joint_places="angles")).models.config.joint_kinematics == ()
+    assert math.isfinite(result.summary["heldout_dynamics_pose_error"])
+    # Its relations see a joint's link where the link is: the offset of an object from the first joint's token.
+    states = to_model_state(torch.from_numpy(np.asarray(data.states[:4, 0], dtype=np.float32)))
+    features = result.models.dynamics._relation_features(states)  # type: ignore[operator]
+    places, _ = joint_places(env.kinematic_chain(), states)  # type: ignore[attr-defined]
+    first_object = len(env.actuated)
+    torch.testing.assert_close(features[:, 0, first_object, :3], states[:, first_object, :3] - places[:, 0])
+    save_run(tmp_path / "run", result.models, history=result.history, summary=result.summary)
+    loaded = load_run(tmp_path / "run")
+    assert loaded.config.joint_kinematics == result.models.config.joint_kinematics
+    torch.testing.assert_close(loaded.dynamics(states, torch.zeros(4, env.action_space.dim)),
+                               result.models.dynamics(states, torch.zeros(4, env.action_space.dim)))
+    with pytest.raises(ValueError, match=r"^joint_places must be angles for tower2d: links needs an arm's joints"):
+        TrainJobConfig(env="tower2d", model="transformer", joint_places="links")
+    with pytest.raises(ValueError, match=r"^joint_places must be one of angles, links, got 'hands'"):
+        TrainConfig(joint_places="hands")
+    bad = run_cli("train", "--data", tiny.dataset_path("tower2d"), "--model", "transformer", "--joint-places", "links",
+                  "--steps", "5", "--out", tmp_path / "bad")
+    assert bad.returncode != 0 and "joint_places must be angles for tower2d" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()

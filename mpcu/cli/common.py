@@ -19,6 +19,7 @@ from mpcu.learn.model_config import (
     CURIOSITY_INPUTS,
     CURIOSITY_TARGETS,
     INPUT_SCALES,
+    JOINT_PLACES,
     MASSES,
     MODEL_KINDS,
     POSITIONS,
@@ -250,6 +251,8 @@ def train_options(*, axis: bool = True) -> list[Option]:
                positive),
         Option("--attention", "the transformer's attention over the other objects: softmax, or sigmoid gates whose "
                f"messages add (default {t.attention})", choices=ATTENTIONS),
+        Option("--joint-places", "where the transformer places an arm's joint tokens in their relations: at their "
+               f"angles, or at the middle of their links (default {t.joint_places})", choices=JOINT_PLACES),
         Option("--neighbour-radius", "the transformer's interaction radius in body sizes, looking one control step "
                f"ahead (try 1.9; default {t.neighbour_radius:g}: every pair)", float),
         Option("--height-cap", "the transformer's height cap in body sizes: its tokens see anything higher as this "

@@ -119,3 +119,34 @@ def contact_features(chain: tuple[float, ...], model_state: torch.Tensor) -> tor
 def contact_feature_count(chain: tuple[float, ...], n_rows: int) -> int:
     """The length of :func:`contact_features` for a state of ``n_rows`` rows."""
     return len(links(chain)) * (n_rows - len(set(joint_rows(chain)))) * 4
+
+
+PLACE_DT = 0.01
+"""Seconds of the joint speeds over which :func:`joint_places` measures how fast a link's middle moves."""
+
+
+def link_middles(chain: tuple[float, ...], model_state: torch.Tensor) -> torch.Tensor:
+    """``[..., J, 3]`` for each hinge of the chain (in link order, :func:`joint_rows`), the middle of the link it
+    turns: halfway from its link's origin to the next link's (the end effector's, for the last)."""
+    points = link_positions(chain, model_state)
+    hinged = [k for k, link in enumerate(links(chain)) if int(link[1]) >= 0]
+    if hinged and hinged[-1] + 1 >= points.shape[-2]:
+        raise ValueError("a kinematic chain's last hinge needs a link after it (the end effector)")
+    return 0.5 * (points[..., hinged, :] + points[..., [k + 1 for k in hinged], :])
+
+
+def joint_places(chain: tuple[float, ...], model_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every row's position and velocity ``[..., N, 3]`` for the transformer's relations
+    (:attr:`mpcu.learn.model_config.ModelConfig.joint_kinematics`): a body row's own, a joint row's the middle of its
+    link (:func:`link_middles`) and that point's velocity (its move over :data:`PLACE_DT` of the joint speeds, feature
+    3 of a joint row, over :data:`PLACE_DT`). Differentiable in the state."""
+    rows = joint_rows(chain)
+    here = link_middles(chain, model_state)
+    ahead = model_state.clone()
+    ahead[..., rows, 0] = model_state[..., rows, 0] + PLACE_DT * model_state[..., rows, 3]
+    speed = (link_middles(chain, ahead) - here) / PLACE_DT
+    pos, vel = model_state[..., 0:3].clone(), model_state[..., 3:6].clone()
+    pos[..., rows, :] = here
+    vel[..., rows, :] = speed
+    return pos, vel
+

@@ -29,6 +29,9 @@ MASS_FEATURES = {"category": -1, "wx": 12}
 """Each :data:`MASSES` choice's :attr:`ModelConfig.mass_feature` (``wx``: the model state's angular velocity's x)."""
 INPUT_SCALES = ("linear", "asinh")
 """How the transformer scales its normalised inputs (:attr:`ModelConfig.input_scale`)."""
+JOINT_PLACES = ("angles", "links")
+"""Where the transformer places a joint's token for its relations (``TrainConfig.joint_places``): at its angle, the
+row's position features, or at the middle of the link its hinge turns (:attr:`ModelConfig.joint_kinematics`)."""
 CURIOSITY_TARGETS = ("one-step", "rollout")
 """What the curiosity model predicts of the dynamics model's error (:attr:`ModelConfig.curiosity_target`)."""
 CURIOSITY_INPUTS = ("state", "kinematics")
@@ -76,6 +79,11 @@ class ModelConfig:
     beside the state: where each link and the end effector are from each object, from the joint angles (along the
     dynamics model's rollout when planning), so it need not learn forward kinematics to foresee a touch. ``()``
     (checkpoints older than the field): the state alone."""
+    joint_kinematics: tuple[float, ...] = ()
+    """An arm's kinematic chain (:mod:`mpcu.learn.kinematics`) by which the transformer places each joint row's token
+    at the middle of the link its hinge turns, and moves it at that point's speed, in its relations to the other
+    tokens (:func:`mpcu.learn.kinematics.joint_places`), so a link near an object is near it as a pair; ``()``
+    (checkpoints older than the field): the joint rows' own features, their angles and speeds."""
     categories: tuple[int, ...] = ()
     """``[N]`` each row's category id (:class:`mpcu.state.Category`): the transformer's encoder per row; ``()`` for
     the MLP, which tells rows apart by their place in its input vector."""

@@ -50,6 +50,7 @@ from mpcu.learn.attention import (
     RelationBlock,
     neighbour_envelope,
 )
+from mpcu.learn.kinematics import joint_places
 from mpcu.learn.model_config import MODEL_FEATURES, ModelConfig
 from mpcu.learn.models import Dynamics, Normaliser, _mlp
 
@@ -169,8 +170,12 @@ class TransformerDynamics(Dynamics):
         return torch.cat(parts, dim=1)[:, self._order.to(x.device)]
 
     def _relation_features(self, model_state: torch.Tensor) -> torch.Tensor:
-        """``[B, N (i), N (j), 10]``: where ``j`` is and how it moves relative to ``i`` (:data:`RELATION_FEATURES`)."""
-        pos, vel = model_state[..., 0:3], model_state[..., 3:6]
+        """``[B, N (i), N (j), 10]``: where ``j`` is and how it moves relative to ``i`` (:data:`RELATION_FEATURES`); a
+        joint row at the middle of its link with :attr:`ModelConfig.joint_kinematics`."""
+        if self.config.joint_kinematics:
+            pos, vel = joint_places(self.config.joint_kinematics, model_state)
+        else:
+            pos, vel = model_state[..., 0:3], model_state[..., 3:6]
         dpos = pos.unsqueeze(1) - pos.unsqueeze(2)
         dvel = vel.unsqueeze(1) - vel.unsqueeze(2)
         dist = torch.sqrt((dpos**2).sum(-1, keepdim=True) + 1e-12)

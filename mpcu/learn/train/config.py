@@ -19,6 +19,7 @@ from mpcu.learn.model_config import (
     CURIOSITY_INPUTS,
     CURIOSITY_TARGETS,
     INPUT_SCALES,
+    JOINT_PLACES,
     MASS_FEATURES,
     MASSES,
     MAX_PASSES,
@@ -46,7 +47,7 @@ class TrainConfig:
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
         "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS, "curiosity_inputs": CURIOSITY_INPUTS,
         "action_to": ACTION_TO, "attention": ATTENTIONS, "inputs": INPUT_SCALES, "positions": POSITIONS,
-        "velocities": VELOCITIES, "masses": MASSES}
+        "velocities": VELOCITIES, "masses": MASSES, "joint_places": JOINT_PLACES}
     """Each text field's allowed values (checked on construction; the lab's schemas list them as ``enum``)."""
 
     steps: int = 12000
@@ -101,6 +102,10 @@ class TrainConfig:
     attention: str = "softmax"
     """The transformer's attention over the other objects, ``softmax`` or ``sigmoid``
     (:attr:`mpcu.learn.model_config.ModelConfig.attention`); the MLP has none."""
+    joint_places: str = "angles"
+    """Where the transformer places an arm's joint tokens in their relations (:data:`JOINT_PLACES`): at their
+    ``angles`` (the row's own features), or at the middle of their ``links``
+    (:attr:`mpcu.learn.model_config.ModelConfig.joint_kinematics`); an arm's option only, none of the MLP's."""
     neighbour_radius: float = 0.0
     """The transformer's interaction radius in sizes of the scene's largest body (1.9: a stacked box's neighbours
     are the boxes on and under it, not the ones beyond), at one control step's lookahead
@@ -200,7 +205,7 @@ class TrainJobConfig(TrainConfig):
         if self.n <= 0:
             raise ValueError(f"n must be positive, got {self.n}")
         if self.curiosity_inputs != "state" or (self.model == "transformer" and (
-                self.velocities != "decoded" or self.masses != "category")):
+                self.velocities != "decoded" or self.masses != "category" or self.joint_places != "angles")):
             from mpcu.envs import make_env
 
             model_config_for(make_env(self.env), self)  # the options the scene refuses, refused with the request
@@ -283,7 +288,18 @@ def model_config_for(env: Env, config: TrainConfig) -> ModelConfig:
         mass_feature=MASS_FEATURES[config.masses] if transformer else -1,
         curiosity_target=config.curiosity_target,
         curiosity_kinematics=curiosity_chain(env, config.curiosity_inputs),
+        joint_kinematics=joint_chain(env, config.joint_places) if transformer else (),
     )
+
+
+def joint_chain(env: Env, joint_places: str) -> tuple[float, ...]:
+    """The kinematic chain by which a transformer of ``joint_places`` places ``env``'s joint tokens
+    (:attr:`ModelConfig.joint_kinematics`; ``()``: at their angles).
+
+    Raises:
+        ValueError: ``links`` in a scene without an arm.
+    """
+    return _arm_chain(env, "joint_places", joint_places, wants="links", otherwise="angles")
 
 
 def curiosity_chain(env: Env, curiosity_inputs: str) -> tuple[float, ...]:
@@ -293,9 +309,14 @@ def curiosity_chain(env: Env, curiosity_inputs: str) -> tuple[float, ...]:
     Raises:
         ValueError: ``kinematics`` in a scene without an arm.
     """
-    if curiosity_inputs != "kinematics":
+    return _arm_chain(env, "curiosity_inputs", curiosity_inputs, wants="kinematics", otherwise="state")
+
+
+def _arm_chain(env: Env, field: str, value: str, *, wants: str, otherwise: str) -> tuple[float, ...]:
+    """``env``'s kinematic chain when ``field`` is ``wants`` (refused but on an arm), else ``()``."""
+    if value != wants:
         return ()
     if not isinstance(env, ArmEnv):
-        raise ValueError(f"curiosity_inputs must be state for {env.name}: kinematics needs an arm's joints")
+        raise ValueError(f"{field} must be {otherwise} for {env.name}: {wants} needs an arm's joints")
     return env.kinematic_chain()
 
