@@ -18,6 +18,7 @@ import httpx
 from fastapi.testclient import TestClient
 
 from app.settings import Settings
+from mpcu.storage import load_train_state
 
 TINY_TRAIN = {"env": "tower2d", "n": 120, "steps": 40, "curiosity_steps": 20, "eval_every": 20, "hidden": 32,
               "batch_size": 64}
@@ -172,7 +173,10 @@ def start_checkpointed_train(client: httpx.Client, data_dir: Path, *, curiosity_
         "env": "tower2d", "data": gen["id"], "steps": 3000, "curiosity_steps": curiosity_steps, "eval_every": 100,
         "hidden": 32, "batch_size": 32}}).json()
     state = data_dir / "jobs" / train["id"] / "train_state.pt"
-    wait(client, train["id"], lambda j: j["progress"].get("step", 0) >= 300 and state.exists())
+    # The checkpoint on disk itself at step 300 (progress reports a step before its checkpoint is written: under load
+    # the file read at "step 300" was still step 200's). A checkpoint replaces the file atomically: a read is whole.
+    wait(client, train["id"], lambda j: j["progress"].get("step", 0) >= 300 and state.exists()
+         and load_train_state(state).step >= 300)
     return train["id"], state
 
 

@@ -169,7 +169,8 @@ def test_shipped_default_model_loads_and_matches_code(env_name: str) -> None:
              if f.name not in config["model_config"]}
     assert set(added) <= {"kind", "categories", "height_cap", "attention", "neighbour_radius", "lookahead",
                           "kinematic_dt", "height_lookahead", "input_scale", "passes", "action_categories",
-                          "pair_forces", "mass_feature", "curiosity_target", "curiosity_kinematics"}
+                          "pair_forces", "mass_feature", "curiosity_target", "curiosity_kinematics",
+                          "joint_kinematics"}
     assert {**config["model_config"], **added} == current
     assert config["env"] == models.env == env_name
     cfg = models.config
