@@ -153,20 +153,22 @@ class ExploreConfig:
     @property
     def round_steps(self) -> int:
         """Dynamics optimiser steps of every round's training (:attr:`steps`, the scene's default filled in)."""
-        assert self.steps is not None  # set in __post_init__
-        return self.steps
+        return self._filled("steps")
 
     @property
     def dynamics_hidden(self) -> int:
         """The dynamics model's hidden width (:attr:`hidden`, the model kind's default filled in)."""
-        assert self.hidden is not None  # set in __post_init__
-        return self.hidden
+        return self._filled("hidden")
 
     @property
     def dynamics_layers(self) -> int:
         """The dynamics model's layers (:attr:`layers`, the model kind's default filled in)."""
-        assert self.layers is not None  # set in __post_init__
-        return self.layers
+        return self._filled("layers")
+
+    def _filled(self, name: str) -> int:
+        value = getattr(self, name)
+        assert isinstance(value, int)  # a default of None is filled in by __post_init__
+        return value
 
     @property
     def total(self) -> int:

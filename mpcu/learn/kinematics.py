@@ -127,7 +127,9 @@ PLACE_DT = 0.01
 
 def link_middles(chain: tuple[float, ...], model_state: torch.Tensor) -> torch.Tensor:
     """``[..., J, 3]`` for each hinge of the chain (in link order, :func:`joint_rows`), the middle of the link it
-    turns: halfway from its link's origin to the next link's (the end effector's, for the last)."""
+    turns: halfway from its link's origin to the next link's (the end effector's, for the last). The next link in
+    chain order is the child of a serial arm's (both scenes' arms are serial; a branching chain would need its
+    children named)."""
     points = link_positions(chain, model_state)
     hinged = [k for k, link in enumerate(links(chain)) if int(link[1]) >= 0]
     if hinged and hinged[-1] + 1 >= points.shape[-2]:
@@ -138,8 +140,8 @@ def link_middles(chain: tuple[float, ...], model_state: torch.Tensor) -> torch.T
 def joint_places(chain: tuple[float, ...], model_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Every row's position and velocity ``[..., N, 3]`` for the transformer's relations
     (:attr:`mpcu.learn.model_config.ModelConfig.joint_kinematics`): a body row's own, a joint row's the middle of its
-    link (:func:`link_middles`) and that point's velocity (its move over :data:`PLACE_DT` of the joint speeds, feature
-    3 of a joint row, over :data:`PLACE_DT`). Differentiable in the state."""
+    link (:func:`link_middles`) and that point's velocity (how far it moves in :data:`PLACE_DT` seconds of the joint
+    speeds, feature 3 of a joint row, over :data:`PLACE_DT`). Differentiable in the state."""
     rows = joint_rows(chain)
     here = link_middles(chain, model_state)
     ahead = model_state.clone()
@@ -149,4 +151,3 @@ def joint_places(chain: tuple[float, ...], model_state: torch.Tensor) -> tuple[t
     pos[..., rows, :] = here
     vel[..., rows, :] = speed
     return pos, vel
-
