@@ -137,7 +137,7 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     page.select_option("#x-model", options["defaults"]["model"])
     for name in ("hidden", "layers"):
         expect(page.locator(f"#x-{name}")).to_have_value(str(options["defaults"][name]))
-    for name in ("strategy", "model", "curiosity_target", "curiosity_inputs"):  # the core config's values, its default
+    for name in ("strategy", "model", "curiosity_target", "curiosity_inputs", "joint_places"):  # the core's values
         select = page.locator(f"#explore-form select[name={name}]")
         assert select.locator("option").evaluate_all("os => os.map((o) => o.value)") == options["choices"][name]
         expect(select).to_have_value(options["defaults"][name])

@@ -194,6 +194,8 @@ def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestCl
     ({"curiosity_target": "dream"}, "curiosity_target"),
     ({"curiosity_inputs": "eyes"}, "curiosity_inputs"),
     ({"env": "tower2d", "curiosity_inputs": "kinematics"}, "curiosity_inputs"),  # an arm's option only
+    ({"joint_places": "hands"}, "joint_places"),
+    ({"env": "tower2d", "model": "transformer", "joint_places": "links"}, "joint_places"),  # an arm's option only
     ({"bogus": 1}, "bogus"),
     ({"rounds": 101}, "rounds"),  # server limits
     ({"per_round": 4000}, "per_round"),

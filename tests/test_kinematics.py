@@ -166,3 +166,21 @@ def test_a_transformer_with_its_joints_at_their_links_trains_loads_and_towers_re
                   "--steps", "5", "--out", tmp_path / "bad")
     assert bad.returncode != 0 and "joint_places must be angles for tower2d" in bad.stderr
     assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()
+
+
+def test_the_loop_trains_its_transformers_with_the_joints_at_their_links(tmp_path: Path) -> None:
+    config = ExploreConfig(env="arm2d", strategy="disagreement", model="transformer", rounds=1, per_round=4,
+                           initial=24, steps=10, curiosity_steps=5, batch_size=32, hidden=16, layers=1, test_n=6,
+                           ensemble=2, budget=400, joint_places="links")
+    result = explore(config, tmp_path / "run")
+    chain = make_env("arm2d").kinematic_chain()  # type: ignore[attr-defined]
+    assert result.models.config.joint_kinematics == chain  # the scored model's
+    assert all(math.isfinite(r["curiosity_spearman"]) for r in result.rows)
+    members = sorted((tmp_path / "run").glob("round-0/ensemble-*"))  # the disagreement ensemble's, round 0's
+    assert members and all(load_run(m).config.joint_kinematics == chain for m in members)
+    with pytest.raises(ValueError, match=r"^joint_places must be angles for tower2d: links needs an arm's joints"):
+        dataclasses.replace(config, env="tower2d")
+    bad = run_cli("explore", "--env", "tower2d", "--strategy", "random", "--model", "transformer", "--joint-places",
+                  "links", "--out", tmp_path / "bad")
+    assert bad.returncode != 0 and "joint_places must be angles for tower2d" in bad.stderr
+    assert len(bad.stderr.strip().splitlines()) == 1 and not (tmp_path / "bad").exists()

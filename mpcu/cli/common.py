@@ -218,6 +218,8 @@ def explore_options() -> list[Option]:
         Option("--batch-size", f"transitions or scenarios per optimiser step (default {e.batch_size})", positive),
         Option("--layers", "the MLP's hidden layers, the transformer's attention blocks (default: the model kind's, "
                f"{model_sizes('layers')})", positive),
+        Option("--joint-places", "where the transformer places an arm's joint tokens in their relations: at their "
+               f"angles, or at the middle of their links (default {e.joint_places})", choices=JOINT_PLACES),
         Option("--test-n", f"cases per fixed test set (default {e.test_n})", positive),
     ]
 

@@ -8,7 +8,7 @@ from typing import ClassVar
 
 from mpcu.checks import LR_LIMIT, check_choices, check_seed
 from mpcu.envs import check_env_name
-from mpcu.learn.model_config import CURIOSITY_INPUTS, CURIOSITY_TARGETS, MODEL_KINDS
+from mpcu.learn.model_config import CURIOSITY_INPUTS, CURIOSITY_TARGETS, JOINT_PLACES, MODEL_KINDS
 
 STRATEGY_NAMES: tuple[str, ...] = ("random", "mpcu", "haber", "disagreement", "disagreement-icem", "progress", "local",
                                    "privileged")
@@ -42,7 +42,7 @@ class ExploreConfig:
 
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
         "strategy": STRATEGY_NAMES, "model": MODEL_KINDS, "curiosity_target": CURIOSITY_TARGETS,
-        "curiosity_inputs": CURIOSITY_INPUTS}
+        "curiosity_inputs": CURIOSITY_INPUTS, "joint_places": JOINT_PLACES}
     """Each text field's allowed values but the scene's (checked on construction; the lab's schemas list them as
     ``enum``)."""
     FORMER: ClassVar[dict[str, int]] = {"layers": 3}
@@ -82,6 +82,10 @@ class ExploreConfig:
     """What every round's curiosity model sees besides the action
     (:attr:`mpcu.learn.train.TrainConfig.curiosity_inputs`): the ``state``, or on an arm that and its ``kinematics``'
     contact features."""
+    joint_places: str = "angles"
+    """Where every round's transformer places an arm's joint tokens in their relations
+    (:attr:`mpcu.learn.train.TrainConfig.joint_places`): at their ``angles``, or at the middle of their ``links``; an
+    arm's option only, none of the MLP's."""
     batch_size: int = 256
     """Transitions (dynamics) or scenarios (curiosity) per optimiser step."""
     hidden: int | None = None
@@ -123,11 +127,13 @@ class ExploreConfig:
         for name, value in MODEL_SIZES[self.model].items():
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
-        if self.curiosity_inputs != "state":
+        if self.curiosity_inputs != "state" or self.joint_places != "angles":
             from mpcu.envs import make_env
-            from mpcu.learn.train.config import curiosity_chain
+            from mpcu.learn.train.config import curiosity_chain, joint_chain
 
-            curiosity_chain(make_env(self.env), self.curiosity_inputs)  # what the scene refuses, refused now
+            env = make_env(self.env)  # what the scene refuses, refused now
+            curiosity_chain(env, self.curiosity_inputs)
+            joint_chain(env, self.joint_places)
         for name in ("rounds", "per_round", "initial", "steps", "curiosity_steps", "batch_size", "hidden",
                      "layers", "test_n"):
             if getattr(self, name) <= 0:

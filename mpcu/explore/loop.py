@@ -82,7 +82,8 @@ def _dataset(env: Env, state: RunState) -> Dataset:
 def _train_round(config: ExploreConfig, env: Env, state: RunState, r: int, init: TrainedModels | None) -> TrainedModels:
     cfg = TrainConfig(steps=config.round_steps, curiosity_steps=config.curiosity_steps,
                       curiosity_target=config.curiosity_target, curiosity_inputs=config.curiosity_inputs,
-                      batch_size=config.batch_size, hidden=config.dynamics_hidden, layers=config.dynamics_layers,
+                      joint_places=config.joint_places, batch_size=config.batch_size,
+                      hidden=config.dynamics_hidden, layers=config.dynamics_layers,
                       lr=config.lr if init is None else config.warm_lr,
                       seed=derived_seed(config.seed, r, 10), eval_every=config.round_steps,
                       model=config.model)
@@ -104,7 +105,8 @@ def _train_members(config: ExploreConfig, env: Env, state: RunState, r: int,
     space = env.action_space
     model_cfg = model_config_for(env, TrainConfig(hidden=config.dynamics_hidden, layers=config.dynamics_layers,
                                                   model=config.model, curiosity_target=config.curiosity_target,
-                                                  curiosity_inputs=config.curiosity_inputs))
+                                                  curiosity_inputs=config.curiosity_inputs,
+                                                  joint_places=config.joint_places))
     states = to_model_state(torch.from_numpy(np.asarray(state.states, dtype=np.float32)))
     per_step = space.per_step(torch.from_numpy(np.asarray(state.action, dtype=np.float32)))
     train_idx = torch.from_numpy(np.flatnonzero(state.split == 0))
