@@ -67,7 +67,7 @@ def paired(top: dict[int, dict[str, Any]], bottom: dict[int, dict[str, Any]],
     for metric in metrics:
         a = [value(top[s], metric) for s in seeds]
         b = [value(bottom[s], metric) for s in seeds]
-        ratios = [x / y for x, y in zip(a, b) if math.isfinite(x) and math.isfinite(y) and y != 0]
+        ratios = [x / y for x, y in zip(a, b, strict=True) if math.isfinite(x) and math.isfinite(y) and y != 0]
         out["metrics"][metric] = {"values": a, "against": b, "ratios": ratios, "mean": mean_ci(a),
                                   "against_mean": mean_ci(b), "ratio": mean_ci(ratios) if ratios else (math.nan,) * 2}
     return out
