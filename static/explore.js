@@ -44,7 +44,7 @@ function saveHidden() {
 /** A group's colour: its strategy's, unless another group shown already has it; then the first free one. */
 function colourOf(group) {
   if (!board.colours.has(group.key)) {
-    const strategies = (board.options && board.options.strategies) || [];
+    const strategies = (board.options && board.options.choices.strategy) || [];
     const taken = new Set(board.colours.values());
     const own = PALETTE[Math.max(0, strategies.indexOf(group.strategy)) % PALETTE.length];
     board.colours.set(group.key, !taken.has(own) ? own : PALETTE.find((c) => !taken.has(c)) || own);

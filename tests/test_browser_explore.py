@@ -119,7 +119,7 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
     board = page.locator("#explore-board")
     expect(board).to_be_visible()
     # The form's choices and defaults are the server's.
-    expect(page.locator("#x-strategy option")).to_have_count(len(options["strategies"]))
+    expect(page.locator("#x-strategy option")).to_have_count(len(options["choices"]["strategy"]))
     expect(page.locator("#x-env option")).to_have_count(len(options["envs"]))
     expect(page.locator("#x-rounds")).to_have_value(str(options["defaults"]["rounds"]))
     expect(page.locator("#x-steps")).to_have_value(str(options["defaults"]["steps"]))

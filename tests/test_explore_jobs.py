@@ -24,8 +24,9 @@ from app.recording import verify_rrd
 from app.routes.explore import _describe
 from app.settings import Settings
 from app.viewer import rerun_cli
-from mpcu.explore.config import MODEL_SIZES, ExploreConfig, default_steps
+from mpcu.explore.config import MODEL_SIZES, STRATEGY_NAMES, ExploreConfig, default_steps
 from mpcu.explore.store import read_curves
+from mpcu.learn.model_config import MODEL_KINDS
 from tests.servers import free_port, server, stop, wait, worker_of
 
 TINY = {"env": "tower2d", "rounds": 2, "per_round": 8, "initial": 30, "steps": 20, "curiosity_steps": 10,
@@ -173,11 +174,12 @@ def test_the_options_are_the_core_configs_choices_and_defaults(lab: tuple[TestCl
     client, _, _ = lab
     options = client.get("/api/explore/options").json()
     assert options["choices"] == {k: list(v) for k, v in ExploreConfig.CHOICES.items()}
-    assert options["choices"]["strategy"] == options["strategies"] and options["choices"]["model"] == options["models"]
+    assert options["choices"]["strategy"] == list(STRATEGY_NAMES) and options["choices"]["model"] == list(MODEL_KINDS)
+    assert "strategies" not in options and "models" not in options  # one list each: the core config's choices
     assert all(options["defaults"][k] in v for k, v in options["choices"].items())
     assert options["scene_steps"] == {env: default_steps(env) for env in options["envs"]}
     assert options["defaults"]["steps"] == options["scene_steps"][options["defaults"]["env"]]
-    assert options["model_sizes"] == MODEL_SIZES and set(options["model_sizes"]) == set(options["models"])
+    assert options["model_sizes"] == MODEL_SIZES and set(options["model_sizes"]) == set(MODEL_KINDS)
     assert all(options["defaults"][k] == v for k, v in options["model_sizes"][options["defaults"]["model"]].items())
 
 

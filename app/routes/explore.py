@@ -24,7 +24,6 @@ from mpcu.bench.explore_runs import CURVE_METRICS, mean_ci
 from mpcu.envs import SCENE_NAMES
 from mpcu.explore.config import MODEL_SIZES, STRATEGY_NAMES, ExploreConfig, default_steps
 from mpcu.explore.store import read_curves
-from mpcu.learn.model_config import MODEL_KINDS
 from mpcu.storage import config_json_defaults
 
 BOARD_METRICS = ("aimed_one_step_pose", "uniform_one_step_pose")
@@ -50,12 +49,12 @@ class ExploreRequest(BaseModel):
 
 @router.get("/options")
 def options(lab: LabDep) -> dict[str, Any]:
-    """What the board's form offers: scenes, strategies, model kinds, each text field's allowed values (``choices``:
-    the core config's), every field's default (the core's config, on its default scene), each scene's dynamics steps
-    a round (``scene_steps``: the core's :func:`~mpcu.explore.config.default_steps`), each model kind's width and layers
-    (``model_sizes``: :data:`~mpcu.explore.config.MODEL_SIZES`) and the server's limits."""
+    """What the board's form offers: scenes, each text field's allowed values (``choices``: the core config's, the
+    strategies and model kinds among them), every field's default (the core's config, on its default scene), each
+    scene's dynamics steps a round (``scene_steps``: the core's :func:`~mpcu.explore.config.default_steps`), each model
+    kind's width and layers (``model_sizes``: :data:`~mpcu.explore.config.MODEL_SIZES`) and the server's limits."""
     s = lab.settings
-    return {"envs": list(SCENE_NAMES), "strategies": list(STRATEGY_NAMES), "models": list(MODEL_KINDS),
+    return {"envs": list(SCENE_NAMES),
             "choices": {name: list(values) for name, values in ExploreConfig.CHOICES.items()},
             "defaults": KINDS["explore"].dump_python(ExploreSchema(), mode="json"),
             "scene_steps": {env: default_steps(env) for env in SCENE_NAMES},
