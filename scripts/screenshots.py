@@ -1,6 +1,6 @@
 """The README's screenshots: a real lab, real jobs, real Chromium (offline), every view saved under docs/screenshots/.
 
-    OMP_NUM_THREADS=1 .venv/bin/python scripts/screenshots.py [--out docs/screenshots] [--only NAME ...]
+    OMP_NUM_THREADS=1 .venv/bin/python scripts/screenshots.py [--out docs/screenshots]
 
 It starts ``mpcu serve`` on free loopback ports with a fresh data directory, runs a small train job, an evaluate
 job and four explore jobs (random and mpcu, two seeds each) through the API, then photographs: the dashboard, a job's
