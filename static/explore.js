@@ -1,7 +1,7 @@
 // MPCu Lab exploration board: explore jobs' learning curves overlaid, mean and 95% band across seeds (computed by the
 // server, GET /api/explore/curves), live while they run; an A/B picker of runs; a form that submits an explore job.
 
-import { ApiError, api, el, fieldOf, formatNumber, markInvalid } from "./lib.js";
+import { ApiError, api, el, fieldOf, formatMeanHalf, formatNumber, markInvalid } from "./lib.js";
 
 const ACTIVE = new Set(["queued", "running"]);
 const LIVE_MS = 1500; // while an explore job is queued or running
@@ -293,7 +293,7 @@ function renderTable() {
       const half = s.half[last];
       return el("td", { class: "num", "data-metric": key, "data-mean": mean === null ? "" : String(mean),
         "data-half": half === null ? "" : String(half), "data-n": String(s.n[last]) },
-        half === null ? formatNumber(mean, "—") : `${formatNumber(mean, "—")} ± ${formatNumber(half, "—")}`,
+        half === null ? formatNumber(mean, "—") : formatMeanHalf(mean, half, "—"),
         s.n[last] < g.seeds.length ? el("span", { class: "muted" }, ` (${s.n[last]} of ${g.seeds.length})`) : null);
     });
     return el("tr", { "data-group": g.key, "data-label": g.label, "data-jobs": g.jobs.join(","),

@@ -96,6 +96,15 @@ export function formatNumber(value, fallback) {
   return Number(value.toPrecision(4)).toString();
 }
 
+/** A mean and its interval's half-width at one precision: the half-width's two significant digits, e.g.
+ * "0.598 ± 0.081" (not "0.598 ± 0.08103"); without a usable half-width, the mean as formatNumber gives it. */
+export function formatMeanHalf(mean, half, fallback) {
+  if (typeof mean !== "number" || !Number.isFinite(mean)) return fallback === undefined ? String(mean) : fallback;
+  if (typeof half !== "number" || !Number.isFinite(half) || half <= 0) return formatNumber(mean, fallback);
+  const digits = Math.min(12, Math.max(0, 1 - Math.floor(Math.log10(half))));
+  return `${mean.toFixed(digits)} ± ${half.toFixed(digits)}`;
+}
+
 export function formatDuration(seconds) {
   if (typeof seconds !== "number" || !Number.isFinite(seconds) || seconds < 0) return "—";
   const s = Math.round(seconds);

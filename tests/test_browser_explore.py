@@ -4,6 +4,7 @@ is shown on its field."""
 
 from __future__ import annotations
 
+import math
 import re
 import time
 from collections.abc import Iterator
@@ -184,7 +185,9 @@ def test_the_board_overlays_two_running_jobs_and_the_picker_hides_and_shows_one(
             if g["strategy"] == "mpcu":  # two seeds: a 95% interval, drawn as the band between high and low
                 assert g["seeds"] == [0, 1] and g["metrics"][metric]["n"] == [2] * rows
                 assert float(cell.get_attribute("data-half") or "nan") == g["metrics"][metric]["half"][-1] > 0
-                expect(cell).to_contain_text(" ± ")
+                mean, half = g["metrics"][metric]["mean"][-1], g["metrics"][metric]["half"][-1]
+                digits = max(0, 1 - math.floor(math.log10(half)))  # at the half-width's two significant digits
+                expect(cell).to_have_text(f"{mean:.{digits}f} ± {half:.{digits}f}")
             else:
                 assert g["seeds"] == [0] and cell.get_attribute("data-half") == ""
         expect(row.locator("td[data-x]")).to_have_attribute("data-x", str(g["scenarios"][-1]))
