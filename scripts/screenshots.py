@@ -5,7 +5,7 @@
 It starts ``mpcu serve`` on free loopback ports with a fresh data directory, runs a small train job, an evaluate
 job and four explore jobs (random and mpcu, two seeds each) through the API, then photographs: the dashboard, a job's
 details (loss curves, calibration scatter), the exploration board, the API docs, the train job's rerun recording,
-and the 3-D scene of a tower and of an arm (with the error map). About 6 minutes on 2 cores. The server is
+and the 3-D scene of a tower and of an arm (with the error map). About 2-3 minutes on 2 idle cores. The server is
 stopped by its PID at the end.
 """
 
